@@ -1,0 +1,193 @@
+"""The four kernel ops of plgslam, each with ``backend="auto" | "torch" | "warp" | "taichi"``.
+
+Every op checks its inputs (shape, dtype, device, finiteness) and raises a ``ValueError`` or
+``TypeError`` naming the argument, then runs the chosen backend. All backends agree with the
+pure-torch reference (``plgslam.kernels.reference``) within the tolerances in tests/.
+
+Example::
+
+    layout = PlaneLayout.from_box([2.0, 2.0, 1.0], [0.24, 0.06], channels=32)
+    feats = layout.init_features().requires_grad_()
+    f = triplane_sample(torch.rand(1000, 3), feats, layout)     # (1000, 64)
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .bindings.registry import available_backends, get_op, resolve_backend
+from .kernels.layout import PLANE_AXES, PLANE_NAMES, PlaneLayout
+from .kernels.reference.smoothness import random_regions
+
+__all__ = [
+    "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
+    "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
+]
+_FLOATS = (torch.float32, torch.float64)
+
+
+def _check_tensor(name: str, x, ndim: int | None = None, dtypes=_FLOATS, finite: bool = True):
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if dtypes is not None and x.dtype not in dtypes:
+        raise TypeError(f"{name} must have dtype in {[str(d) for d in dtypes]}, got {x.dtype}")
+    if ndim is not None and x.dim() != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(x.shape)}")
+    if finite and x.numel() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def _check_same(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor, dtype: bool = True):
+    if x.device != ref.device:
+        raise ValueError(f"{name} is on {x.device} but {ref_name} is on {ref.device}; put both on one device")
+    if dtype and x.dtype != ref.dtype:
+        raise TypeError(f"{name} has dtype {x.dtype} but {ref_name} has {ref.dtype}; use one dtype")
+
+
+def _check_layout(layout, features: torch.Tensor):
+    if not isinstance(layout, PlaneLayout):
+        raise TypeError(f"layout must be a plgslam.ops.PlaneLayout, got {type(layout).__name__}")
+    want = (layout.num_texels, layout.channels)
+    if tuple(features.shape) != want:
+        raise ValueError(f"features must have shape (num_texels, channels) = {want} for this layout, "
+                         f"got {tuple(features.shape)}")
+
+
+def triplane_sample(points: torch.Tensor, features: torch.Tensor, layout: PlaneLayout,
+                    backend: str = "auto") -> torch.Tensor:
+    """Bilinear samples of every level and all three planes, summed per level, levels concatenated.
+
+    Args:
+        points: (N, 3) float32/float64, coordinates normalised to the box: [0, 1]^3 inside.
+        features: (T, C) same dtype and device, the packed planes (see :class:`PlaneLayout`).
+        layout: resolutions of the levels; C = ``layout.channels``.
+        backend: "auto", "torch", "warp" or "taichi".
+    Returns:
+        (N, L*C) features. Points outside [0, 1]^3 get exactly zero features and zero
+        gradients (mask them in the caller with ``((points >= 0) & (points <= 1)).all(-1)``).
+        Differentiable w.r.t. ``features`` and ``points``.
+
+    .. math:: f(u) = \\Vert_l \\sum_{ab} \\mathrm{bilerp}(P_{l,ab}, u_a (n_a - 1), u_b (n_b - 1))
+    """
+    _check_tensor("points", points, ndim=2)
+    if points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+    _check_tensor("features", features, ndim=2, finite=False)
+    _check_same("features", features, "points", points)
+    _check_layout(layout, features)
+    return get_op("triplane_sample", backend, points.device)(points, features, layout)
+
+
+def _as_per_ray(name: str, v, ref: torch.Tensor) -> torch.Tensor:
+    if isinstance(v, (int, float)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v}")
+        return torch.full_like(ref, float(v))
+    _check_tensor(name, v)
+    _check_same(name, v, "depth", ref)
+    if v.shape != ref.shape:
+        raise ValueError(f"{name} must be a number or have shape {tuple(ref.shape)} like depth, got {tuple(v.shape)}")
+    return v
+
+
+def sample_along_rays(depth: torch.Tensor, near, far, n_stratified: int = 32, n_surface: int = 8,
+                      band: float = 0.06, seed: int = 0, jitter: bool = True,
+                      backend: str = "auto") -> torch.Tensor:
+    """Sorted sample depths per ray: stratified on [near, far] plus samples near the depth.
+
+    Args:
+        depth: (R,) observed depth in metres; 0 (or negative) marks a missing depth, whose
+            ray then gets all its samples stratified on [near, far].
+        near, far: numbers or (R,) tensors with 0 <= near < far.
+        n_stratified, n_surface: samples per ray (K_s >= 1, K_d >= 0).
+        band: the surface samples lie in [depth - band, depth + band] clipped to [near, far].
+        seed: jitter seed; the same seed gives the same samples on every backend and device.
+        jitter: False puts every sample at the middle of its stratum.
+    Returns:
+        (R, K_s + K_d) depths, sorted along the last axis, no gradient.
+    """
+    _check_tensor("depth", depth, ndim=1)
+    if isinstance(n_stratified, bool) or not isinstance(n_stratified, int) or n_stratified < 1:
+        raise ValueError(f"n_stratified must be an int >= 1, got {n_stratified!r}")
+    if isinstance(n_surface, bool) or not isinstance(n_surface, int) or n_surface < 0:
+        raise ValueError(f"n_surface must be an int >= 0, got {n_surface!r}")
+    if not (isinstance(band, (int, float)) and math.isfinite(band) and band >= 0):
+        raise ValueError(f"band must be a finite number >= 0, got {band!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+    near_t = _as_per_ray("near", near, depth)
+    far_t = _as_per_ray("far", far, depth)
+    if depth.numel() and not bool(((near_t >= 0) & (far_t > near_t)).all()):
+        raise ValueError("near and far must satisfy 0 <= near < far on every ray")
+    fn = get_op("sample_along_rays", backend, depth.device)
+    with torch.no_grad():
+        return fn(depth.detach(), near_t.detach(), far_t.detach(), n_stratified, n_surface,
+                  float(band), seed, bool(jitter))
+
+
+def composite(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, beta,
+              return_weights: bool = False, backend: str = "auto"):
+    """Volume-render depth and colour from SDF samples (PLGSLAM eq. 4-5).
+
+    Args:
+        sdf: (R, K) SDF in truncation units; rgb: (R, K, 3); z: (R, K) sample depths
+            (sorted along K; no gradient flows to z).
+        beta: () tensor or number > 0, the sharpness; sigma = sigmoid(-sdf/beta)/beta.
+        return_weights: also return the (R, K) weights w_k.
+    Returns:
+        depth (R,), color (R, 3)[, weights (R, K)]; differentiable w.r.t. sdf, rgb, beta.
+
+    .. math:: w_k = e^{-\\sum_{m<k}\\sigma_m}(1 - e^{-\\sigma_k}),\\ \\hat d = \\sum_k w_k z_k
+    """
+    _check_tensor("sdf", sdf, ndim=2)
+    _check_tensor("rgb", rgb, ndim=3)
+    _check_tensor("z", z, ndim=2)
+    _check_same("rgb", rgb, "sdf", sdf)
+    _check_same("z", z, "sdf", sdf)
+    if tuple(rgb.shape) != (*sdf.shape, 3):
+        raise ValueError(f"rgb must have shape (R, K, 3) = {(*sdf.shape, 3)}, got {tuple(rgb.shape)}")
+    if z.shape != sdf.shape:
+        raise ValueError(f"z must have the shape of sdf {tuple(sdf.shape)}, got {tuple(z.shape)}")
+    if isinstance(beta, (int, float)):
+        beta = torch.tensor(float(beta), dtype=sdf.dtype, device=sdf.device)
+    _check_tensor("beta", beta)
+    _check_same("beta", beta, "sdf", sdf)
+    if beta.numel() != 1:
+        raise ValueError(f"beta must be a single value, got shape {tuple(beta.shape)}")
+    beta = beta.reshape(())
+    if not bool(beta > 0):
+        raise ValueError(f"beta must be > 0, got {float(beta)}")
+    depth, color, weights = get_op("composite", backend, sdf.device)(sdf, rgb, z, beta)
+    return (depth, color, weights) if return_weights else (depth, color)
+
+
+def smoothness_loss(features: torch.Tensor, layout: PlaneLayout, regions: torch.Tensor,
+                    backend: str = "auto") -> torch.Tensor:
+    """Mean squared difference between neighbouring texels over a region of each plane.
+
+    Args:
+        features: (T, C) packed planes of ``layout``.
+        regions: (P, 4) int64 rows [r0, c0, h, w], one per plane (P = 3 * levels): rows
+            r0..r0+h-1 and columns c0..c0+w-1, with r0 + h <= H - 1 and c0 + w <= W - 1 so
+            every texel has its lower and right neighbour; h = 0 or w = 0 skips the plane.
+            :func:`random_regions` draws them.
+    Returns:
+        () the loss; differentiable w.r.t. ``features``.
+    """
+    _check_tensor("features", features, ndim=2)
+    _check_layout(layout, features)
+    _check_tensor("regions", regions, ndim=2, dtypes=(torch.int64, torch.int32))
+    if tuple(regions.shape) != (layout.num_planes, 4):
+        raise ValueError(f"regions must have shape (num_planes, 4) = {(layout.num_planes, 4)}, "
+                         f"got {tuple(regions.shape)}")
+    regions = regions.detach().to("cpu", torch.int64)
+    r0, c0, h, w = regions.unbind(-1)
+    shapes = torch.tensor(layout.plane_shapes, dtype=torch.int64)
+    used = (h > 0) & (w > 0)
+    bad = (r0 < 0) | (c0 < 0) | (h < 0) | (w < 0) | (used & ((r0 + h > shapes[:, 0] - 1) | (c0 + w > shapes[:, 1] - 1)))
+    if bool(bad.any()):
+        p = int(bad.nonzero()[0, 0])
+        raise ValueError(f"regions[{p}] = {regions[p].tolist()} does not fit plane {p} of shape "
+                         f"{layout.plane_shapes[p]} (need r0 + h <= H - 1 and c0 + w <= W - 1)")
+    return get_op("smoothness_loss", backend, features.device)(features, layout, regions)

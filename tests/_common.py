@@ -1,0 +1,21 @@
+"""Shared test helpers: devices, kernel backends and seeded generators (used by benchmarks too)."""
+import pytest
+import torch
+
+from plgslam import ops
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def kernel_backends(op: str) -> list[str]:
+    """Backends other than the torch reference that implement ``op`` here."""
+    return [b for b in ops.available_backends(op) if b != "torch"]
+
+
+def backend_device_params(op: str):
+    """pytest params (backend, device) for every kernel backend on every device."""
+    return [pytest.param(b, d, id=f"{b}-{d}") for b in kernel_backends(op) for d in DEVICES]
+
+
+def seeded(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)

@@ -1,0 +1,207 @@
+"""Configuration: frozen dataclasses, read from YAML (with ``inherit_from``) and ``key=value`` overrides.
+
+Unknown or mistyped keys are an error that suggests the closest valid key.
+"""
+from __future__ import annotations
+
+import difflib
+import pathlib
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+
+import yaml
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """The local scene representation (PLGSLAM Sec. 3.2)."""
+    geo_voxels: tuple = (0.24, 0.06)      #: geometry plane spacing per level (m)
+    app_voxels: tuple = (0.24, 0.03)      #: appearance plane spacing per level (m)
+    channels: int = 32                    #: feature channels per plane
+    oneblob_bins: int = 16                #: one-blob bins per coordinate
+    joint_encoding: bool = True           #: False: tri-planes only (ablation)
+    hidden: int = 32                      #: hidden units of both decoders
+    layers: int = 2                       #: hidden layers of both decoders
+    latent: int = 15                      #: geometry latent passed to the colour decoder
+    beta_init: float = 0.1                #: initial sharpness of the SDF density
+    truncation: float = 0.06              #: SDF truncation (m)
+    feature_std: float = 0.01             #: initial feature standard deviation
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    n_stratified: int = 32
+    n_surface: int = 8
+    surface_band: float = 0.03            #: half width of the surface sample band (m)
+    near: float = 0.05                    #: ray start (m)
+    far_factor: float = 1.2               #: stratified samples end at far_factor * depth
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    color: float = 5.0
+    depth: float = 1.0
+    sdf_center: float = 200.0             #: |D - z| <= 0.4 tr
+    sdf_tail: float = 10.0                #: 0.4 tr < |D - z| <= tr
+    free_space: float = 10.0
+    smooth: float = 0.001
+    smooth_region: int = 16               #: texels per side of the smoothness region
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    iters: int = 10
+    pixels: int = 1000
+    lr_rot: float = 2e-3
+    lr_trans: float = 2e-3
+    border: int = 8                       #: pixels ignored at the image border
+    robust_k: float = 10.0                #: drop pixels whose depth error > k * median
+    use_sdf_losses: bool = True
+    min_valid_fraction: float = 0.05      #: fewer valid depth pixels: tracking failure
+    const_velocity: bool = True
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    every: int = 4                        #: map every N frames
+    iters: int = 15
+    pixels: int = 2000
+    first_iters: int = 100                #: iterations on the first frame
+    keyframe_every: int = 4
+    window: int = 10                      #: keyframes per local BA window
+    lr_features: float = 0.01
+    lr_decoders: float = 0.005
+    lr_beta: float = 0.001
+    lr_rot: float = 1e-3
+    lr_trans: float = 1e-3
+    optimize_poses: bool = True           #: local BA (poses with the map)
+    bounds_margin: float = 1.0            #: metres added around observed points
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    voxel: float = 0.04                   #: marching cubes spacing (m)
+    visibility: bool = True               #: mesh only space seen by a keyframe
+
+
+@dataclass(frozen=True)
+class SLAMConfig:
+    field: FieldConfig = field(default_factory=FieldConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    backend: str = "auto"                 #: kernel backend: auto | torch | warp | taichi
+    device: str = "auto"                  #: auto (cuda if present) | cpu | cuda
+    seed: int = 0
+    dtype: str = "float32"
+
+
+class ConfigError(ValueError):
+    """A configuration key or value that cannot be used."""
+
+
+def _suggest(key: str, options) -> str:
+    close = difflib.get_close_matches(key, list(options), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _coerce(name: str, value, default):
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, (int, float)) and not isinstance(default, bool):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        if isinstance(default, int) and not float(value).is_integer():
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return type(default)(value)
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{name} must be a list, got {value!r}")
+        return tuple(value)
+    if isinstance(default, str) and not isinstance(value, str):
+        raise ConfigError(f"{name} must be a string, got {value!r}")
+    return value
+
+
+def merge(cfg, updates: dict, prefix: str = ""):
+    """A copy of dataclass ``cfg`` with the nested ``updates`` applied (validated)."""
+    known = {f.name: f for f in fields(cfg)}
+    changes = {}
+    for key, value in updates.items():
+        name = f"{prefix}{key}"
+        if key not in known:
+            raise ConfigError(f"unknown config key {name!r}{_suggest(key, known)}")
+        current = getattr(cfg, key)
+        if is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{name} must be a mapping of its keys, got {value!r}")
+            changes[key] = merge(current, value, name + ".")
+        else:
+            changes[key] = _coerce(name, value, current)
+    return replace(cfg, **changes)
+
+
+def _read_yaml(path: pathlib.Path, seen=()) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping at the top level")
+    parent = data.pop("inherit_from", None)
+    if parent is None:
+        return data
+    ppath = (path.parent / parent).resolve()
+    if ppath in seen:
+        raise ConfigError(f"config file {path} inherits from itself through {ppath}")
+    return _deep_update(_read_yaml(ppath, seen + (path.resolve(),)), data)
+
+
+def _deep_update(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _deep_update(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def parse_overrides(items) -> dict:
+    """``["mapping.iters=20", "backend=torch"]`` -> nested dict (values parsed as YAML)."""
+    out: dict = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key=value (e.g. mapping.iters=20)")
+        key, raw = item.split("=", 1)
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def load_config(path=None, overrides=None, base: SLAMConfig | None = None) -> SLAMConfig:
+    """SLAMConfig from an optional YAML file and ``key=value`` overrides."""
+    cfg = base or SLAMConfig()
+    if path is not None:
+        cfg = merge(cfg, _read_yaml(pathlib.Path(path)))
+    if overrides:
+        cfg = merge(cfg, overrides if isinstance(overrides, dict) else parse_overrides(overrides))
+    return cfg
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested dict (tuples as lists), for writing the resolved config."""
+    out = {}
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = to_dict(v) if is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+def save_config(cfg: SLAMConfig, path) -> None:
+    pathlib.Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))

@@ -1,6 +1,5 @@
-# There: source this from the repo root. It lays the checkout out as the installed package
-# (kernels/ -> plgslam/kernels, bindings/ -> plgslam/bindings) under /root/src, no pip needed.
-rm -rf /root/src && mkdir -p /root/src
-cp -r plgslam /root/src/ && cp -r kernels /root/src/plgslam/kernels && cp -r bindings /root/src/plgslam/bindings
-export PYTHONPATH=/root/src:/root/site${PYTHONPATH:+:$PYTHONPATH}
+# There: source this from the repo root. It links kernels/ and bindings/ into plgslam/ (as the
+# installed package lays them out; the links are git-ignored) and puts the wheels on the path.
+ln -sfn ../kernels plgslam/kernels && ln -sfn ../bindings plgslam/bindings
+export PYTHONPATH=$PWD:/root/site${PYTHONPATH:+:$PYTHONPATH}
 export PYTHONUNBUFFERED=1

@@ -1,0 +1,1 @@
+"""torch.autograd wrappers of the Warp kernels, one module per op (found by the registry)."""

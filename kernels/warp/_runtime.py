@@ -1,0 +1,123 @@
+"""Lazy, quiet Warp start-up and the launch helpers shared by the Warp kernels.
+
+Nothing happens at import: :func:`ensure_init` runs ``wp.init()`` on the first launch.
+
+Kernel cache: Warp's own rule, ``$WARP_CACHE_PATH/<warp version>`` when ``WARP_CACHE_PATH`` is
+set, else ``~/.cache/warp/<warp version>`` (see :func:`cache_dir`). Set the variable before the
+first op call. Warp's log level is raised to warnings (``PLGSLAM_WARP_LOG=info`` keeps Warp's
+start-up banner and compile messages).
+
+:data:`COMPILE_SECONDS` records, per (kernel, device), the wall time of that kernel's first
+launch in this process: the JIT compile (or cache load) plus one launch.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+import sys
+import threading
+import time
+
+import torch
+import warp as wp
+
+#: (kernel key, device) -> seconds of the first launch in this process (compile or cache load)
+COMPILE_SECONDS: dict[tuple[str, str], float] = {}
+_init_lock = threading.Lock()
+_initialised = False
+_launched: set = set()
+_streams: dict = {}
+_WP_FLOAT = {torch.float32: wp.float32, torch.float64: wp.float64}
+
+
+@contextlib.contextmanager
+def _native_stderr_silenced(active: bool):
+    """Silence C-level stderr (Warp prints a 'no CUDA driver' line on GPU-less hosts)."""
+    if not active:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def ensure_init() -> None:
+    """Initialise Warp once, quietly; safe to call from every op."""
+    global _initialised
+    if _initialised:
+        return
+    with _init_lock:
+        if _initialised:
+            return
+        if os.environ.get("PLGSLAM_WARP_LOG", "").lower() != "info":
+            wp.config.log_level = wp.LOG_WARNING
+        with _native_stderr_silenced(not torch.cuda.is_available()):
+            wp.init()
+        _initialised = True
+
+
+def cache_dir() -> str:
+    """Where Warp keeps compiled kernels (initialises Warp)."""
+    ensure_init()
+    return wp.config.kernel_cache_dir
+
+
+def wp_float(dtype: torch.dtype):
+    """The Warp scalar type of a torch float dtype (float32 or float64)."""
+    try:
+        return _WP_FLOAT[dtype]
+    except KeyError:
+        raise TypeError(f"Warp kernels take float32 or float64 tensors, got {dtype}") from None
+
+
+def arr(t: torch.Tensor, dtype=None):
+    """A zero-copy Warp array descriptor of ``t`` (its strides kept, its ``.grad`` untouched)."""
+    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+
+
+def _stream(device: torch.device):
+    """The Warp stream that wraps torch's current CUDA stream on ``device`` (cached)."""
+    ts = torch.cuda.current_stream(device)
+    key = (device.index, ts.cuda_stream)
+    s = _streams.get(key)
+    if s is None:
+        s = _streams[key] = wp.stream_from_torch(ts)
+    return s
+
+
+@functools.lru_cache(maxsize=None)
+def _wp_device(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
+    if device.type == "cpu":
+        return "cpu"
+    raise ValueError(f"Warp kernels run on cpu or cuda tensors, got device {device}")
+
+
+def launch(kernel, dim, args: list, device: torch.device) -> None:
+    """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA).
+
+    A launch with zero threads is skipped. The first launch of each kernel per device is timed
+    into :data:`COMPILE_SECONDS`.
+    """
+    dims = (dim,) if isinstance(dim, int) else tuple(dim)
+    if any(d == 0 for d in dims):
+        return
+    ensure_init()
+    wdev = _wp_device(device)
+    stream = _stream(device) if device.type == "cuda" else None
+    key = (kernel.key, wdev)
+    if key in _launched:
+        wp.launch(kernel, dims, inputs=args, device=wdev, stream=stream)
+        return
+    t0 = time.perf_counter()
+    wp.launch(kernel, dims, inputs=args, device=wdev, stream=stream)
+    COMPILE_SECONDS[key] = time.perf_counter() - t0
+    _launched.add(key)

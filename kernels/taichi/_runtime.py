@@ -154,6 +154,7 @@ class Launcher:
     def __call__(self, *args):
         after = _State.arch == "cuda" and _order_after_torch_stream()
         if self._bound != _State.generation:
+            args = [a.detach() if isinstance(a, torch.Tensor) else a for a in args]  # no .grad side channel
             self._kernel(*args)
             self._bind(args)
         else:

@@ -90,6 +90,7 @@ def test_backend_gradcheck_fp64_and_non_contiguous(backend, device):
     feats = feats.to(device)
     assert torch.autograd.gradcheck(lambda f: ops.smoothness_loss(f, layout, regions, backend=backend),
                                     (feats.clone().requires_grad_(),))
-    wide = torch.cat([feats, feats], 1)[:, ::2]
+    wide = torch.stack([feats, feats], -1).flatten(1)[:, ::2]  # a strided view equal to feats
+    assert not wide.is_contiguous() and torch.equal(wide, feats)
     torch.testing.assert_close(ops.smoothness_loss(wide, layout, regions, backend=backend),
                                ref_loss(feats, layout, regions))

@@ -14,7 +14,6 @@ Backward, with :math:`a_k = \\bar d z_k + \\bar c \\cdot c_k + \\bar w_k`:
 The forward saves T_k; the backward scans each ray in reverse, keeping the suffix sum
 (Warp's generated adjoint is wrong through this sequential scan, see DESIGN.md).
 """
-from __future__ import annotations
 
 import functools
 

@@ -4,7 +4,6 @@ The jitter is the counter hash of :mod:`plgslam.kernels.reference.raysample` (ke
 ``seed_key(seed)``, index ``ray * K + k`` mod 2^32), so every backend draws the same samples.
 Both sample lists of a ray are ascending by construction, so one merge sorts them.
 """
-from __future__ import annotations
 
 import functools
 

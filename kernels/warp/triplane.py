@@ -11,7 +11,6 @@ so neighbouring threads read neighbouring channels (coalesced on CUDA). ``lanes 
 thread per point-channel; ``lanes = 1`` (the CPU default, where Warp runs one thread) loops
 over the channels of a point and level and reuses its cell arithmetic.
 """
-from __future__ import annotations
 
 import functools
 import os

@@ -1,0 +1,62 @@
+"""Mesh accuracy / completion / completion ratio (NICE-SLAM, ESLAM style) with frustum culling."""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["mesh_metrics", "sample_points", "frustum_mask"]
+
+
+def sample_points(mesh, n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) points sampled uniformly by area on a trimesh.Trimesh."""
+    import trimesh
+    if len(mesh.faces) == 0:
+        raise ValueError("mesh has no faces")
+    pts, _ = trimesh.sample.sample_surface(mesh, int(n), seed=seed)
+    return np.asarray(pts, dtype=np.float64)
+
+
+def frustum_mask(points, poses, intrinsics, depth_range=(0.0, 10.0), chunk=1_000_000) -> np.ndarray:
+    """(M,) bool: which points (M, 3) project inside the image of at least one T_wc (N, 4, 4)
+    with camera-space z in ``depth_range`` (no occlusion test)."""
+    K = intrinsics
+    pts = np.asarray(points, dtype=np.float64)
+    seen = np.zeros(len(pts), bool)
+    for T in np.asarray(poses, dtype=np.float64):
+        if not np.isfinite(T).all():
+            continue
+        todo = np.flatnonzero(~seen)
+        if todo.size == 0:
+            break
+        R, t = T[:3, :3], T[:3, 3]
+        pc = (pts[todo] - t) @ R  # world -> camera: R^T (p - t)
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K.fx * pc[:, 0] / z + K.cx
+            v = K.fy * pc[:, 1] / z + K.cy
+        ok = (z > depth_range[0]) & (z < depth_range[1]) & (u >= -0.5) & (u <= K.width - 0.5) \
+            & (v >= -0.5) & (v <= K.height - 0.5)
+        seen[todo[ok]] = True
+    return seen
+
+
+def mesh_metrics(est_mesh, gt_mesh, poses=None, intrinsics=None, n_points=200000, threshold=0.05,
+                 seed=0, cull=True, depth_range=(0.0, 10.0)) -> dict:
+    """Accuracy, completion (mean nearest-neighbour distances, cm) and completion ratio (% of GT
+    points within ``threshold`` m of the estimate) between two trimesh meshes.
+
+    ``n_points`` are sampled on each mesh (seeds ``seed`` for the estimate, ``seed + 1`` for GT).
+    With ``cull`` and both ``poses`` (N, 4, 4) T_wc and ``intrinsics`` given, only points seen
+    by at least one camera (inside the image, depth within ``depth_range``) are kept on both.
+    """
+    from scipy.spatial import cKDTree
+    p_est, p_gt = sample_points(est_mesh, n_points, seed), sample_points(gt_mesh, n_points, seed + 1)
+    if cull and poses is not None and intrinsics is not None:
+        p_est = p_est[frustum_mask(p_est, poses, intrinsics, depth_range)]
+        p_gt = p_gt[frustum_mask(p_gt, poses, intrinsics, depth_range)]
+    if len(p_est) == 0 or len(p_gt) == 0:
+        raise ValueError("no mesh point left after culling")
+    d_acc = cKDTree(p_gt).query(p_est, workers=-1)[0]
+    d_comp = cKDTree(p_est).query(p_gt, workers=-1)[0]
+    return dict(accuracy_cm=float(d_acc.mean() * 100), completion_cm=float(d_comp.mean() * 100),
+                completion_ratio_pct=float((d_comp < threshold).mean() * 100),
+                n_est_points=len(p_est), n_gt_points=len(p_gt))

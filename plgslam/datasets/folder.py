@@ -7,7 +7,7 @@
   depth_scale. The image size is read from the first depth image when not given;
 - poses (optional): ``poses.txt`` (one row-major 4x4 T_wc per line, or 4 lines per pose) or
   ``poses/`` with one 4x4 text file per frame, named like the colour files;
-- timestamps: the file stems when all are numbers (e.g. ``1341841873.4.png``), else index / 30.
+- timestamps: the file stems when all are decimal numbers (``1341841873.4.png``), else index / 30.
 """
 from __future__ import annotations
 
@@ -88,9 +88,11 @@ class FolderDataset(FileRGBDDataset):
 
     def _timestamps(self) -> np.ndarray:
         try:
-            return np.array([float(p.stem) for p in self.rgb_paths])
+            if all("." in p.stem for p in self.rgb_paths):
+                return np.array([float(p.stem) for p in self.rgb_paths])
         except ValueError:
-            return np.arange(len(self.rgb_paths), dtype=np.float64) / 30.0
+            pass
+        return np.arange(len(self.rgb_paths), dtype=np.float64) / 30.0
 
     def _poses_from(self):
         n = len(self.rgb_paths)

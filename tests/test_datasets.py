@@ -287,11 +287,11 @@ def test_tum_teddy():
     assert np.allclose(gt[:, :3, :3] @ gt[:, :3, :3].transpose(0, 2, 1), np.eye(3), atol=1e-6)
     assert abs(ds.timestamps[0] - 1341841873.405959) < 1e-6 and abs(ds.timestamps[-1] - 1341841879.970851) < 1e-6  # colour stamps
     assert np.allclose(gt[0, :3, 3], [-2.1837, 0.6821, 1.4854])  # GT line 10 ms after frame 0
-    depths = np.concatenate([ds[i].depth.ravel() for i in (0, 47, 94)])
+    depths = np.concatenate([ds[i].depth.ravel() for i in range(0, 95, 10)])
     v = depths[depths > 0]
-    lo, hi = np.percentile(v, [0.5, 99.5])
-    assert 0.6 < lo < 1.2 and 4.5 < hi < 7.0, (lo, hi)
-    assert 0.1 < (depths == 0).mean() < 0.4
+    p5, p50, p95 = np.percentile(v, [5, 50, 95])  # README: about 0.85 - 5.9 m, 23% zeros
+    assert 0.5 < p5 < 1.0 and 1.5 < p50 < 4.0 and 5.0 < p95 < 8.0 and v.max() < 10.5, (p5, p50, p95)
+    assert 0.15 < (depths == 0).mean() < 0.35
     f = ds[10]
     _check_frame(f, 640, 480)
     assert np.allclose(f.pose, gt[10])

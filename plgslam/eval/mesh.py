@@ -47,6 +47,8 @@ def mesh_metrics(est_mesh, gt_mesh, poses=None, intrinsics=None, n_points=200000
     ``n_points`` are sampled on each mesh (seeds ``seed`` for the estimate, ``seed + 1`` for GT).
     With ``cull`` and both ``poses`` (N, 4, 4) T_wc and ``intrinsics`` given, only points seen
     by at least one camera (inside the image, depth within ``depth_range``) are kept on both.
+    Note: even identical meshes score about ``0.5 / sqrt(n_points / area)`` (2D Poisson
+    nearest-neighbour distance; ~1.6 cm for 200 m^2 at 200k points), as in the published protocol.
     """
     from scipy.spatial import cKDTree
     p_est, p_gt = sample_points(est_mesh, n_points, seed), sample_points(gt_mesh, n_points, seed + 1)

@@ -76,8 +76,8 @@ def plot_rgbd(path, rgb, depth, title=None) -> None:
     a1, a2 = fig.subplots(1, 2)
     a1.imshow(rgb)
     d = np.ma.masked_less_equal(np.asarray(depth, float), 0)
-    im = a2.imshow(d, cmap="turbo")
-    im.cmap.set_bad("black")
+    import matplotlib
+    im = a2.imshow(d, cmap=matplotlib.colormaps["turbo"].with_extremes(bad="black"))
     fig.colorbar(im, ax=a2, label="depth [m]", fraction=0.04)
     for a, t in ((a1, "colour"), (a2, "depth")):
         a.set_title(t)

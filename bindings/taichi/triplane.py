@@ -16,7 +16,7 @@ class _TriplaneSample(torch.autograd.Function):
         out = torch.empty(n, levels * c, dtype=pts.dtype, device=pts.device)
         meta = layout.meta(pts.device)
         if n:
-            K.forward(pts.dtype, levels, c, rt.serial(n * c))(pts, feats, meta, out)
+            K.forward(pts.dtype, levels, c, rt.is_cpu(), rt.serial(n * c * levels))(pts, feats, meta, out)
         ctx.save_for_backward(pts, feats)
         ctx.layout = layout
         return out
@@ -33,7 +33,8 @@ class _TriplaneSample(torch.autograd.Function):
         if n and (need_p or need_f):
             rt.ensure(pts.device)
             dummy = pts.new_zeros(1, 1)
-            K.backward(pts.dtype, layout.num_levels, c, rt.serial(n * c), need_p, need_f)(
+            K.backward(pts.dtype, layout.num_levels, c, rt.is_cpu(), rt.serial(n * c * layout.num_levels),
+                       need_p, need_f)(
                 pts, feats, layout.meta(pts.device), grad_out.contiguous(),
                 gfeat if need_f else dummy, gpts if need_p else dummy)
         return gpts, gfeat, None

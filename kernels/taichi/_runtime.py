@@ -148,13 +148,14 @@ class Launcher:
         self._primal = kernel._primal
         self._kinds = [_setter(a.annotation) for a in self._primal.arguments]
         self._bound = -1
-        self._t_kernel = None
+        self._t_kernel = self._compiled = None
         self._dtypes = None
 
     def __call__(self, *args):
         after = _State.arch == "cuda" and _order_after_torch_stream()
         if self._bound != _State.generation:
             args = [a.detach() if isinstance(a, torch.Tensor) else a for a in args]  # no .grad side channel
+            ensure(next(a.device for a in args if isinstance(a, torch.Tensor)))
             self._kernel(*args)
             self._bind(args)
         else:
@@ -177,12 +178,13 @@ class Launcher:
                 ctx.set_arg_int((i,), v)
             else:
                 ctx.set_arg_uint((i,), v)
-        prog = _State.prog
-        prog.launch_kernel(prog.compile_kernel(prog.config(), prog.get_device_caps(), self._t_kernel), ctx)
+        _State.prog.launch_kernel(self._compiled, ctx)
 
     def _bind(self, args):
         key = self._primal.ensure_compiled(*args)
         self._t_kernel = self._primal.compiled_kernels[key]
+        prog = _State.prog  # the compiled data lives in the program's kernel cache until it finalises
+        self._compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), self._t_kernel)
         self._dtypes = [v.dtype if k == "array" else None for k, v in zip(self._kinds, args)]
         self._bound = _State.generation
 

@@ -1,7 +1,8 @@
 """Multi-level tri-plane bilinear sampling in Taichi: all levels and planes in one launch.
 
-One thread per (point n, channel c) — neighbouring threads read neighbouring channels of
-the packed channel-last (T, C) buffer (see ``kernels/layout.py``). Per level l and plane
+On CUDA a thread per (point n, channel c): neighbouring threads read neighbouring channels
+of the packed channel-last (T, C) buffer (see ``kernels/layout.py``). On the CPU a thread
+per point computes each plane's cell once and loops over the contiguous channels. Per level l and plane
 (a, b) with lattice sizes (W, H) from the (P, 3) int32 table ``meta`` = [offset, H, W]:
 
 .. math::
@@ -22,7 +23,7 @@ AXES = ((0, 1), (0, 2), (1, 2))  # (column axis, row axis) of planes xy, xz, yz
 _nd = ti.types.ndarray
 
 
-def _helpers(D):
+def _helpers(D, L: int, C: int):
     @ti.func
     def cell(u, n):
         """Lattice cell index and fraction of normalised coordinate u on n vertices."""
@@ -39,59 +40,80 @@ def _helpers(D):
         return meta[q, 0] + r0 * w + c0, fc, fr, w, h
 
     @ti.func
-    def inside(u):
-        return (u[0] >= 0) & (u[0] <= 1) & (u[1] >= 0) & (u[1] <= 1) & (u[2] >= 0) & (u[2] <= 1)
+    def point(pts: ti.template(), n):
+        u = ti.Vector([pts[n, 0], pts[n, 1], pts[n, 2]])
+        ok = (u[0] >= 0) & (u[0] <= 1) & (u[1] >= 0) & (u[1] <= 1) & (u[2] >= 0) & (u[2] <= 1)
+        return u, ok
 
-    return corner, inside
+    @ti.func
+    def fwd_point(pts: ti.template(), feat: ti.template(), meta: ti.template(), out: ti.template(), n, c_lo, c_hi):
+        """out[n, l C + c] for every level l and channels c_lo <= c < c_hi."""
+        u, ok = point(pts, n)
+        for l in ti.static(range(L)):
+            if ok:
+                b0, fc0, fr0, w0, _h0 = corner(meta, 3 * l, u[0], u[1])
+                b1, fc1, fr1, w1, _h1 = corner(meta, 3 * l + 1, u[0], u[2])
+                b2, fc2, fr2, w2, _h2 = corner(meta, 3 * l + 2, u[1], u[2])
+                for c in range(c_lo, c_hi):
+                    out[n, l * C + c] = (bilerp(feat, b0, w0, fc0, fr0, c) + bilerp(feat, b1, w1, fc1, fr1, c)
+                                         + bilerp(feat, b2, w2, fc2, fr2, c))
+            else:
+                for c in range(c_lo, c_hi):
+                    out[n, l * C + c] = D(0.0)
+
+    @ti.func
+    def bilerp(feat: ti.template(), base, w, fc, fr, c):
+        return (feat[base, c] * (1 - fc) * (1 - fr) + feat[base + 1, c] * fc * (1 - fr)
+                + feat[base + w, c] * (1 - fc) * fr + feat[base + w + 1, c] * fc * fr)
+
+    return corner, point, fwd_point
 
 
 @functools.lru_cache(maxsize=None)
-def forward(dtype, levels: int, channels: int, serial: bool) -> rt.Launcher:
-    """Launcher(points (N, 3), features (T, C), meta (P, 3) i32, out (N, L*C))."""
-    D, L, C = rt.ti_dtype(dtype), levels, channels
-    corner, inside = _helpers(D)
+def forward(dtype, levels: int, channels: int, per_point: bool, serial: bool) -> rt.Launcher:
+    """Launcher(points (N, 3), features (T, C), meta (P, 3) i32, out (N, L*C)).
+
+    ``per_point``: a thread per point looping over channels (CPU: cells computed once per
+    plane, contiguous channel loop); else a thread per (point, channel) (GPU)."""
+    D, C = rt.ti_dtype(dtype), channels
+    _corner, _point, fwd_point = _helpers(D, levels, C)
 
     @ti.kernel
     def triplane_fwd(pts: _nd(dtype=D, ndim=2), feat: _nd(dtype=D, ndim=2),
                      meta: _nd(dtype=ti.i32, ndim=2), out: _nd(dtype=D, ndim=2)):
         ti.loop_config(serialize=serial)
-        for n, c in ti.ndrange(pts.shape[0], C):
-            u = ti.Vector([pts[n, 0], pts[n, 1], pts[n, 2]])
-            ok = inside(u)
-            for l in ti.static(range(L)):
-                acc = D(0.0)
-                if ok:
-                    for p in ti.static(range(3)):
-                        base, fc, fr, w, _h = corner(meta, 3 * l + p, u[ti.static(AXES[p][0])],
-                                                     u[ti.static(AXES[p][1])])
-                        acc += (feat[base, c] * (1 - fc) * (1 - fr) + feat[base + 1, c] * fc * (1 - fr)
-                                + feat[base + w, c] * (1 - fc) * fr + feat[base + w + 1, c] * fc * fr)
-                out[n, l * C + c] = acc
+        if ti.static(per_point):
+            for n in range(pts.shape[0]):
+                fwd_point(pts, feat, meta, out, n, 0, C)
+        else:
+            for n, c in ti.ndrange(pts.shape[0], C):
+                fwd_point(pts, feat, meta, out, n, c, c + 1)
 
     return rt.Launcher(triplane_fwd)
 
 
 @functools.lru_cache(maxsize=None)
-def backward(dtype, levels: int, channels: int, serial: bool, need_points: bool, need_features: bool):
+def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
+             need_points: bool, need_features: bool) -> rt.Launcher:
     """Launcher(points, features, meta, grad_out (N, L*C), grad_features (T, C) zeros,
-    grad_points (N, 3) zeros); a gradient not needed may be any (1, 1) tensor of the dtype."""
+    grad_points (N, 3) zeros); a gradient not needed may be any (1, 1) tensor of the dtype.
+    Feature gradients scatter with atomics; point gradients reduce over channels."""
     D, L, C = rt.ti_dtype(dtype), levels, channels
-    corner, inside = _helpers(D)
+    corner, point, _fwd = _helpers(D, L, C)
 
-    @ti.kernel
-    def triplane_bwd(pts: _nd(dtype=D, ndim=2), feat: _nd(dtype=D, ndim=2),
-                     meta: _nd(dtype=ti.i32, ndim=2), gout: _nd(dtype=D, ndim=2),
-                     gfeat: _nd(dtype=D, ndim=2), gpts: _nd(dtype=D, ndim=2)):
-        ti.loop_config(serialize=serial)
-        for n, c in ti.ndrange(pts.shape[0], C):
-            u = ti.Vector([pts[n, 0], pts[n, 1], pts[n, 2]])
-            if inside(u):
-                du = ti.Vector.zero(D, 3)
-                for l in ti.static(range(L)):
-                    g = gout[n, l * C + c]
-                    for p in ti.static(range(3)):
-                        a, b = ti.static(AXES[p][0], AXES[p][1])
-                        base, fc, fr, w, h = corner(meta, 3 * l + p, u[a], u[b])
+    @ti.func
+    def bwd_point(pts: ti.template(), feat: ti.template(), meta: ti.template(), gout: ti.template(),
+                  gfeat: ti.template(), gpts: ti.template(), n, c_lo, c_hi):
+        u, ok = point(pts, n)
+        if ok:
+            du = ti.Vector.zero(D, 3)
+            for l in ti.static(range(L)):
+                for p in ti.static(range(3)):
+                    a, b = ti.static(AXES[p][0], AXES[p][1])
+                    base, fc, fr, w, h = corner(meta, 3 * l + p, u[a], u[b])
+                    da, db = D(0.0), D(0.0)
+                    for c in range(c_lo, c_hi):
+                        g = gout[n, l * C + c]
                         if ti.static(need_features):
                             ti.atomic_add(gfeat[base, c], g * (1 - fc) * (1 - fr))
                             ti.atomic_add(gfeat[base + 1, c], g * fc * (1 - fr))
@@ -100,10 +122,24 @@ def backward(dtype, levels: int, channels: int, serial: bool, need_points: bool,
                         if ti.static(need_points):
                             v00, v01 = feat[base, c], feat[base + 1, c]
                             v10, v11 = feat[base + w, c], feat[base + w + 1, c]
-                            du[a] += g * ((v01 - v00) * (1 - fr) + (v11 - v10) * fr) * (w - 1)
-                            du[b] += g * ((v10 - v00) * (1 - fc) + (v11 - v01) * fc) * (h - 1)
-                if ti.static(need_points):
-                    for k in ti.static(range(3)):
-                        ti.atomic_add(gpts[n, k], du[k])
+                            da += g * ((v01 - v00) * (1 - fr) + (v11 - v10) * fr)
+                            db += g * ((v10 - v00) * (1 - fc) + (v11 - v01) * fc)
+                    du[a] += da * (w - 1)
+                    du[b] += db * (h - 1)
+            if ti.static(need_points):
+                for k in ti.static(range(3)):
+                    ti.atomic_add(gpts[n, k], du[k])
+
+    @ti.kernel
+    def triplane_bwd(pts: _nd(dtype=D, ndim=2), feat: _nd(dtype=D, ndim=2),
+                     meta: _nd(dtype=ti.i32, ndim=2), gout: _nd(dtype=D, ndim=2),
+                     gfeat: _nd(dtype=D, ndim=2), gpts: _nd(dtype=D, ndim=2)):
+        ti.loop_config(serialize=serial)
+        if ti.static(per_point):
+            for n in range(pts.shape[0]):
+                bwd_point(pts, feat, meta, gout, gfeat, gpts, n, 0, C)
+        else:
+            for n, c in ti.ndrange(pts.shape[0], C):
+                bwd_point(pts, feat, meta, gout, gfeat, gpts, n, c, c + 1)
 
     return rt.Launcher(triplane_bwd)

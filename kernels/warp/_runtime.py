@@ -21,6 +21,7 @@ import time
 
 import torch
 import warp as wp
+from warp._src.types import array_t as _array_t
 
 #: (kernel key, device) -> seconds of the first launch in this process (compile or cache load)
 COMPILE_SECONDS: dict[tuple[str, str], float] = {}
@@ -69,17 +70,23 @@ def cache_dir() -> str:
     return wp.config.kernel_cache_dir
 
 
-def wp_float(dtype: torch.dtype):
-    """The Warp scalar type of a torch float dtype (float32 or float64)."""
-    try:
-        return _WP_FLOAT[dtype]
-    except KeyError:
-        raise TypeError(f"Warp kernels take float32 or float64 tensors, got {dtype}") from None
+def float_type(*tensors: torch.Tensor):
+    """The Warp scalar type (float32 or float64) shared by ``tensors``; TypeError otherwise."""
+    dtype = tensors[0].dtype
+    if dtype not in _WP_FLOAT or any(t.dtype != dtype for t in tensors):
+        raise TypeError(f"Warp kernels take float32 or float64 tensors of one dtype, got "
+                        f"{[str(t.dtype) for t in tensors]}")
+    return _WP_FLOAT[dtype]
 
 
-def arr(t: torch.Tensor, dtype=None):
-    """A zero-copy Warp array descriptor of ``t`` (its strides kept, its ``.grad`` untouched)."""
-    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+def arr(t: torch.Tensor):
+    """A zero-copy Warp array descriptor of ``t`` (shape and strides kept, ``t.grad`` untouched).
+
+    Equivalent to ``wp.from_torch(t, requires_grad=False, return_ctype=True)`` without its
+    checks (~1 us instead of ~6 us); the caller keeps ``t`` alive until the launch is queued
+    and passes it to a kernel argument of its dtype."""
+    size = t.element_size()
+    return _array_t(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
 
 
 def _stream(device: torch.device):
@@ -93,11 +100,12 @@ def _stream(device: torch.device):
 
 
 @functools.lru_cache(maxsize=None)
-def _wp_device(device: torch.device) -> str:
+def _wp_device(device: torch.device):
+    """The Warp device of a torch device (after :func:`ensure_init`)."""
     if device.type == "cuda":
-        return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
+        return wp.get_device(f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}")
     if device.type == "cpu":
-        return "cpu"
+        return wp.get_device("cpu")
     raise ValueError(f"Warp kernels run on cpu or cuda tensors, got device {device}")
 
 
@@ -113,7 +121,7 @@ def launch(kernel, dim, args: list, device: torch.device) -> None:
     ensure_init()
     wdev = _wp_device(device)
     stream = _stream(device) if device.type == "cuda" else None
-    key = (kernel.key, wdev)
+    key = (kernel.key, wdev.alias)
     if key in _launched:
         wp.launch(kernel, dims, inputs=args, device=wdev, stream=stream)
         return

@@ -108,7 +108,7 @@ def backward_kernel(D):
 
 def forward(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, beta: torch.Tensor):
     """sdf (R,K), rgb (R,K,3), z (R,K), beta () -> depth (R,), color (R,3), weights (R,K), trans (R,K)."""
-    D = R.wp_float(sdf.dtype)
+    D = R.float_type(sdf, rgb, z, beta)
     n_rays, k = sdf.shape
     new = functools.partial(torch.empty, dtype=sdf.dtype, device=sdf.device)
     depth, color, weights, trans = new(n_rays), new(n_rays, 3), new(n_rays, k), new(n_rays, k)
@@ -122,7 +122,7 @@ def backward(sdf, rgb, z, beta, weights, trans, grad_depth, grad_color, grad_wei
     """Gradients (grad_sdf (R,K), grad_rgb (R,K,3), grad_beta ()) of the three outputs' grads.
 
     ``grad_weights`` may be None (no gradient reached the weights)."""
-    D = R.wp_float(sdf.dtype)
+    D = R.float_type(sdf, rgb, z, beta, grad_depth, grad_color)
     n_rays = sdf.shape[0]
     grad_sdf = torch.empty(sdf.shape, dtype=sdf.dtype, device=sdf.device)
     grad_rgb = torch.empty(rgb.shape, dtype=sdf.dtype, device=sdf.device)
@@ -130,6 +130,6 @@ def backward(sdf, rgb, z, beta, weights, trans, grad_depth, grad_color, grad_wei
     has_gw = grad_weights is not None
     R.launch(backward_kernel(D), n_rays,
              [R.arr(sdf), R.arr(rgb), R.arr(z), R.arr(beta.reshape(1)), R.arr(weights), R.arr(trans),
-              R.arr(grad_depth), R.arr(grad_color), R.arr(grad_weights if has_gw else weights), int(has_gw),
+              R.arr(grad_depth), R.arr(grad_color), None if grad_weights is None else R.arr(grad_weights), int(has_gw),
               R.arr(grad_sdf), R.arr(grad_rgb), R.arr(per_ray)], sdf.device)
     return grad_sdf, grad_rgb, per_ray.sum()

@@ -75,7 +75,7 @@ def sample_kernel(D):
 def sample(depth: torch.Tensor, near: torch.Tensor, far: torch.Tensor, n_stratified: int, n_surface: int,
            band: float, key: int, jitter: bool) -> torch.Tensor:
     """depth, near, far (R,) -> (R, K_s + K_d) sorted depths; ``key`` is ``seed_key(seed)``."""
-    D = R.wp_float(depth.dtype)
+    D = R.float_type(depth, near, far)
     out = torch.empty(depth.shape[0], n_stratified + n_surface, dtype=depth.dtype, device=depth.device)
     R.launch(sample_kernel(D), depth.shape[0],
              [R.arr(depth), R.arr(near), R.arr(far), wp.uint32(key), n_stratified, n_surface, D(band),

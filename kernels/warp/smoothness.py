@@ -87,7 +87,7 @@ def backward_kernel(D):
 def forward(features: torch.Tensor, table: torch.Tensor, count: int) -> torch.Tensor:
     """() loss: the sum of squared neighbour differences over ``count`` region texels / max(count, 1)."""
     squares = torch.empty(count, features.shape[1], dtype=features.dtype, device=features.device)
-    R.launch(forward_kernel(R.wp_float(features.dtype)), (count, features.shape[1]),
+    R.launch(forward_kernel(R.float_type(features)), (count, features.shape[1]),
              [R.arr(features), R.arr(table), R.arr(squares)], features.device)
     return squares.sum() / max(count, 1)
 
@@ -96,6 +96,6 @@ def backward(features: torch.Tensor, table: torch.Tensor, count: int, grad_loss:
     """(T, C) gradient of the loss for the () upstream gradient ``grad_loss``."""
     grad = torch.zeros_like(features)
     scale = (grad_loss * (2.0 / max(count, 1))).reshape(1).to(features.dtype)
-    R.launch(backward_kernel(R.wp_float(features.dtype)), (count, features.shape[1]),
+    R.launch(backward_kernel(R.float_type(features, scale)), (count, features.shape[1]),
              [R.arr(features), R.arr(table), R.arr(scale), R.arr(grad)], features.device)
     return grad

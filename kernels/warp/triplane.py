@@ -152,7 +152,7 @@ def backward_kernel(D):
 
 def forward(points: torch.Tensor, features: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
     """(N, 3) points, (T, C) features, (P, 3) int32 meta on one device -> (N, L*C) samples."""
-    D = R.wp_float(points.dtype)
+    D = R.float_type(points, features)
     levels, channels = meta.shape[0] // 3, features.shape[1]
     out = torch.empty(points.shape[0], levels * channels, dtype=points.dtype, device=points.device)
     lanes = lanes_for(channels, points.device)
@@ -163,15 +163,14 @@ def forward(points: torch.Tensor, features: torch.Tensor, meta: torch.Tensor) ->
 
 def backward(points, features, meta, grad_out, want_points: bool, want_features: bool):
     """Gradients (grad_points (N,3) or None, grad_features (T,C) or None) for ``grad_out`` (N, L*C)."""
-    D = R.wp_float(points.dtype)
+    D = R.float_type(points, features, grad_out)
     levels, channels = meta.shape[0] // 3, features.shape[1]
     grad_points = torch.zeros_like(points) if want_points else None
     grad_features = torch.zeros_like(features) if want_features else None
     lanes = lanes_for(channels, points.device)
-    dummy = R.arr(points)  # stands in for a gradient that is not wanted (never written)
     R.launch(backward_kernel(D), (points.shape[0], levels, lanes),
              [R.arr(points), R.arr(features), R.arr(meta), R.arr(grad_out), lanes,
               int(want_features), int(want_points),
-              R.arr(grad_features) if want_features else R.arr(features),
-              R.arr(grad_points) if want_points else dummy], points.device)
+              None if grad_features is None else R.arr(grad_features),
+              None if grad_points is None else R.arr(grad_points)], points.device)
     return grad_points, grad_features

@@ -49,7 +49,7 @@ def _helpers(D, L: int, C: int):
     def fwd_point(pts: ti.template(), feat: ti.template(), meta: ti.template(), out: ti.template(), n, c_lo, c_hi):
         """out[n, l C + c] for every level l and channels c_lo <= c < c_hi."""
         u, ok = point(pts, n)
-        for l in ti.static(range(L)):
+        for l in range(L):
             if ok:
                 b0, fc0, fr0, w0, _h0 = corner(meta, 3 * l, u[0], u[1])
                 b1, fc1, fr1, w1, _h1 = corner(meta, 3 * l + 1, u[0], u[2])
@@ -107,7 +107,7 @@ def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
         u, ok = point(pts, n)
         if ok:
             du = ti.Vector.zero(D, 3)
-            for l in ti.static(range(L)):
+            for l in range(L):
                 for p in ti.static(range(3)):
                     a, b = ti.static(AXES[p][0], AXES[p][1])
                     base, fc, fr, w, h = corner(meta, 3 * l + p, u[a], u[b])

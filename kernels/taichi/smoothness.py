@@ -1,5 +1,6 @@
-"""Tri-plane feature smoothness loss in Taichi (PLGSLAM eq. L_smooth), a thread per
-(texel, channel) over the regions of all planes in one launch.
+"""Tri-plane feature smoothness loss in Taichi (PLGSLAM eq. L_smooth) over the regions
+of all planes in one launch: the forward has a thread per texel (a channel loop, one float64
+atomic per texel), the backward a thread per (texel, channel).
 
 .. math::
     L = \\frac{1}{\\sum_p h_p w_p} \\sum_p \\sum_{(r,c)}
@@ -8,7 +9,7 @@
 ``table`` (P, 6) int32 rows are [offset, W, r0, c0, h, w] per plane; ``starts`` (P + 1)
 int32 are prefix sums of the per-plane item counts (h w in the forward, (h+1)(w+1) —
 the region plus its lower and right neighbours — in the backward; 0 for skipped planes).
-The forward accumulates in float64; the backward gathers (no atomics, deterministic).
+The backward gathers (no atomics, deterministic).
 """
 import functools
 
@@ -37,15 +38,18 @@ def forward(dtype, serial: bool) -> rt.Launcher:
     def smooth_fwd(feat: _nd(dtype=D, ndim=2), table: _nd(dtype=ti.i32, ndim=2),
                    starts: _nd(dtype=ti.i32, ndim=1), n_items: ti.i32, total: _nd(dtype=ti.f64, ndim=1)):
         ti.loop_config(serialize=serial)
-        for i, c in ti.ndrange(n_items, feat.shape[1]):
+        for i in range(n_items):
             p = _plane_of(starts, i)
             q = i - starts[p]
-            w = table[p, 5]
-            t = table[p, 0] + (table[p, 2] + q // w) * table[p, 1] + table[p, 3] + q % w
-            f = feat[t, c]
-            dr = feat[t + table[p, 1], c] - f
-            dc = feat[t + 1, c] - f
-            ti.atomic_add(total[0], ti.cast(dr * dr + dc * dc, ti.f64))
+            w, big_w = table[p, 5], table[p, 1]
+            t = table[p, 0] + (table[p, 2] + q // w) * big_w + table[p, 3] + q % w
+            acc = D(0.0)
+            for c in range(feat.shape[1]):
+                f = feat[t, c]
+                dr = feat[t + big_w, c] - f
+                dc = feat[t + 1, c] - f
+                acc += dr * dr + dc * dc
+            ti.atomic_add(total[0], ti.cast(acc, ti.f64))
 
     return rt.Launcher(smooth_fwd)
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import difflib
 import pathlib
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field as dc_field, fields, is_dataclass, replace
 
 import yaml
 
@@ -71,8 +71,7 @@ class MappingConfig:
     lr_features: float = 0.01
     lr_decoders: float = 0.005
     lr_beta: float = 0.001
-    lr_rot: float = 1e-3
-    lr_trans: float = 1e-3
+    lr_pose: float = 1e-3                 #: keyframe pose updates (rotation and translation)
     optimize_poses: bool = True           #: local BA (poses with the map)
     bounds_margin: float = 1.0            #: metres added around observed points
 
@@ -85,12 +84,12 @@ class MeshConfig:
 
 @dataclass(frozen=True)
 class SLAMConfig:
-    field: FieldConfig = field(default_factory=FieldConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    mapping: MappingConfig = field(default_factory=MappingConfig)
-    mesh: MeshConfig = field(default_factory=MeshConfig)
+    field: FieldConfig = dc_field(default_factory=FieldConfig)
+    render: RenderConfig = dc_field(default_factory=RenderConfig)
+    loss: LossConfig = dc_field(default_factory=LossConfig)
+    tracking: TrackingConfig = dc_field(default_factory=TrackingConfig)
+    mapping: MappingConfig = dc_field(default_factory=MappingConfig)
+    mesh: MeshConfig = dc_field(default_factory=MeshConfig)
     backend: str = "auto"                 #: kernel backend: auto | torch | warp | taichi
     device: str = "auto"                  #: auto (cuda if present) | cpu | cuda
     seed: int = 0

@@ -1,0 +1,137 @@
+"""The local scene representation: multi-level tri-planes + one-blob encoding + two small MLPs.
+
+Geometry:  f_g(gamma(x), T_g(x)) -> (sdf, z)      (sdf in truncation units)
+Colour:    f_c(gamma(x), z, T_a(x)) -> rgb in [0, 1]
+T_g / T_a are the geometry / appearance tri-plane features (all four levels in one op call),
+gamma is the one-blob encoding of x normalised to [0, 1] of the field's encoding box.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from . import ops
+from .config import FieldConfig
+
+
+def one_blob(u: torch.Tensor, bins: int) -> torch.Tensor:
+    """(N, 3) coordinates in [0, 1] -> (N, 3 * bins) Gaussian blobs of width 1/bins."""
+    centres = (torch.arange(bins, device=u.device, dtype=u.dtype) + 0.5) / bins
+    d = (u.clamp(0, 1)[..., None] - centres) * bins
+    return torch.exp(-0.5 * d * d).flatten(-2)
+
+
+def mlp(inp: int, hidden: int, layers: int, out: int) -> nn.Sequential:
+    mods, width = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(width, hidden), nn.ReLU(inplace=True)]
+        width = hidden
+    mods.append(nn.Linear(width, out))
+    return nn.Sequential(*mods)
+
+
+def snap_box(lo, hi, step: float) -> tuple[list[int], list[int]]:
+    """The box [lo, hi] grown outwards to whole multiples of ``step``, as integer cell indices,
+    so that every level's lattice stays aligned when the box grows."""
+    lo = torch.floor(torch.as_tensor(lo, dtype=torch.float64) / step + 1e-6).long()
+    hi = torch.ceil(torch.as_tensor(hi, dtype=torch.float64) / step - 1e-6).long()
+    return lo.tolist(), torch.maximum(hi, lo + 1).tolist()
+
+
+class TriplaneField(nn.Module):
+    """A tri-plane SDF + colour field over the axis-aligned box [lo, hi] (metres).
+
+    Args:
+        lo, hi: (3,) box corners; snapped outwards to the coarsest voxel size.
+        cfg: :class:`FieldConfig`; backend: kernel backend for the ops.
+    """
+
+    def __init__(self, lo, hi, cfg: FieldConfig = FieldConfig(), backend: str = "auto",
+                 generator: torch.Generator | None = None):
+        super().__init__()
+        self.cfg, self.backend = cfg, backend
+        self.voxels = tuple(cfg.geo_voxels) + tuple(cfg.app_voxels)
+        self.n_geo = len(cfg.geo_voxels)
+        self.step = max(self.voxels)
+        self.cells = snap_box(lo, hi, self.step)           # integer box in units of step
+        self.register_buffer("lo", torch.zeros(3))
+        self.register_buffer("hi", torch.zeros(3))
+        self._set_box(self.cells)
+        self.register_buffer("enc_lo", self.lo.clone())     # one-blob box: fixed at creation
+        self.register_buffer("enc_hi", self.hi.clone())
+        self.features = nn.Parameter(self.layout.init_features(cfg.feature_std, generator=generator))
+        c = cfg.channels
+        blob = 3 * cfg.oneblob_bins if cfg.joint_encoding else 0
+        self.geo_decoder = mlp(self.n_geo * c + blob, cfg.hidden, cfg.layers, 1 + cfg.latent)
+        n_app = len(cfg.app_voxels)
+        self.color_decoder = mlp(blob + cfg.latent + n_app * c, cfg.hidden, cfg.layers, 3)
+        self.log_beta = nn.Parameter(torch.tensor(math.log(cfg.beta_init)))
+
+    def _set_box(self, cells):
+        self.cells = (list(cells[0]), list(cells[1]))
+        self.lo.copy_(torch.tensor(cells[0], dtype=torch.float64) * self.step)
+        self.hi.copy_(torch.tensor(cells[1], dtype=torch.float64) * self.step)
+        extent = [(b - a) * self.step for a, b in zip(*cells)]
+        self.layout = ops.PlaneLayout.from_box(extent, self.voxels, self.cfg.channels)
+
+    @property
+    def beta(self) -> torch.Tensor:
+        return self.log_beta.exp()
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        """World points (N, 3) -> plane coordinates in [0, 1]^3 inside the box."""
+        return (x - self.lo) / (self.hi - self.lo)
+
+    def contains(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: points inside the box."""
+        return ((x >= self.lo) & (x <= self.hi)).all(-1)
+
+    def _encode(self, x):
+        feats = ops.triplane_sample(self.normalise(x), self.features, self.layout, backend=self.backend)
+        c = self.cfg.channels
+        geo, app = feats[:, : self.n_geo * c], feats[:, self.n_geo * c:]
+        if not self.cfg.joint_encoding:
+            return geo, app, None
+        return geo, app, one_blob((x - self.enc_lo) / (self.enc_hi - self.enc_lo), self.cfg.oneblob_bins)
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 3) world points -> (N,) SDF in truncation units (1 outside the box)."""
+        geo, _, blob = self._encode(x)
+        inp = geo if blob is None else torch.cat([geo, blob], -1)
+        s = self.geo_decoder(inp)[:, 0]
+        return torch.where(self.contains(x), s, torch.ones_like(s))
+
+    def forward(self, x: torch.Tensor):
+        """(N, 3) world points -> sdf (N,), rgb (N, 3); outside the box sdf = 1."""
+        geo, app, blob = self._encode(x)
+        g_in = geo if blob is None else torch.cat([geo, blob], -1)
+        h = self.geo_decoder(g_in)
+        sdf, latent = h[:, 0], h[:, 1:]
+        c_in = [latent, app] if blob is None else [blob, latent, app]
+        rgb = torch.sigmoid(self.color_decoder(torch.cat(c_in, -1)))
+        inside = self.contains(x)
+        return torch.where(inside, sdf, torch.ones_like(sdf)), rgb
+
+    @torch.no_grad()
+    def grow(self, lo, hi) -> bool:
+        """Enlarge the box to cover [lo, hi]; old features are copied texel for texel (the
+        lattices align), new texels are initialised like fresh ones. Returns True if it grew."""
+        want_lo, want_hi = snap_box(lo, hi, self.step)
+        old_lo, old_hi = self.cells
+        new_lo = [min(a, b) for a, b in zip(old_lo, want_lo)]
+        new_hi = [max(a, b) for a, b in zip(old_hi, want_hi)]
+        if new_lo == old_lo and new_hi == old_hi:
+            return False
+        old_layout, old = self.layout, self.features.data
+        shift = [[round((a - b) * self.step / v) for a, b in zip(old_lo, new_lo)] for v in self.voxels]
+        self._set_box((new_lo, new_hi))
+        new = self.layout.init_features(self.cfg.feature_std, dtype=old.dtype, device=old.device)
+        for level, sh in enumerate(shift):
+            for p, (a, b) in enumerate(ops.PLANE_AXES):
+                src = old_layout.plane(old, level, p)
+                dst = self.layout.plane(new, level, p)
+                dst[sh[b]: sh[b] + src.shape[0], sh[a]: sh[a] + src.shape[1]] = src
+        self.features = nn.Parameter(new)
+        return True

@@ -1,0 +1,46 @@
+"""Rigid-body helpers: SE(3) exponential (minimal 6-vector pose updates) and pose algebra."""
+from __future__ import annotations
+
+import torch
+
+
+def skew(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    o = torch.zeros_like(w[..., 0])
+    return torch.stack([o, -w[..., 2], w[..., 1], w[..., 2], o, -w[..., 0], -w[..., 1], w[..., 0], o],
+                       -1).view(*w.shape[:-1], 3, 3)
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3) axis-angle -> (..., 3, 3) rotation (Rodrigues; exact at w = 0)."""
+    theta2 = (w * w).sum(-1, keepdim=True)[..., None]
+    theta = torch.sqrt(theta2 + 1e-24)
+    small = theta2 < 1e-8
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / (theta2 + 1e-24))
+    k = skew(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(k)
+    return eye + a * k + b * (k @ k)
+
+
+def apply_delta(T: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Pose (..., 4, 4) updated by a 6-vector [rotation (3), translation (3)]:
+    R' = R exp(w), t' = t + v (rotation about the camera centre)."""
+    out = T.clone()
+    out[..., :3, :3] = T[..., :3, :3] @ so3_exp(delta[..., :3])
+    out[..., :3, 3] = T[..., :3, 3] + delta[..., 3:]
+    return out
+
+
+def invert(T: torch.Tensor) -> torch.Tensor:
+    R, t = T[..., :3, :3], T[..., :3, 3:]
+    out = torch.zeros_like(T)
+    out[..., :3, :3] = R.transpose(-1, -2)
+    out[..., :3, 3:] = -R.transpose(-1, -2) @ t
+    out[..., 3, 3] = 1
+    return out
+
+
+def transform(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Apply (4, 4) or (N, 4, 4) poses to (N, 3) points."""
+    return (T[..., :3, :3] @ p[..., None])[..., 0] + T[..., :3, 3]

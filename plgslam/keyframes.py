@@ -1,0 +1,111 @@
+"""The global keyframe database: every keyframe of the run, stored compactly.
+
+A keyframe keeps colour as uint8 (3 B/pixel), depth as uint16 millimetres (2 B/pixel) and
+its estimated pose T_wc, i.e. 5 * H * W bytes + 64: 1.5 MB at 640x480. Keyframes stay on the
+compute device until ``device_budget_bytes`` is used, later ones live in host memory.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .geometry import invert, transform
+from .render import pixel_dirs
+
+
+@dataclass
+class Keyframe:
+    frame: int                 #: index of the frame in the sequence
+    rgb: torch.Tensor          #: (H, W, 3) uint8
+    depth_mm: torch.Tensor     #: (H, W) millimetres as uint16 bits in an int16 tensor
+    submap: int = 0            #: the submap that was active when it was taken
+
+    @property
+    def nbytes(self) -> int:
+        return self.rgb.numel() + 2 * self.depth_mm.numel() + 64
+
+
+def _encode_depth(depth: torch.Tensor) -> torch.Tensor:
+    """Metres -> uint16 millimetres stored as int16 bits (int16 supports every op we need)."""
+    mm = torch.round(depth.clamp(0, 65.535) * 1000).to(torch.int32)
+    return torch.where(mm > 32767, mm - 65536, mm).to(torch.int16)
+
+
+def _decode_depth(mm: torch.Tensor) -> torch.Tensor:
+    return (mm.to(torch.int32) & 0xFFFF).float() / 1000.0
+
+
+class KeyframeDatabase:
+    """Keyframes with their poses; ``poses`` is an (N, 4, 4) tensor on the compute device."""
+
+    def __init__(self, K: torch.Tensor, height: int, width: int, device, device_budget_bytes: int = 2 << 30):
+        self.K, self.height, self.width = K, height, width
+        self.device = torch.device(device)
+        self.budget = device_budget_bytes
+        self.frames: list[Keyframe] = []
+        self.poses = torch.zeros(0, 4, 4, device=self.device)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(k.nbytes for k in self.frames)
+
+    def add(self, frame: int, rgb_u8: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor, submap: int = 0) -> int:
+        on_device = self.device.type == "cpu" or self.nbytes < self.budget
+        store = self.device if on_device else torch.device("cpu")
+        kf = Keyframe(frame, rgb_u8.to(store), _encode_depth(depth).to(store), submap)
+        self.frames.append(kf)
+        self.poses = torch.cat([self.poses, T_wc.detach().to(self.device, torch.float32)[None]])
+        return len(self.frames) - 1
+
+    def image(self, i: int):
+        """(rgb float (H, W, 3) in [0, 1], depth float (H, W) metres) of keyframe i on the device."""
+        kf = self.frames[i]
+        return kf.rgb.to(self.device).float() / 255.0, _decode_depth(kf.depth_mm.to(self.device))
+
+    def sample(self, ids: list[int], n: int, generator: torch.Generator, border: int = 0):
+        """``n`` random pixels spread evenly over keyframes ``ids``.
+        Returns (which (n,) index into ids, uv (n, 2), rgb (n, 3), depth (n,)) on the device."""
+        per = [n // len(ids) + (1 if j < n % len(ids) else 0) for j in range(len(ids))]
+        which, uvs, cols, deps = [], [], [], []
+        for j, (i, m) in enumerate(zip(ids, per)):
+            if m == 0:
+                continue
+            kf = self.frames[i]
+            ys = torch.randint(border, self.height - border, (m,), generator=generator)
+            xs = torch.randint(border, self.width - border, (m,), generator=generator)
+            dev = kf.rgb.device
+            ys_d, xs_d = ys.to(dev), xs.to(dev)
+            cols.append(kf.rgb[ys_d, xs_d].to(self.device).float() / 255.0)
+            deps.append(_decode_depth(kf.depth_mm[ys_d, xs_d].to(self.device)))
+            uvs.append(torch.stack([xs, ys], -1).float())
+            which.append(torch.full((m,), j, dtype=torch.long))
+        return (torch.cat(which).to(self.device), torch.cat(uvs).to(self.device), torch.cat(cols), torch.cat(deps))
+
+    def overlap(self, points_w: torch.Tensor, ids=None) -> torch.Tensor:
+        """Fraction of world points (M, 3) that project inside each keyframe (len(ids),)."""
+        ids = list(range(len(self))) if ids is None else list(ids)
+        if not ids:
+            return torch.zeros(0)
+        T_cw = invert(self.poses[ids])                                 # (N, 4, 4)
+        pc = transform(T_cw[:, None], points_w[None].expand(len(ids), -1, -1))   # (N, M, 3)
+        z = pc[..., 2]
+        u = self.K[0, 0] * pc[..., 0] / z.clamp_min(1e-6) + self.K[0, 2]
+        v = self.K[1, 1] * pc[..., 1] / z.clamp_min(1e-6) + self.K[1, 2]
+        inside = (z > 0.05) & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+        return inside.float().mean(-1)
+
+
+def backproject(depth: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, n: int, generator) -> torch.Tensor:
+    """Up to ``n`` random valid-depth pixels of a (H, W) depth image as (m, 3) world points."""
+    ys, xs = torch.nonzero(depth > 0, as_tuple=True)
+    if ys.numel() == 0:
+        return depth.new_zeros(0, 3)
+    pick = torch.randint(0, ys.numel(), (min(n, ys.numel()),), generator=generator).to(ys.device)
+    ys, xs = ys[pick], xs[pick]
+    uv = torch.stack([xs, ys], -1).float()
+    pc = pixel_dirs(uv, K) * depth[ys, xs][:, None]
+    return transform(T_wc, pc)

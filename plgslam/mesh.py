@@ -1,0 +1,62 @@
+"""Mesh extraction: marching cubes (scikit-image) of the SDF, vertex colours from the colour decoder."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import trimesh
+from skimage import measure
+
+from .geometry import invert, transform
+
+
+@torch.no_grad()
+def query_grid(fn, lo: torch.Tensor, hi: torch.Tensor, voxel: float, chunk: int = 65536):
+    """Evaluate ``fn`` (M, 3) -> (M, ...) on the lattice of spacing ``voxel`` over [lo, hi].
+    Returns (values (nx, ny, nz, ...), axes list of 1-D np arrays)."""
+    axes = [torch.arange(float(a), float(b) + 1e-6, voxel) for a, b in zip(lo.tolist(), hi.tolist())]
+    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).to(lo.device)
+    vals = torch.cat([fn(grid[i:i + chunk]) for i in range(0, grid.shape[0], chunk)])
+    return vals.reshape(*[len(a) for a in axes], *vals.shape[1:]).cpu(), [a.numpy() for a in axes]
+
+
+@torch.no_grad()
+def seen_mask(points: torch.Tensor, keyframes, truncation: float, stride: int = 1) -> torch.Tensor:
+    """(M,) bool: points inside the frustum of some keyframe and no deeper than its observed
+    surface + truncation (space the camera saw)."""
+    seen = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+    K = keyframes.K
+    for i in range(0, len(keyframes), stride):
+        _, depth = keyframes.image(i)
+        pc = transform(invert(keyframes.poses[i]), points)
+        z = pc[:, 2]
+        u = torch.round(K[0, 0] * pc[:, 0] / z.clamp_min(1e-6) + K[0, 2]).long()
+        v = torch.round(K[1, 1] * pc[:, 1] / z.clamp_min(1e-6) + K[1, 2]).long()
+        ok = (z > 0.05) & (u >= 0) & (u < keyframes.width) & (v >= 0) & (v < keyframes.height)
+        d = torch.zeros_like(z)
+        d[ok] = depth[v[ok], u[ok]]
+        seen |= ok & (d > 0) & (z <= d + truncation)
+    return seen
+
+
+@torch.no_grad()
+def extract_mesh(sdf_fn, color_fn, lo: torch.Tensor, hi: torch.Tensor, voxel: float,
+                 mask_fn=None) -> trimesh.Trimesh:
+    """Zero level set of ``sdf_fn`` over [lo, hi]; ``mask_fn`` (M, 3) -> bool limits it to
+    observed space. Vertex colours (uint8) come from ``color_fn`` (M, 3) -> (M, 3) in [0, 1]."""
+    sdf, axes = query_grid(sdf_fn, lo, hi, voxel)
+    mask = None
+    if mask_fn is not None:
+        mask = query_grid(mask_fn, lo, hi, voxel)[0].numpy().astype(bool)
+    vol = sdf.numpy().astype(np.float32)
+    if not (vol.min() < 0 < vol.max()) or (mask is not None and not mask.any()):
+        return trimesh.Trimesh()
+    try:
+        verts, faces, _, _ = measure.marching_cubes(vol, level=0.0, spacing=(voxel,) * 3, mask=mask)
+    except (ValueError, RuntimeError):
+        return trimesh.Trimesh()
+    verts = verts + np.array([a[0] for a in axes])
+    v = torch.from_numpy(verts).float().to(lo.device)
+    colors = torch.cat([color_fn(v[i:i + 65536]) for i in range(0, v.shape[0], 65536)]) if len(v) else v
+    rgba = np.concatenate([(colors.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8),
+                           np.full((len(verts), 1), 255, np.uint8)], 1)
+    return trimesh.Trimesh(verts, faces, vertex_colors=rgba, process=False)

@@ -85,3 +85,23 @@ def test_gradients_do_not_alias_the_upstream_gradient():
     gp, gf = torch.autograd.grad(out, (p, f), gout)
     assert gp.data_ptr() != gout.data_ptr() and gf.data_ptr() != gout.data_ptr()
     assert (gout == 1).all()
+
+
+@pytest.mark.parametrize("lanes", [3, 4, 32])
+def test_triplane_multi_lane_path_on_cpu(monkeypatch, lanes):
+    """The CUDA thread layout (several lanes per point and level) run on the CPU."""
+    from plgslam.kernels.warp import triplane as K
+    monkeypatch.setattr(K, "lanes_for", lambda channels, device, direction: min(lanes, channels))
+    layout = ops.PlaneLayout(((5, 4, 3), (9, 7, 6)), 4)
+    g = seeded(2)
+    feats = torch.randn(layout.num_texels, 4, generator=g)
+    pts = torch.rand(64, 3, generator=g) * 1.2 - 0.1
+    gout = torch.randn(64, layout.out_channels, generator=g)
+    res = {}
+    for b in ("torch", "warp"):
+        p, f = pts.clone().requires_grad_(), feats.clone().requires_grad_()
+        out = ops.triplane_sample(p, f, layout, backend=b)
+        out.backward(gout)
+        res[b] = (out.detach(), p.grad, f.grad)
+    for a, r in zip(res["warp"], res["torch"]):
+        torch.testing.assert_close(a, r, atol=1e-4, rtol=1e-5)

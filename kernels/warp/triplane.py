@@ -21,11 +21,17 @@ import warp as wp
 from . import _runtime as R
 
 
-def lanes_for(channels: int, device: torch.device) -> int:
-    """Threads per (point, level): 1 on CPU, ``min(C, PLGSLAM_WARP_LANES or 32)`` on CUDA."""
+#: threads per (point, level) on CUDA, capped at C; tunable (env PLGSLAM_WARP_LANES[_BACKWARD]).
+#: Fewer backward lanes mean fewer atomics into grad_points (3 per thread) at equal coalescing.
+CUDA_LANES = {"forward": int(os.environ.get("PLGSLAM_WARP_LANES", "32")),
+              "backward": int(os.environ.get("PLGSLAM_WARP_LANES_BACKWARD", os.environ.get("PLGSLAM_WARP_LANES", "32")))}
+
+
+def lanes_for(channels: int, device: torch.device, direction: str) -> int:
+    """Threads per (point, level): 1 on CPU (Warp runs one CPU thread), else CUDA_LANES capped at C."""
     if device.type != "cuda":
         return 1
-    return max(1, min(channels, int(os.environ.get("PLGSLAM_WARP_LANES", "32"))))
+    return max(1, min(channels, CUDA_LANES[direction]))
 
 
 @functools.lru_cache(maxsize=None)
@@ -155,7 +161,7 @@ def forward(points: torch.Tensor, features: torch.Tensor, meta: torch.Tensor) ->
     D = R.float_type(points, features)
     levels, channels = meta.shape[0] // 3, features.shape[1]
     out = torch.empty(points.shape[0], levels * channels, dtype=points.dtype, device=points.device)
-    lanes = lanes_for(channels, points.device)
+    lanes = lanes_for(channels, points.device, "forward")
     R.launch(forward_kernel(D), (points.shape[0], levels, lanes),
              [R.arr(points), R.arr(features), R.arr(meta), lanes, R.arr(out)], points.device)
     return out
@@ -167,7 +173,7 @@ def backward(points, features, meta, grad_out, want_points: bool, want_features:
     levels, channels = meta.shape[0] // 3, features.shape[1]
     grad_points = torch.zeros_like(points) if want_points else None
     grad_features = torch.zeros_like(features) if want_features else None
-    lanes = lanes_for(channels, points.device)
+    lanes = lanes_for(channels, points.device, "backward")
     R.launch(backward_kernel(D), (points.shape[0], levels, lanes),
              [R.arr(points), R.arr(features), R.arr(meta), R.arr(grad_out), lanes,
               int(want_features), int(want_points),

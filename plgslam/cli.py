@@ -1,0 +1,79 @@
+"""The ``plgslam`` command: run | eval | bench."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXAMPLES = """examples:
+  plgslam run demo --out runs/demo                      # the built-in synthetic scene
+  plgslam run data/tum_fr3_teddy --out runs/teddy --set tracking.iters=20
+  plgslam run data/replica/room0 --out runs/room0 --config my.yaml --frames 200
+  plgslam eval runs/teddy
+  plgslam bench --device cpu --quick
+"""
+
+
+def _run(args) -> int:
+    from .runner import run_to_folder
+    opts = {}
+    if args.stride:
+        opts["stride"] = args.stride
+    if args.data == "demo":
+        opts.update(n_frames=args.demo_frames)
+    run_to_folder(args.data, args.out, args.config, args.set, quiet=args.quiet,
+                  max_frames=args.frames, dataset_options=opts)
+    return 0
+
+
+def _eval(args) -> int:
+    import json
+    import pathlib
+    path = pathlib.Path(args.run) / "metrics.json"
+    if not path.is_file():
+        print(f"plgslam eval: {path} not found (is {args.run} a finished run folder?)", file=sys.stderr)
+        return 2
+    print(json.dumps(json.loads(path.read_text()), indent=2))
+    return 0
+
+
+def _bench(args) -> int:
+    from benchmarks.__main__ import main as bench_main  # noqa: F401  (source checkout)
+    return bench_main(["--device", args.device] + (["--quick"] if args.quick else []))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plgslam", description="Neural RGB-D SLAM (PLGSLAM).",
+                                epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run SLAM on a dataset folder or 'demo'", epilog=EXAMPLES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("data", help="dataset folder (TUM, Replica, ScanNet, 7-Scenes, Azure, generic) or 'demo'")
+    r.add_argument("--out", required=True, help="run folder to write")
+    r.add_argument("--config", help="YAML config file (may use inherit_from)")
+    r.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. mapping.iters=20")
+    r.add_argument("--frames", type=int, help="process at most this many frames")
+    r.add_argument("--stride", type=int, help="use every n-th frame")
+    r.add_argument("--demo-frames", type=int, default=100, help="length of the synthetic demo sequence")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.set_defaults(fn=_run)
+    e = sub.add_parser("eval", help="print the metrics of a finished run folder")
+    e.add_argument("run", help="run folder")
+    e.set_defaults(fn=_eval)
+    b = sub.add_parser("bench", help="kernel microbenchmarks against pure torch")
+    b.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    b.add_argument("--quick", action="store_true")
+    b.set_defaults(fn=_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (ValueError, RuntimeError, FileNotFoundError) as e:
+        print(f"plgslam {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

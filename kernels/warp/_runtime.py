@@ -21,7 +21,11 @@ import time
 
 import torch
 import warp as wp
-from warp._src.types import array_t as _array_t
+
+try:  # the ctypes array descriptor that wp.from_torch(return_ctype=True) builds; private in 1.19
+    from warp._src.types import array_t as _array_t
+except ImportError:  # older Warp
+    _array_t = getattr(wp.types, "array_t", None)
 
 #: (kernel key, device) -> seconds of the first launch in this process (compile or cache load)
 COMPILE_SECONDS: dict[tuple[str, str], float] = {}
@@ -85,6 +89,8 @@ def arr(t: torch.Tensor):
     Equivalent to ``wp.from_torch(t, requires_grad=False, return_ctype=True)`` without its
     checks (~1 us instead of ~6 us); the caller keeps ``t`` alive until the launch is queued
     and passes it to a kernel argument of its dtype."""
+    if _array_t is None:
+        return wp.from_torch(t, requires_grad=False, return_ctype=True)
     size = t.element_size()
     return _array_t(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
 

@@ -1,0 +1,5 @@
+"""Kernel microbenchmarks of plgslam's ops versus pure torch (run ``python -m benchmarks``).
+
+One module per op (bench_triplane, bench_raysample, bench_composite, bench_smoothness), each
+with ``run(settings) -> rows`` and its input builders; :mod:`benchmarks.harness` times them.
+"""

@@ -57,6 +57,9 @@ class TrackingConfig:
     robust_k: float = 10.0                #: drop pixels whose depth error > k * median
     use_sdf_losses: bool = True
     min_valid_fraction: float = 0.05      #: fewer valid depth pixels: tracking failure
+    min_known_fraction: float = 0.05      #: fewer rays ending in mapped space: tracking failure
+    max_step_trans: float = 0.15          #: a larger correction of the prediction (m) is a failure
+    max_step_rot: float = 0.3             #: likewise for rotation (rad)
     const_velocity: bool = True
 
 
@@ -77,6 +80,34 @@ class MappingConfig:
 
 
 @dataclass(frozen=True)
+class SubmapConfig:
+    """Progressive local submaps (PLGSLAM Sec. 3.1)."""
+    enabled: bool = True                  #: False: one map that grows with the scene (ablation)
+    size: float = 4.0                     #: edge of a submap's core box around its first camera (m)
+    margin: float = 1.5                   #: the field box extends this far beyond the core (overlap)
+    hysteresis: float = 0.3               #: leave the core by this much before switching
+    init_iters: int = 60                  #: iterations that train a new submap on overlapping frames
+    init_frames: int = 4                  #: keyframes (most recent, inside the new box) it trains on
+    idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
+
+
+@dataclass(frozen=True)
+class GlobalBAConfig:
+    """Global bundle adjustment over the whole keyframe database (PLGSLAM Sec. 3.4)."""
+    enabled: bool = True                  #: False: local BA only (ablation)
+    every_keyframes: int = 10             #: run after this many new keyframes (and on a switch)
+    iters: int = 20
+    keyframes: int = 12                   #: keyframes drawn at random from the whole database
+    pixels: int = 2000
+    lr_pose: float = 5e-4
+    lr_map_scale: float = 0.5             #: map learning rates times this during global BA
+    warp_color: float = 0.5               #: neural warping colour loss weight
+    warp_depth: float = 0.5               #: neural warping depth loss weight
+    reprojection: float = 0.01            #: SIFT reprojection loss weight (pixels^2)
+    sift_features: int = 500              #: SIFT keypoints per keyframe
+
+
+@dataclass(frozen=True)
 class MeshConfig:
     voxel: float = 0.04                   #: marching cubes spacing (m)
     visibility: bool = True               #: mesh only space seen by a keyframe
@@ -89,6 +120,8 @@ class SLAMConfig:
     loss: LossConfig = dc_field(default_factory=LossConfig)
     tracking: TrackingConfig = dc_field(default_factory=TrackingConfig)
     mapping: MappingConfig = dc_field(default_factory=MappingConfig)
+    submaps: SubmapConfig = dc_field(default_factory=SubmapConfig)
+    global_ba: GlobalBAConfig = dc_field(default_factory=GlobalBAConfig)
     mesh: MeshConfig = dc_field(default_factory=MeshConfig)
     backend: str = "auto"                 #: kernel backend: auto | torch | warp | taichi
     device: str = "auto"                  #: auto (cuda if present) | cpu | cuda

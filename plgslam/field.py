@@ -68,6 +68,32 @@ class TriplaneField(nn.Module):
         n_app = len(cfg.app_voxels)
         self.color_decoder = mlp(blob + cfg.latent + n_app * c, cfg.hidden, cfg.layers, 3)
         self.log_beta = nn.Parameter(torch.tensor(math.log(cfg.beta_init)))
+        self.seen_cell = self.step / 2
+        self.register_buffer("seen", self._empty_seen())
+
+    def _empty_seen(self) -> torch.Tensor:
+        n = [round((b - a) * self.step / self.seen_cell) for a, b in zip(*self.cells)]
+        return torch.zeros(n, dtype=torch.bool, device=self.lo.device)
+
+    def _seen_index(self, x: torch.Tensor):
+        idx = torch.floor((x - self.lo) / self.seen_cell).long()
+        n = torch.tensor(self.seen.shape, device=x.device)
+        ok = ((idx >= 0) & (idx < n)).all(-1)
+        return idx.clamp(torch.zeros_like(n), n - 1), ok
+
+    @torch.no_grad()
+    def mark_seen(self, x: torch.Tensor) -> None:
+        """Record observed surface points (M, 3): the cells (half the coarse voxel) they fall in."""
+        idx, ok = self._seen_index(x)
+        idx = idx[ok]
+        self.seen[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+
+    @torch.no_grad()
+    def is_seen(self, x: torch.Tensor) -> torch.Tensor:
+        """(M,) bool: points in a cell (or a neighbour of a cell) that holds an observed surface."""
+        grid = torch.nn.functional.max_pool3d(self.seen[None, None].float(), 3, 1, 1)[0, 0] > 0
+        idx, ok = self._seen_index(x)
+        return ok & grid[idx[:, 0], idx[:, 1], idx[:, 2]]
 
     def _set_box(self, cells):
         self.cells = (list(cells[0]), list(cells[1]))
@@ -134,4 +160,8 @@ class TriplaneField(nn.Module):
                 dst = self.layout.plane(new, level, p)
                 dst[sh[b]: sh[b] + src.shape[0], sh[a]: sh[a] + src.shape[1]] = src
         self.features = nn.Parameter(new)
+        seen, sh = self._empty_seen(), [round((a - b) * self.step / self.seen_cell) for a, b in zip(old_lo, new_lo)]
+        o = self.seen
+        seen[sh[0]:sh[0] + o.shape[0], sh[1]:sh[1] + o.shape[1], sh[2]:sh[2] + o.shape[2]] = o
+        self.seen = seen
         return True

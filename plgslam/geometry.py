@@ -44,3 +44,14 @@ def invert(T: torch.Tensor) -> torch.Tensor:
 def transform(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """Apply (4, 4) or (N, 4, 4) poses to (N, 3) points."""
     return (T[..., :3, :3] @ p[..., None])[..., 0] + T[..., :3, 3]
+
+
+def orthonormalize(T: torch.Tensor) -> torch.Tensor:
+    """The nearest proper rotation (SVD) in place of the rotation block of (..., 4, 4) poses,
+    so that composing poses cannot accumulate round-off into a non-rigid matrix."""
+    U, _, Vh = torch.linalg.svd(T[..., :3, :3].double())
+    d = torch.det(U @ Vh)
+    U = torch.cat([U[..., :, :2], U[..., :, 2:] * d[..., None, None]], -1)
+    out = T.clone()
+    out[..., :3, :3] = (U @ Vh).to(T.dtype)
+    return out

@@ -14,11 +14,13 @@ import numpy as np
 import torch
 
 from .config import SLAMConfig, load_config
+from .features import match_pair, sift_features
 from .field import TriplaneField
-from .geometry import invert
+from .geometry import invert, orthonormalize
 from .keyframes import KeyframeDatabase, backproject
 from .mapper import Mapper
 from .mesh import extract_mesh, seen_mask
+from .submaps import Submap, SubmapManager
 from .tracker import Tracker, predict_pose
 
 
@@ -69,13 +71,17 @@ class SLAM:
         self.device = _resolve_device(config.device)
         torch.manual_seed(config.seed)
         self.gen = torch.Generator().manual_seed(config.seed)
-        self.field: TriplaneField | None = None
+        self.submaps = SubmapManager(config.submaps, config.field, config.backend, self.device, self.gen)
         self.keyframes: KeyframeDatabase | None = None
         self.refs: list[tuple[int, torch.Tensor]] = []     # per frame: (keyframe id, T_kf^-1 T)
         self.timestamps: list[float] = []
         self.failures: list[int] = []
         self.max_depth = 1.0
-        self.timings = {"track": 0.0, "map": 0.0}
+        self.timings = {"track": 0.0, "map": 0.0, "global_ba": 0.0}
+        self.sift: dict[int, object] = {}                   # keyframe id -> SIFT features
+        self.matches: dict[tuple[int, int], object] = {}   # (kf a, kf b) -> consistent matches
+        self.events: list[tuple[int, str, int]] = []       # (frame, event, submap)
+        self._kf_since_gba = 0
         self.intrinsics = None
         if intrinsics is not None:
             self._setup(intrinsics)
@@ -90,7 +96,12 @@ class SLAM:
         tr = c.field.truncation
         self.keyframes = KeyframeDatabase(self.K, h, w, self.device)
         self.tracker = Tracker(c.tracking, c.loss, c.render, tr, self.K, seed=c.seed)
-        self.mapper = Mapper(c.mapping, c.loss, c.render, tr, self.keyframes, seed=c.seed)
+        self.mapper = Mapper(c.mapping, c.loss, c.render, tr, self.keyframes, c.global_ba, seed=c.seed)
+
+    @property
+    def field(self) -> TriplaneField | None:
+        """The active submap's field (None before the first frame)."""
+        return self.submaps.field if len(self.submaps) else None
 
     def _bounds_of(self, depth, T_wc):
         pts = backproject(depth, self.K, T_wc, 20000, self.gen)
@@ -122,42 +133,101 @@ class SLAM:
         if valid.numel():
             self.max_depth = max(self.max_depth, float(valid.max()) * 1.1)
         t0 = time.perf_counter()
+        event = None
         if self.field is None:
             T = torch.eye(4, device=self.device)
-            bounds = self._bounds_of(depth_t, T)
-            if bounds is None:
-                raise ValueError(f"frame {i}: the first frame has no valid depth; cannot start the map")
-            self.field = TriplaneField(*[b.cpu() for b in bounds], self.cfg.field, self.cfg.backend,
-                                       generator=self.gen).to(self.device)
+            self._start_map(depth_t, T, i)
         else:
             T_init = predict_pose(self.trajectory_tensors(), self.cfg.tracking.const_velocity)
             res = self.tracker.track(self.field, rgb_f, depth_t, T_init, self.max_depth)
             T = res.pose
             if res.failed:
                 self.failures.append(i)
-            bounds = self._bounds_of(depth_t, T)
-            if bounds is not None and self.field.grow(*[b.cpu() for b in bounds]):
-                self.field.to(self.device)
+            event = self._update_submaps(depth_t, T, i)
         t1 = time.perf_counter()
         self.timings["track"] += t1 - t0
-        mc = self.cfg.mapping
-        kf_id = -1
-        if i % mc.keyframe_every == 0:
-            kf_id = self.keyframes.add(i, rgb_u8, depth_t, T)
-        if i % mc.every == 0:
-            window = self.mapper.select_window(depth_t, T, list(range(len(self.keyframes))))
-            if kf_id >= 0:                      # the current frame is in the window already
-                window = [k for k in window if k != kf_id]
-            iters = mc.first_iters if i == 0 else mc.iters
-            T = self.mapper.run(self.field, rgb_f, depth_t, T, iters, window, self.max_depth,
-                                optimize_poses=i > 0 and mc.optimize_poses)
-            if kf_id >= 0:
-                self.keyframes.poses[kf_id] = T
-        self.timings["map"] += time.perf_counter() - t1
-        ref = kf_id if kf_id >= 0 else len(self.keyframes) - 1
-        self.refs.append((ref, invert(self.keyframes.poses[ref]) @ T))
+        T = self._map(i, rgb_u8, rgb_f, depth_t, T, event)
+        ref = len(self.keyframes) - 1
+        T = orthonormalize(T)
+        self.refs.append((ref, orthonormalize(invert(self.keyframes.poses[ref]) @ T)))
         self.timestamps.append(float(i if timestamp is None else timestamp))
         return T.detach().cpu().numpy().astype(np.float64)
+
+    def _start_map(self, depth, T, i):
+        if self.cfg.submaps.enabled:
+            self.submaps.allocate(T[:3, 3])
+        else:                                    # one map over the observed bounds, grown later
+            bounds = self._bounds_of(depth, T)
+            if bounds is None:
+                raise ValueError(f"frame {i}: the first frame has no valid depth; cannot start the map")
+            f = TriplaneField(*[b.cpu() for b in bounds], self.cfg.field, self.cfg.backend, generator=self.gen)
+            self.submaps.submaps.append(Submap(f.to(self.device), T[:3, 3].cpu().double(), float("inf")))
+            self.submaps.active = 0
+        self.events.append((i, "allocated", self.submaps.active))
+
+    def _update_submaps(self, depth, T, i):
+        """Switch/allocate submaps (progressive mode) or grow the single map."""
+        if not self.cfg.submaps.enabled:
+            bounds = self._bounds_of(depth, T)
+            if bounds is not None and self.field.grow(*[b.cpu() for b in bounds]):
+                self.field.to(self.device)
+            return None
+        old = self.submaps.field
+        event = self.submaps.update(T[:3, 3])
+        if event is not None:
+            self.mapper.forget(old)
+            self.events.append((i, event, self.submaps.active))
+        return event
+
+    def _add_keyframe(self, i, rgb_u8, depth, T) -> int:
+        kf = self.keyframes.add(i, rgb_u8, depth, T, submap=self.submaps.active)
+        if self.cfg.global_ba.reprojection > 0:
+            self.sift[kf] = sift_features(rgb_u8.cpu().numpy(), depth.cpu().numpy(), self.cfg.global_ba.sift_features)
+            K = self.K.cpu().double().numpy()
+            for prev in range(max(0, kf - 2), kf):
+                self.matches[(prev, kf)] = match_pair(self.sift[prev], self.sift[kf], K)
+        self._kf_since_gba += 1
+        return kf
+
+    def _map(self, i, rgb_u8, rgb_f, depth, T, event):
+        """Keyframe selection, new-submap training, local BA and global BA for frame ``i``."""
+        t1 = time.perf_counter()
+        mc, c = self.cfg.mapping, self.cfg
+        kf_id = -1
+        if i % mc.keyframe_every == 0 or event is not None:
+            kf_id = self._add_keyframe(i, rgb_u8, depth, T)
+        active = self.submaps.active
+        candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
+        if event == "allocated":                 # train the new submap on overlapping frames first
+            near = [k for k, f in enumerate(self.keyframes.frames) if k != kf_id
+                    and self.submaps.submaps[active].core_contains(self.keyframes.poses[k][:3, 3], c.submaps.margin)]
+            self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
+                            self.max_depth, optimize_poses=False)
+        if i % mc.every == 0 or event is not None:
+            window = self.mapper.select_window(depth, T, candidates)
+            iters = mc.first_iters if i == 0 else mc.iters
+            T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, self.max_depth,
+                                optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches)
+        if kf_id >= 0:
+            self.keyframes.poses[kf_id] = orthonormalize(T)
+        if i % mc.every == 0 or event is not None:
+            self.field.mark_seen(backproject(depth, self.K, T, 20000, self.gen))
+        t2 = time.perf_counter()
+        self.timings["map"] += t2 - t1
+        g = c.global_ba
+        if g.enabled and len(self.keyframes) > 2 and (self._kf_since_gba >= g.every_keyframes or event is not None):
+            subs = {f.submap for f in self.keyframes.frames}
+            fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
+            self.mapper.global_ba(fields, self.max_depth, self.matches)
+            for s in subs:
+                if s != active:
+                    self.mapper.forget(fields[s])
+            self.submaps.release()
+            self._kf_since_gba = 0
+            if kf_id >= 0:
+                T = self.keyframes.poses[kf_id].clone()
+            self.timings["global_ba"] += time.perf_counter() - t2
+        return T
 
     def trajectory_tensors(self) -> list[torch.Tensor]:
         """Current pose of every frame: its keyframe's (possibly refined) pose times the
@@ -186,11 +256,18 @@ class SLAM:
                           list(self.failures), None if gt is None else np.asarray(gt)[:n])
 
     # ---- outputs -------------------------------------------------------------------------
-    def mesh(self, voxel: float | None = None):
-        """Mesh (trimesh) of the map, limited to space seen by a keyframe."""
+    def mesh(self, voxel: float | None = None, submap: int | None = None):
+        """Mesh (trimesh) of all submaps fused by IDW (or of one ``submap``), limited to
+        space seen by a keyframe."""
         import trimesh
         if self.field is None:
             return trimesh.Trimesh()
-        f, tr = self.field, self.cfg.field.truncation
-        mask_fn = (lambda p: seen_mask(p, self.keyframes, tr)) if self.cfg.mesh.visibility else None
-        return extract_mesh(f.sdf, lambda p: f(p)[1], f.lo, f.hi, voxel or self.cfg.mesh.voxel, mask_fn)
+        with torch.no_grad():
+            f = self.submaps.fused(None if submap is None else [submap])
+            lo = torch.stack([m.lo for m in f.fields]).min(0).values
+            hi = torch.stack([m.hi for m in f.fields]).max(0).values
+            tr = self.cfg.field.truncation
+            mask_fn = (lambda p: seen_mask(p, self.keyframes, tr)) if self.cfg.mesh.visibility else None
+            mesh = extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, voxel or self.cfg.mesh.voxel, mask_fn)
+        self.submaps.release()
+        return mesh

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 
 from .config import LossConfig, RenderConfig, TrackingConfig
-from .geometry import apply_delta
+from .geometry import apply_delta, invert, orthonormalize
 from .losses import rendering_loss
 from .render import pixel_dirs, render_rays, rays_world
 
@@ -27,7 +27,8 @@ def predict_pose(poses: list[torch.Tensor], const_velocity: bool = True) -> torc
     """Constant-velocity prediction from the last two poses (or the last one)."""
     if len(poses) < 2 or not const_velocity:
         return poses[-1].clone()
-    return poses[-1] @ (torch.linalg.inv(poses[-2]) @ poses[-1])
+    a, b = poses[-2].double(), poses[-1].double()
+    return orthonormalize(b @ (invert(a) @ b)).to(poses[-1].dtype)
 
 
 def sample_pixels(depth: torch.Tensor, n: int, border: int, generator: torch.Generator):
@@ -59,10 +60,16 @@ class Tracker:
         frac = float((inner > 0).float().mean()) if inner.numel() else 0.0
         if frac < cfg.min_valid_fraction:
             return TrackResult(T_init, float("nan"), True, f"only {frac:.1%} valid depth pixels")
-        uv = sample_pixels(depth, cfg.pixels, cfg.border, self.gen)
+        uv = sample_pixels(depth, 4 * cfg.pixels, cfg.border, self.gen)
         ys, xs = uv[:, 1].long(), uv[:, 0].long()
-        obs_c, obs_d = rgb[ys, xs], depth[ys, xs]
         dirs = pixel_dirs(uv, self.K)
+        o0, d0 = rays_world(T_init, dirs)
+        known = field.is_seen(o0 + depth[ys, xs][:, None] * d0)   # rays that end in mapped space
+        if float(known.float().mean()) < cfg.min_known_fraction:
+            return TrackResult(T_init, float("nan"), True, f"only {float(known.float().mean()):.1%} of the view is mapped")
+        keep = torch.nonzero(known)[:, 0][:cfg.pixels]
+        uv, ys, xs, dirs = uv[keep], ys[keep], xs[keep], dirs[keep]
+        obs_c, obs_d = rgb[ys, xs], depth[ys, xs]
         rot = torch.zeros(3, device=depth.device, requires_grad=True)
         trans = torch.zeros(3, device=depth.device, requires_grad=True)
         opt = torch.optim.Adam([{"params": [rot], "lr": cfg.lr_rot}, {"params": [trans], "lr": cfg.lr_trans}])
@@ -93,4 +100,9 @@ class Tracker:
         loss_val = float(best_loss)
         if not torch.isfinite(best_loss):
             return TrackResult(T_init, loss_val, True, "non-finite tracking loss")
+        step_t = float(best_delta[3:].norm())
+        step_r = float(best_delta[:3].norm())
+        if step_t > cfg.max_step_trans or step_r > cfg.max_step_rot:
+            return TrackResult(T_init, loss_val, True,
+                               f"pose jumped {step_t:.2f} m / {step_r:.2f} rad from the prediction")
         return TrackResult(apply_delta(T_init, best_delta), loss_val)

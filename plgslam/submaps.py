@@ -1,0 +1,139 @@
+"""Progressive local submaps (PLGSLAM Sec. 3.1) and their inverse-distance-weighted fusion.
+
+Each submap is a :class:`TriplaneField` over its own box: a core cube of edge ``size``
+centred on the camera position at its creation, extended by ``margin`` on every side, so
+neighbouring submaps overlap. When the tracked camera leaves the active core (by more than
+``hysteresis``), the active submap is frozen (moved to host memory, no optimiser state) and
+a submap whose core contains the camera is re-activated, or a new one is allocated.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .config import FieldConfig, SubmapConfig
+from .field import TriplaneField
+
+
+@dataclass
+class Submap:
+    field: TriplaneField
+    centre: torch.Tensor       #: (3,) core centre (CPU, float64)
+    half: float                #: half edge of the core
+
+    def core_contains(self, p: torch.Tensor, slack: float = 0.0) -> bool:
+        return bool(((p.cpu().double() - self.centre).abs() <= self.half + slack).all())
+
+
+class FusedField(torch.nn.Module):
+    """Several submaps seen as one field: at each point the SDF and colour of every submap
+    whose box contains it, blended with weights 1 / |x - centre|^p (PLGSLAM's IDW fusion).
+    Exposes the interface of :class:`TriplaneField` that rendering and meshing use."""
+
+    def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0):
+        super().__init__()
+        self.fields = torch.nn.ModuleList(fields)
+        self.register_buffer("centres", torch.stack([c.float() for c in centres]))
+        self.power = power
+        self.backend = fields[0].backend
+
+    @property
+    def beta(self):
+        return self.fields[0].beta
+
+    @property
+    def features(self):
+        return self.fields[0].features
+
+    def _weights(self, x):
+        d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
+        inside = torch.stack([f.contains(x) for f in self.fields], -1)        # (N, S)
+        w = torch.where(inside, d.pow(-self.power), torch.zeros_like(d))
+        total = w.sum(-1, keepdim=True)
+        return w / total.clamp_min(1e-12), total[:, 0] > 0
+
+    def forward(self, x):
+        if len(self.fields) == 1:
+            return self.fields[0](x)
+        w, any_in = self._weights(x)
+        outs = [f(x) for f in self.fields]
+        sdf = sum(w[:, i] * s for i, (s, _) in enumerate(outs))
+        rgb = sum(w[:, i:i + 1] * c for i, (_, c) in enumerate(outs))
+        return torch.where(any_in, sdf, torch.ones_like(sdf)), rgb
+
+    def sdf(self, x):
+        return self.forward(x)[0]
+
+    def contains(self, x):
+        return torch.stack([f.contains(x) for f in self.fields], -1).any(-1)
+
+
+class SubmapManager:
+    """The list of submaps, which one is active, and the switching rule."""
+
+    def __init__(self, cfg: SubmapConfig, field_cfg: FieldConfig, backend: str, device, generator=None):
+        self.cfg, self.field_cfg, self.backend = cfg, field_cfg, backend
+        self.device = torch.device(device)
+        self.gen = generator
+        self.submaps: list[Submap] = []
+        self.active = -1
+
+    def __len__(self) -> int:
+        return len(self.submaps)
+
+    @property
+    def field(self) -> TriplaneField:
+        return self.submaps[self.active].field
+
+    def allocate(self, position: torch.Tensor) -> int:
+        """A new submap centred at ``position`` (3,); returns its index (now active)."""
+        c = position.detach().cpu().double()
+        half = self.cfg.size / 2
+        ext = half + self.cfg.margin
+        f = TriplaneField(c - ext, c + ext, self.field_cfg, self.backend, generator=self.gen)
+        self.submaps.append(Submap(f.to(self.device), c, half))
+        self._activate(len(self.submaps) - 1)
+        return self.active
+
+    def _activate(self, i: int):
+        if self.active >= 0 and self.active != i:
+            self.submaps[self.active].field.to("cpu")          # frozen: off the device
+        self.active = i
+        self.submaps[i].field.to(self.device)
+
+    def update(self, position: torch.Tensor) -> str | None:
+        """Apply the switching rule for camera ``position``. Returns None (no change),
+        'reactivated' or 'allocated'."""
+        if self.submaps[self.active].core_contains(position, self.cfg.hysteresis):
+            return None
+        for i, s in enumerate(self.submaps):
+            if i != self.active and s.core_contains(position):
+                self._activate(i)
+                return "reactivated"
+        self.allocate(position)
+        return "allocated"
+
+    def covering(self, points: torch.Tensor) -> list[int]:
+        """Indices of submaps whose field box contains any of ``points`` (M, 3)."""
+        out = []
+        for i, s in enumerate(self.submaps):
+            lo, hi = s.field.lo.to(points.device), s.field.hi.to(points.device)
+            if bool(((points >= lo) & (points <= hi)).all(-1).any()):
+                out.append(i)
+        return out
+
+    def fused(self, ids: list[int] | None = None) -> FusedField:
+        """A :class:`FusedField` over submaps ``ids`` (default: all), moved to the device."""
+        ids = list(range(len(self.submaps))) if ids is None else ids
+        for i in ids:
+            self.submaps[i].field.to(self.device)
+        return FusedField([self.submaps[i].field for i in ids], [self.submaps[i].centre for i in ids],
+                          self.cfg.idw_power)
+
+    def release(self, keep: list[int] | None = None):
+        """Move every submap except the active one (and ``keep``) back to host memory."""
+        keep = set(keep or ()) | {self.active}
+        for i, s in enumerate(self.submaps):
+            if i not in keep:
+                s.field.to("cpu")

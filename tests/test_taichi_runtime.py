@@ -1,5 +1,6 @@
 """Taichi-specific behaviour: lazy quiet init, arch rules, default_fp independence, the
 launcher's fast path and re-binding, and the CUDA kernel variant run on the CPU."""
+import os
 import subprocess
 import sys
 
@@ -16,7 +17,9 @@ from plgslam.kernels.reference.triplane import triplane_sample as ref_sample  # 
 
 
 def _run(code: str) -> str:
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    # pinned to the CPU arch: on a GPU machine Taichi would otherwise start on CUDA
+    env = dict(os.environ, PLGSLAM_TAICHI_ARCH="cpu")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     return out.stdout
 
@@ -31,7 +34,7 @@ def test_lazy_quiet_init_and_reinit_rebinds():
         "from plgslam.kernels.taichi import _runtime as rt; print('arch', rt._State.arch)\n"
         "import taichi as ti; ti.init(arch=ti.cpu)  # someone resets Taichi: launchers must re-bind\n"
         "b = ops.triplane_sample(p, f, L, backend='taichi'); c = ops.triplane_sample(p, f, L, backend='taichi')\n"
-        "print('same', torch.equal(a, b) and torch.equal(a, c))\n")
+        "print('same', torch.allclose(a, b, atol=1e-6) and torch.equal(b, c))  # user init: fast math on\n")
     lines = out.split("\n")
     assert "prog True" in lines and "same True" in lines
     assert out.find("[Taichi]") > out.index("arch cpu"), out  # silent until the user's own ti.init

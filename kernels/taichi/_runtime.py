@@ -72,7 +72,7 @@ def init(arch: str) -> None:
     if impl.get_runtime().prog is not None:
         _adopt()
         return
-    kwargs = {"enable_fallback": False}
+    kwargs = {"enable_fallback": False, "fast_math": False}   # fast math broke fp32 parity on CUDA
     if "TI_LOG_LEVEL" not in os.environ:
         kwargs["log_level"] = "warn"
     with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints "[Taichi] Starting on arch=..."

@@ -31,7 +31,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--direct", action="store_true",
                    help="call the backend bindings directly, without plgslam.ops' input checks (GPU syncs)")
     p.add_argument("--wait-quiet", type=float, default=0, metavar="S",
-                   help="first wait up to S seconds for the CPU to be idle (shared machines)")
+                   help="wait up to S seconds for an idle CPU before each measurement (shared machines)")
+    p.add_argument("--retries", type=int, default=None, metavar="N",
+                   help="re-measure up to N times while other processes used > 10%% of the cores "
+                        "(default 2 on CPU, 0 on CUDA)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--table", metavar="JSON", help="only print the tables of an earlier results file")
     p.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # tests: tiny sizes
@@ -48,6 +51,8 @@ def settings(args) -> H.Settings:
         s.budget_s, s.min_reps, s.max_reps, s.warmup = 1.0, 20, 2000, 5
     else:
         s.budget_s, s.min_reps, s.max_reps, s.warmup = 1.5, 5, 200, 1
+    s.retries = (0 if s.cuda or s.tiny else 2) if args.retries is None else args.retries
+    s.quiet_wait = args.wait_quiet
     if args.budget is not None:
         s.budget_s = args.budget
     return s
@@ -89,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     s = settings(args)
-    if args.wait_quiet:
+    if args.wait_quiet:  # then again before each measurement
         H.wait_quiet(args.wait_quiet)
     info = H.machine(s.device)
     s.bandwidth = H.measure_bandwidth(s.device, 16 if s.tiny else 256)
@@ -108,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {"schema": H.SCHEMA, "machine": info,
               "settings": {"device": str(s.device), "quick": s.quick, "tiny": s.tiny, "budget_s": s.budget_s,
                            "min_reps": s.min_reps, "max_reps": s.max_reps, "warmup": s.warmup,
-                           "n_sets": s.n_sets, "compile": s.compile, "direct": s.direct, "ops": ops, "impls": list(s.impls)},
+                           "n_sets": s.n_sets, "compile": s.compile, "direct": s.direct,
+                           "retries": s.retries, "quiet_wait": s.quiet_wait, "busy_max": s.busy_max, "ops": ops, "impls": list(s.impls)},
               "rows": rows, "targets": H.targets(rows, s.device.type)}
     print_tables(result)
     out = args.out or os.path.join(H.ROOT, "benchmarks", "results",

@@ -8,7 +8,8 @@ the timings into rows (dicts, the JSON schema below):
     {"op", "case", "impl", "status": "ok" | "n/a" | "error", "reason",
      "params": {...}, "first_call_ms", "median_ms", "p25_ms", "p75_ms", "iqr_ms", "reps",
      "speedup" (vs torch-eslam), "max_rel_err" (vs torch-ref), "min_bytes", "flops",
-     "floor_ms", "floor_fraction"}
+     "floor_ms", "floor_fraction", "others_busy" (share of the cores other processes used
+     while timing), "tries"}
 
 Timing: the first call (JIT / compile / cache load included) is timed on its own; then
 ``warmup`` untimed calls (at least one per remaining input set); then repetitions until ``budget_s`` is spent (at least
@@ -37,6 +38,7 @@ BASELINE, REFERENCE = "torch-eslam", "torch-ref"
 IMPLS = (BASELINE, REFERENCE, "torch-compile", "warp", "taichi")
 #: nominal peak memory bandwidth (bytes/s) by card name fragment, for the roofline floor
 NOMINAL_BANDWIDTH = {"H100": 3.35e12, "H200": 4.8e12}
+SLOW_S = 1.0  # seconds: a CPU call this slow gets fewer warm-ups and repetitions
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -57,6 +59,9 @@ class Settings:
     impls: tuple = IMPLS
     tiny: bool = False             # tests: tiny sizes only
     direct: bool = False           # call the bindings, skipping plgslam.ops' input checks
+    quiet_wait: float = 0.0        # before each measurement wait up to this for an idle CPU
+    retries: int = 0               # re-measure while other processes kept > busy_max of the cores
+    busy_max: float = 0.1
     extras: dict = field(default_factory=dict)
 
     @property
@@ -116,9 +121,11 @@ def _sync(device: torch.device):
         torch.cuda.synchronize(device)
 
 
-def measure(fn, inputs: list, s: Settings, on_first=None) -> dict:
+def measure(fn, inputs: list, s: Settings, on_first=None, every_set: bool = False) -> dict:
     """Time ``fn(inputs[i])``, rotating i; see the module docstring. Times in ms.
-    ``on_first(result)`` sees the first call's result (after its timing)."""
+    ``on_first(result)`` sees the first call's result (after its timing); ``every_set``
+    warms up on every input set (torch.compile may recompile for each). On the CPU a
+    call slower than ``SLOW_S`` gets 1 warm-up and 3 repetitions at least."""
     dev = s.device
     _sync(dev)
     t0 = time.perf_counter()
@@ -128,14 +135,18 @@ def measure(fn, inputs: list, s: Settings, on_first=None) -> dict:
     if on_first is not None:
         on_first(out)
     del out
-    for i in range(max(s.warmup, len(inputs) - 1)):  # every set seen once (torch.compile recompiles)
+    slow = not s.cuda and first > SLOW_S * 1e3
+    warm = 1 if slow else s.warmup
+    for i in range(max(warm, len(inputs) - 1) if every_set else warm):
         fn(inputs[(i + 1) % len(inputs)])
     _sync(dev)
+    load0 = _load_snapshot()
     times, k, start = [], 0, time.perf_counter()
-    while k < s.min_reps or (k < s.max_reps and time.perf_counter() - start < s.budget_s):
+    min_reps = min(s.min_reps, 3) if slow else s.min_reps
+    while k < min_reps or (k < s.max_reps and time.perf_counter() - start < s.budget_s):
         if s.cuda:  # a batch of event pairs between host syncs
             ev = []
-            for _ in range(min(10, s.max_reps - k) if k >= s.min_reps else s.min_reps):
+            for _ in range(min(10, s.max_reps - k) if k >= min_reps else min_reps):
                 a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
                 a.record()
                 fn(inputs[k % len(inputs)])
@@ -151,7 +162,27 @@ def measure(fn, inputs: list, s: Settings, on_first=None) -> dict:
             k += 1
     q = statistics.quantiles(times, n=4, method="inclusive") if len(times) > 1 else [times[0]] * 3
     return {"first_call_ms": first, "median_ms": statistics.median(times), "p25_ms": q[0],
-            "p75_ms": q[2], "iqr_ms": q[2] - q[0], "reps": len(times)}
+            "p75_ms": q[2], "iqr_ms": q[2] - q[0], "reps": len(times), "others_busy": _others_busy(load0)}
+
+
+def _load_snapshot():
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        t = os.times()
+        return time.perf_counter(), sum(v), v[3] + v[4], t.user + t.system
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _others_busy(s0) -> float | None:
+    """Fraction of all cores that OTHER processes kept busy since snapshot ``s0``."""
+    s1 = _load_snapshot()
+    if s0 is None or s1 is None or s1[1] <= s0[1]:
+        return None
+    hz = os.sysconf("SC_CLK_TCK")
+    busy = ((s1[1] - s0[1]) - (s1[2] - s0[2])) / hz - (s1[3] - s0[3])
+    return max(0.0, busy) / ((s1[1] - s0[1]) / hz)
 
 
 def max_rel_err(a, b) -> float:
@@ -192,6 +223,8 @@ def run_case(op: str, case: str, params: dict, impls: dict, inputs: list, s: Set
         row = {"op": op, "case": case, "impl": name, "status": "ok", "reason": None, "params": params,
                "min_bytes": min_bytes, "flops": flops, "speedup": None, "max_rel_err": None, "floor_ms": None, "floor_fraction": None}
         fn = impls[name]
+        if name == "torch-compile" and not s.cuda and not s.tiny and not is_target_case(case):
+            fn = "skipped on CPU outside the tracking/mapping cases (Inductor compiles for minutes on 2 cores)"
         if isinstance(fn, str):
             row.update(status="n/a", reason=fn)
         else:
@@ -204,7 +237,18 @@ def run_case(op: str, case: str, params: dict, impls: dict, inputs: list, s: Set
                     row["max_rel_err"] = max_rel_err(res, ref_out)
 
             try:
-                row.update(measure(fn, inputs, s, on_first=check))
+                for attempt in range(1 + s.retries):
+                    if s.quiet_wait:
+                        wait_quiet(s.quiet_wait)
+                    t_try = time.perf_counter()
+                    m = measure(fn, inputs, s, on_first=check if attempt == 0 else None,
+                                every_set=name == "torch-compile")
+                    if attempt:
+                        m["first_call_ms"] = row["first_call_ms"]  # only the first try had a first call
+                    if attempt == 0 or (m["others_busy"] or 0) < (row["others_busy"] or 0):
+                        row.update(m, tries=attempt + 1)
+                    if m["others_busy"] is None or m["others_busy"] <= s.busy_max or time.perf_counter() - t_try > 20:
+                        break  # quiet enough, or too slow to retry
             except Exception as e:  # noqa: BLE001  (report, keep going)
                 reason = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"
                 row.update(status="n/a" if name == "torch-compile" else "error", reason=reason[:300])
@@ -222,7 +266,8 @@ def run_case(op: str, case: str, params: dict, impls: dict, inputs: list, s: Set
 
 def _progress(r: dict):
     if r["status"] == "ok":
-        msg = f"{r['median_ms']:.3f} ms (first {r['first_call_ms']:.0f} ms, {r['reps']} reps)"
+        busy = "" if r.get("others_busy") is None else f", others {100 * r['others_busy']:.0f}%"
+        msg = f"{r['median_ms']:.3f} ms (first {r['first_call_ms']:.0f} ms, {r['reps']} reps, try {r['tries']}{busy})"
     else:
         msg = f"{r['status']}: {r['reason']}"
     print(f"  {r['op']:<10} {r['case']:<22} {r['impl']:<14} {msg}", file=sys.stderr, flush=True)
@@ -331,17 +376,18 @@ def _fmt(v, spec):
 def table(rows: list[dict]) -> str:
     """Markdown table of the rows (one line per implementation and case)."""
     head = ("| op | case | impl | median ms | IQR ms | first call ms | speedup vs eslam "
-            "| % of floor | rel err vs ref |\n|---|---|---|---:|---:|---:|---:|---:|---:|")
+            "| % of floor | rel err vs ref | others busy |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
     lines = [head]
     for r in rows:
         if r["status"] != "ok":
-            lines.append(f"| {r['op']} | {r['case']} | {r['impl']} | {r['status']} | | | | | {r['reason'] or ''} |")
+            lines.append(f"| {r['op']} | {r['case']} | {r['impl']} | {r['status']} | | | | | {r['reason'] or ''} | |")
             continue
         frac = r.get("floor_fraction")
         lines.append(
             f"| {r['op']} | {r['case']} | {r['impl']} | {r['median_ms']:.3f} | {r['iqr_ms']:.3f} "
             f"| {r['first_call_ms']:.0f} | {_fmt(r['speedup'], '.2f')}{'x' if r['speedup'] else ''} "
-            f"| {_fmt(None if frac is None else 100 * frac, '.1f')} | {_fmt(r['max_rel_err'], '.0e')} |")
+            f"| {_fmt(None if frac is None else 100 * frac, '.1f')} | {_fmt(r['max_rel_err'], '.0e')} "
+            f"| {_fmt(None if r.get('others_busy') is None else 100 * r['others_busy'], '.0f')}% |")
     return "\n".join(lines)
 
 
@@ -402,14 +448,16 @@ TARGETS = {"cuda": {"triplane": 8.0, "composite": 5.0, "smoothness": 3.0, "raysa
 TARGET_CASES = ("tracking", "mapping", "region 32", "whole planes")
 
 
+def is_target_case(case: str) -> bool:
+    return case.startswith(TARGET_CASES) and "@" not in case
+
+
 def targets(rows: list[dict], device_type: str) -> list[dict]:
     """Per op, target case and kernel backend: speedup vs torch-eslam, target, met or not."""
     out = []
     for r in rows:
         t = TARGETS.get(device_type, {}).get(r["op"])
-        if t is None or r["impl"] not in ("warp", "taichi") or "@" in r["case"]:
-            continue
-        if not r["case"].startswith(TARGET_CASES):
+        if t is None or r["impl"] not in ("warp", "taichi") or not is_target_case(r["case"]):
             continue
         sp = r.get("speedup")
         out.append({"op": r["op"], "case": r["case"], "impl": r["impl"], "target": t, "speedup": sp,

@@ -14,7 +14,7 @@ from benchmarks import harness as H  # noqa: E402
 
 ROW_KEYS = {"op", "case", "impl", "status", "reason", "params", "first_call_ms", "median_ms", "p25_ms",
             "p75_ms", "iqr_ms", "reps", "speedup", "max_rel_err", "min_bytes", "flops", "floor_ms",
-            "floor_fraction"}
+            "floor_fraction", "others_busy", "tries"}
 MACHINE_KEYS = {"device", "cpu", "card", "torch_threads", "loadavg_start", "loadavg_end", "cpu_busy_start", "python", "torch",
                 "warp", "taichi", "date", "git_commit", "measured_bandwidth_gbs"}
 

@@ -105,26 +105,31 @@ def main(argv: list[str] | None = None) -> int:
     print(f"benchmarks on {info['card'] or info['cpu']} ({info['torch_threads']} torch threads, "
           f"load {info['loadavg_start']}), torch {info['torch']}, warp {info['warp']}, taichi {info['taichi']}",
           file=sys.stderr, flush=True)
+    out = args.out or os.path.join(H.ROOT, "benchmarks", "results",
+                                   f"{args.device}{'-tiny' if s.tiny else '-quick' if s.quick else ''}.json")
     rows = []
-    for op in ops:
+    for i, op in enumerate(ops):
         rows += importlib.import_module(f"benchmarks.bench_{op}").run(s)
-    info["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    info["cpu_busy_end"] = H.cpu_busy()
-    result = {"schema": H.SCHEMA, "machine": info,
+        result = _result(info, s, ops, rows, complete=i == len(ops) - 1)
+        if out != "-":  # after every op, so a cut-off run leaves its rows
+            os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+            with open(out, "w") as f:
+                json.dump(result, f, indent=1, default=str)
+    print_tables(result)
+    if out != "-":
+        print(f"wrote {out}", file=sys.stderr)
+    return 1 if any(r["status"] == "error" for r in rows) else 0
+
+
+def _result(info: dict, s: H.Settings, ops: list, rows: list, complete: bool) -> dict:
+    info = dict(info, loadavg_end=list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+                cpu_busy_end=H.cpu_busy(0.2))
+    return {"schema": H.SCHEMA, "machine": info,
               "settings": {"device": str(s.device), "quick": s.quick, "tiny": s.tiny, "budget_s": s.budget_s,
                            "min_reps": s.min_reps, "max_reps": s.max_reps, "warmup": s.warmup,
                            "n_sets": s.n_sets, "compile": s.compile, "direct": s.direct,
                            "retries": s.retries, "quiet_wait": s.quiet_wait, "busy_max": s.busy_max, "ops": ops, "impls": list(s.impls)},
-              "rows": rows, "targets": H.targets(rows, s.device.type)}
-    print_tables(result)
-    out = args.out or os.path.join(H.ROOT, "benchmarks", "results",
-                                   f"{args.device}{'-tiny' if s.tiny else '-quick' if s.quick else ''}.json")
-    if out != "-":
-        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-        with open(out, "w") as f:
-            json.dump(result, f, indent=1, default=str)
-        print(f"wrote {out}", file=sys.stderr)
-    return 1 if any(r["status"] == "error" for r in rows) else 0
+              "complete": complete, "rows": rows, "targets": H.targets(rows, s.device.type)}
 
 
 if __name__ == "__main__":

@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="re-measure up to N times while other processes used > 10%% of the cores "
                         "(default 2 on CPU, 0 on CUDA)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--table", metavar="JSON", help="only print the tables of an earlier results file")
+    p.add_argument("--table", metavar="JSON", nargs="+",
+                   help="only print the tables of earlier results files (rows of several files are joined)")
     p.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # tests: tiny sizes
     return p
 
@@ -79,8 +80,15 @@ def print_tables(res: dict):
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.table:
-        with open(args.table) as f:
-            res = json.load(f)
+        res = None
+        for path in args.table:
+            with open(path) as f:
+                r = json.load(f)
+            if res is None:
+                res = r
+            else:
+                res["rows"] += r["rows"]
+                res["targets"] = res.get("targets", []) + r.get("targets", [])
         print_tables(res)
         return 0
     ops = [o for o in args.ops.split(",") if o]

@@ -20,8 +20,13 @@ def _run(args) -> int:
         opts["stride"] = args.stride
     if args.data == "demo":
         opts.update(n_frames=args.demo_frames)
-    run_to_folder(args.data, args.out, args.config, args.set, quiet=args.quiet,
-                  max_frames=args.frames, dataset_options=opts)
+    try:
+        run_to_folder(args.data, args.out, args.config, args.set, quiet=args.quiet, max_frames=args.frames,
+                      dataset_options=opts, checkpoint_every=args.checkpoint_every, resume=args.resume)
+    except KeyboardInterrupt:
+        print(f"plgslam run: interrupted; continue with: plgslam run {args.data} --out {args.out} --resume",
+              file=sys.stderr)
+        return 130
     return 0
 
 
@@ -55,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--stride", type=int, help="use every n-th frame")
     r.add_argument("--demo-frames", type=int, default=100, help="length of the synthetic demo sequence")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.add_argument("--checkpoint-every", type=int, default=25, metavar="N", help="checkpoint every N frames (0: never)")
+    r.add_argument("--resume", action="store_true", help="continue the stopped run in --out from its checkpoint")
     r.set_defaults(fn=_run)
     e = sub.add_parser("eval", help="print the metrics of a finished run folder")
     e.add_argument("run", help="run folder")

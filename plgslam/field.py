@@ -140,6 +140,16 @@ class TriplaneField(nn.Module):
         inside = self.contains(x)
         return torch.where(inside, sdf, torch.ones_like(sdf)), rgb
 
+    @classmethod
+    def from_state(cls, cells, state: dict, cfg: FieldConfig, backend: str = "auto") -> "TriplaneField":
+        """Rebuild a field saved with ``state_dict()`` whose integer box is ``cells``."""
+        f = cls(state["enc_lo"].double(), state["enc_hi"].double(), cfg, backend)   # the creation box
+        f._set_box(cells)                                                          # the grown box
+        f.features = nn.Parameter(torch.zeros_like(state["features"]))
+        f.seen = torch.zeros_like(state["seen"])
+        f.load_state_dict(state)
+        return f
+
     @torch.no_grad()
     def grow(self, lo, hi) -> bool:
         """Enlarge the box to cover [lo, hi]; old features are copied texel for texel (the

@@ -40,8 +40,9 @@ class Mapper:
 
     def _optimizer_for(self, field, scale: float = 1.0):
         key = (id(field), id(field.features), scale)
-        if key not in self.optimizers:          # new field or grown planes: fresh state
-            self.optimizers = {k: v for k, v in self.optimizers.items() if k[0] != id(field)}
+        if key not in self.optimizers:          # new field, new scale or grown planes: fresh state
+            self.optimizers = {k: v for k, v in self.optimizers.items()
+                               if k[0] != id(field) or k[1] == id(field.features)}
             opt = map_optimizer(field, self.cfg)
             for g in opt.param_groups:
                 g["lr"] *= scale

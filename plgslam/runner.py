@@ -71,31 +71,64 @@ def write_outputs(out: pathlib.Path, result, metrics: dict) -> None:
         ev.plot_trajectory(out / "trajectory.png", result.poses, None, None)
 
 
+CHECKPOINT = "checkpoint.pt"
+
+
 def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=None, quiet: bool = False,
-                  max_frames: int | None = None, dataset_options: dict | None = None) -> dict:
-    """Run SLAM on ``data`` (a dataset folder, 'demo', or an RGBDDataset) and write ``out``."""
+                  max_frames: int | None = None, dataset_options: dict | None = None,
+                  checkpoint_every: int = 25, resume: bool = False) -> dict:
+    """Run SLAM on ``data`` (a dataset folder, 'demo', or an RGBDDataset) and write ``out``.
+
+    A checkpoint is written every ``checkpoint_every`` frames, on Ctrl-C and on an error, so
+    a stopped run loses at most that many frames; ``resume=True`` continues the run in ``out``
+    (``data`` and the config then come from the run folder)."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = _logger(out, quiet)
-    cfg = config if isinstance(config, SLAMConfig) else load_config(config, overrides)
-    if isinstance(config, SLAMConfig) and overrides:
-        cfg = load_config(None, overrides, base=config)
+    meta_path = out / "run.json"
+    if resume:
+        if not (out / CHECKPOINT).is_file() or not meta_path.is_file():
+            raise FileNotFoundError(f"{out} holds no checkpoint to resume ({CHECKPOINT} and run.json)")
+        meta = json.loads(meta_path.read_text())
+        data, dataset_options, max_frames = meta["data"], meta["dataset_options"], meta["max_frames"]
+        slam = SLAM.load(out / CHECKPOINT, overrides)
+        cfg = slam.cfg
+        log.info(f"resuming {out} at frame {len(slam.refs)}")
+    else:
+        cfg = config if isinstance(config, SLAMConfig) else load_config(config, overrides)
+        if isinstance(config, SLAMConfig) and overrides:
+            cfg = load_config(None, overrides, base=config)
+        slam = SLAM(cfg)
+        if isinstance(data, (str, pathlib.Path)):
+            meta_path.write_text(json.dumps({"data": str(data), "dataset_options": dataset_options or {},
+                                             "max_frames": max_frames}))
     save_config(cfg, out / "config.yaml")
     dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     log.info(f"plgslam: {dataset!r}, {n} frames -> {out}")
-    slam = SLAM(cfg)
     log.info(f"device {slam.device}, backend {cfg.backend}")
-    t0 = time.perf_counter()
+    t0, start = time.perf_counter(), len(slam.refs)
 
     def progress(i, total, s):
+        if checkpoint_every and (i + 1) % checkpoint_every == 0:
+            s.save(out / CHECKPOINT)
         if quiet or (i + 1) % max(1, total // 20) and i + 1 != total:
             return
-        fps = (i + 1) / (time.perf_counter() - t0)
-        log.info(f"frame {i + 1}/{total}  {fps:.2f} frames/s  keyframes {len(s.keyframes)}"
-                 f"  failures {len(s.failures)}")
+        fps = (i + 1 - start) / (time.perf_counter() - t0)
+        log.info(f"frame {i + 1}/{total}  {fps:.2f} frames/s  submap {s.submaps.active}  keyframes "
+                 f"{len(s.keyframes)}  failures {len(s.failures)}")
 
-    result = slam.run(dataset, max_frames=n, progress=progress)
+    try:
+        result = slam.run(dataset, max_frames=n, progress=progress)
+    except KeyboardInterrupt:
+        slam.save(out / CHECKPOINT)
+        log.info(f"interrupted at frame {len(slam.refs)}; checkpoint saved, continue with --resume")
+        raise
+    except Exception as e:
+        slam.save(out / CHECKPOINT)
+        log.error(f"stopped at frame {len(slam.refs)}: {e}; checkpoint saved, continue with --resume")
+        raise
+    slam.save(out / CHECKPOINT)
     log.info(f"tracked {n} frames in {time.perf_counter() - t0:.1f} s; evaluating")
     metrics = evaluate(result, dataset, slam)
     write_outputs(out, result, metrics)

@@ -271,3 +271,77 @@ class SLAM:
             mesh = extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, voxel or self.cfg.mesh.voxel, mask_fn)
         self.submaps.release()
         return mesh
+
+    # ---- checkpoints -----------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything needed to continue the run exactly (CPU tensors, numpy, plain Python)."""
+        from .config import to_dict
+        cpu = lambda t: t.detach().cpu()  # noqa: E731
+        active = self.field
+        optim = []
+        if active is not None:
+            optim = [(k[2], opt.state_dict()) for k, opt in self.mapper.optimizers.items() if k[0] == id(active)]
+        return {
+            "version": 1, "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
+            "submaps": [{"cells": s.field.cells, "centre": s.centre, "half": s.half,
+                         "state": {k: cpu(v) for k, v in s.field.state_dict().items()}} for s in self.submaps.submaps],
+            "active": self.submaps.active,
+            "keyframes": [(k.frame, cpu(k.rgb), cpu(k.depth_mm), k.submap) for k in self.keyframes.frames]
+            if self.keyframes else [],
+            "kf_poses": cpu(self.keyframes.poses) if self.keyframes else None,
+            "refs": [(k, cpu(rel)) for k, rel in self.refs], "timestamps": list(self.timestamps),
+            "failures": list(self.failures), "max_depth": self.max_depth, "timings": dict(self.timings),
+            "events": list(self.events), "sift": self.sift, "matches": self.matches,
+            "kf_since_gba": self._kf_since_gba,
+            "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state(),
+                    "tracker": self.tracker.gen.get_state() if self.keyframes else None,
+                    "mapper": self.mapper.gen.get_state() if self.keyframes else None},
+            "steps": (self.tracker.step, self.mapper.step) if self.keyframes else (0, 0),
+            "optim": optim,
+        }
+
+    def save(self, path) -> None:
+        """Write a checkpoint atomically (a crash while saving keeps the previous one)."""
+        path = pathlib.Path(path)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path, overrides=None) -> "SLAM":
+        """A SLAM restored from :meth:`save`; ``overrides`` may change e.g. the device."""
+        from .config import SLAMConfig, merge
+        path = pathlib.Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint {path} does not exist")
+        try:
+            st = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001 - a truncated or foreign file
+            raise ValueError(f"checkpoint {path} cannot be read: {e}") from None
+        cfg = load_config(None, overrides, base=merge(SLAMConfig(), st["config"]))
+        slam = cls(cfg)
+        if st["intrinsics"] is None:
+            return slam
+        slam._setup(st["intrinsics"])
+        for sm in st["submaps"]:
+            f = TriplaneField.from_state(sm["cells"], sm["state"], cfg.field, cfg.backend)
+            slam.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
+        slam.submaps.active = st["active"]
+        for i, s in enumerate(slam.submaps.submaps):
+            s.field.to(slam.device if i == st["active"] else "cpu")
+        kfs = slam.keyframes
+        from .keyframes import Keyframe
+        kfs.frames = [Keyframe(fr, rgb.to(slam.device), d.to(slam.device), sub) for fr, rgb, d, sub in st["keyframes"]]
+        kfs.poses = st["kf_poses"].to(slam.device)
+        slam.refs = [(k, rel.to(slam.device)) for k, rel in st["refs"]]
+        slam.timestamps, slam.failures = st["timestamps"], st["failures"]
+        slam.max_depth, slam.timings, slam.events = st["max_depth"], st["timings"], st["events"]
+        slam.sift, slam.matches, slam._kf_since_gba = st["sift"], st["matches"], st["kf_since_gba"]
+        slam.gen.set_state(st["rng"]["slam"])
+        torch.set_rng_state(st["rng"]["torch"])
+        slam.tracker.gen.set_state(st["rng"]["tracker"])
+        slam.mapper.gen.set_state(st["rng"]["mapper"])
+        slam.tracker.step, slam.mapper.step = st["steps"]
+        for scale, sd in st["optim"]:
+            slam.mapper._optimizer_for(slam.field, scale).load_state_dict(sd)
+        return slam

@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer sizes and repetitions, no torch-compile rows")
     p.add_argument("--ops", default=",".join(OPS), help=f"comma-separated subset of {','.join(OPS)}")
     p.add_argument("--impls", default=",".join(H.IMPLS), help=f"comma-separated subset of {','.join(H.IMPLS)}")
+    p.add_argument("--cases", default="", help="comma-separated substrings: keep only the matching case names")
     p.add_argument("--out", help="results JSON path ('-' for none); default benchmarks/results/<device>[-quick].json")
     p.add_argument("--budget", type=float, help="seconds of timed repetitions per implementation and case")
     p.add_argument("--direct", action="store_true",
@@ -45,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
 def settings(args) -> H.Settings:
     dev = torch.device(args.device)
     s = H.Settings(device=dev, quick=args.quick or args.tiny, tiny=args.tiny,
-                   impls=tuple(i for i in args.impls.split(",") if i), direct=args.direct)
+                   impls=tuple(i for i in args.impls.split(",") if i), direct=args.direct,
+                   cases=tuple(c for c in args.cases.split(",") if c))
     if s.quick:
         s.budget_s, s.min_reps, s.max_reps, s.warmup, s.n_sets, s.compile = 0.2, 3, 50, 1, 2, False
     elif s.cuda:
@@ -136,7 +138,7 @@ def _result(info: dict, s: H.Settings, ops: list, rows: list, complete: bool) ->
               "settings": {"device": str(s.device), "quick": s.quick, "tiny": s.tiny, "budget_s": s.budget_s,
                            "min_reps": s.min_reps, "max_reps": s.max_reps, "warmup": s.warmup,
                            "n_sets": s.n_sets, "compile": s.compile, "direct": s.direct,
-                           "retries": s.retries, "quiet_wait": s.quiet_wait, "busy_max": s.busy_max, "ops": ops, "impls": list(s.impls)},
+                           "retries": s.retries, "quiet_wait": s.quiet_wait, "busy_max": s.busy_max, "ops": ops, "impls": list(s.impls), "cases": list(s.cases)},
               "complete": complete, "rows": rows, "targets": H.targets(rows, s.device.type)}
 
 

@@ -79,7 +79,7 @@ def impls(s: H.Settings) -> dict:
 
 def run(s: H.Settings) -> list[dict]:
     rows = []
-    for case, r, k in sizes(s):
+    for case, r, k in H.select(sizes(s), s):
         inputs = build_inputs(r, k, s.device, s.n_sets, s.seed)
         rows += H.run_case(OP, case, {"rays": r, "samples": k}, impls(s), inputs, s, min_bytes(r, k), flops(r, k),
                            compare=(H.BASELINE, "torch-compile", "warp", "taichi"))

@@ -81,7 +81,7 @@ def impls(s: H.Settings) -> dict:
 def run(s: H.Settings) -> list[dict]:
     rows = []
     k = N_STRAT + N_SURF
-    for case, r in sizes(s):
+    for case, r in H.select(sizes(s), s):
         inputs = build_inputs(r, s.device, s.n_sets, s.seed)
         rows += H.run_case(OP, case, {"rays": r, "samples": k, "stratified": N_STRAT, "surface": N_SURF},
                            impls(s), inputs, s, min_bytes(r, k), None, compare=("warp", "taichi"))

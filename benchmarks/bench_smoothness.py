@@ -87,7 +87,7 @@ def impls(layout, s: H.Settings) -> dict:
 
 def run(s: H.Settings) -> list[dict]:
     rows = []
-    for case, lname, side in sizes(s):
+    for case, lname, side in H.select(sizes(s), s):
         layout = LAYOUTS[lname]()
         inputs = build_inputs(layout, side, s.device, s.n_sets, s.seed)
 

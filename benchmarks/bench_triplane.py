@@ -85,7 +85,7 @@ def impls(layout, s: H.Settings) -> dict:
 
 def run(s: H.Settings) -> list[dict]:
     rows = []
-    for case, r, k, lname in sizes(s):
+    for case, r, k, lname in H.select(sizes(s), s):
         layout = LAYOUTS[lname]()
         n = r * k
         inputs = build_inputs(r, k, layout, s.device, s.n_sets, s.seed)

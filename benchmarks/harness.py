@@ -59,6 +59,7 @@ class Settings:
     impls: tuple = IMPLS
     tiny: bool = False             # tests: tiny sizes only
     direct: bool = False           # call the bindings, skipping plgslam.ops' input checks
+    cases: tuple = ()              # keep only cases whose name contains one of these
     quiet_wait: float = 0.0        # before each measurement wait up to this for an idle CPU
     retries: int = 0               # re-measure while other processes kept > busy_max of the cores
     busy_max: float = 0.1
@@ -67,6 +68,11 @@ class Settings:
     @property
     def cuda(self) -> bool:
         return self.device.type == "cuda"
+
+
+def select(sizes: list, s: Settings) -> list:
+    """The size tuples (case name first) that ``s.cases`` keeps (all when empty)."""
+    return [t for t in sizes if not s.cases or any(c in t[0] for c in s.cases)]
 
 
 # ----------------------------------------------------------------------------- inputs

@@ -1,0 +1,235 @@
+"""The SLAM system end to end on tiny synthetic sequences (CPU, torch backend, few iterations)."""
+import numpy as np
+import pytest
+import torch
+
+from plgslam import eval as ev
+from plgslam.config import load_config
+from plgslam.datasets import SyntheticScene
+from plgslam.slam import SLAM
+
+W, H = 40, 30
+#: a small, fast configuration: 8-channel planes at 0.24/0.12 m, few pixels and iterations
+FAST = ["device=cpu", "backend=torch", "tracking.pixels=200", "tracking.iters=5", "mapping.pixels=400",
+        "mapping.iters=5", "mapping.first_iters=20", "global_ba.iters=3", "submaps.init_iters=10",
+        "field.channels=8", "field.geo_voxels=[0.24,0.12]", "field.app_voxels=[0.24,0.12]",
+        "render.n_stratified=16", "mesh.voxel=0.1"]
+
+
+def _cfg(*extra):
+    return load_config(None, FAST + list(extra))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return SyntheticScene(width=W, height=H, n_frames=12)
+
+
+@pytest.fixture(scope="module")
+def run12(scene):
+    # 200 first-frame iterations: enough for the SDF to cross zero so that the mesh is not empty
+    # (measured: 100 iterations left it positive everywhere for 2 of 4 seeds, 200 gave 596-1475 faces)
+    slam = SLAM(_cfg("mapping.first_iters=200"))
+    return slam, slam.run(scene)
+
+
+def test_run_returns_finite_rigid_poses(run12, scene):
+    slam, res = run12
+    assert res.poses.shape == (12, 4, 4) and res.poses.dtype == np.float64
+    assert np.isfinite(res.poses).all()
+    np.testing.assert_allclose(res.poses[0], np.eye(4), atol=1e-6)          # world = first camera
+    R = res.poses[:, :3, :3]
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    np.testing.assert_allclose(res.poses[:, 3], np.broadcast_to([0, 0, 0, 1], (12, 4)), atol=0)
+    assert res.timestamps.shape == (12,)
+    np.testing.assert_allclose(res.timestamps, [scene[i].timestamp for i in range(12)])
+    assert res.gt_poses.shape == (12, 4, 4)
+    assert res.tracking_failures == [] and slam.failures == []
+    assert len(slam.keyframes) == 3                                           # frames 0, 4, 8
+    np.testing.assert_array_equal(slam.trajectory(), res.poses)
+
+
+def test_run_ate_bound(run12):
+    _, res = run12
+    a = ev.ate(res.poses, res.gt_poses)
+    # Measured rmse 1.1-2.0 cm (max 1.8-3.3 cm) over seeds 0-3 on this 28 cm path. A camera that
+    # never moves scores 8.8 cm here (computed below), so 4 cm is 2x the worst measured and half of that.
+    static = ev.ate(np.broadcast_to(np.eye(4), res.gt_poses.shape).copy(), res.gt_poses)["rmse_cm"]
+    assert static > 7.0
+    assert a["rmse_cm"] < 4.0 and a["rmse_cm"] < 0.5 * static, (a["rmse_cm"], static)
+    assert a["max_cm"] < 8.0
+
+
+def test_run_mesh_not_empty(run12):
+    slam, res = run12
+    mesh = res.mesh
+    assert len(mesh.faces) > 50 and len(mesh.vertices) > 0
+    assert np.isfinite(mesh.vertices).all()
+    assert mesh.visual.vertex_colors.shape == (len(mesh.vertices), 4)
+    f = slam.field
+    lo, hi = f.lo.numpy(), f.hi.numpy()
+    assert (mesh.vertices >= lo - 1e-4).all() and (mesh.vertices <= hi + 1e-4).all()
+
+
+def test_streaming_track_returns_poses(scene):
+    intr = scene.intrinsics
+    slam = SLAM(_cfg(), (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height))
+    assert slam.trajectory().shape == (0, 4, 4) and len(slam.mesh().faces) == 0 and slam.field is None
+    poses = []
+    for i in range(3):
+        f = scene[i]
+        T = slam.track(f.rgb, f.depth, timestamp=f.timestamp)
+        assert isinstance(T, np.ndarray) and T.shape == (4, 4) and T.dtype == np.float64
+        assert np.isfinite(T).all()
+        poses.append(T)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
+    assert slam.trajectory().shape == (3, 4, 4) and slam.field is not None
+    assert slam.timestamps == [scene[i].timestamp for i in range(3)]
+
+
+def test_track_needs_intrinsics(scene):
+    slam = SLAM(_cfg())
+    f = scene[0]
+    with pytest.raises(RuntimeError, match="intrinsics"):
+        slam.track(f.rgb, f.depth)
+    with pytest.raises(ValueError, match="intrinsics"):
+        SLAM(_cfg(), (1.0, 1.0, 0.5, 0.5, 2))
+
+
+@pytest.mark.parametrize("which, make, name", [
+    ("rgb", lambda f: f.rgb.astype(np.float32) / 255, "rgb"),                 # float colour
+    ("rgb", lambda f: f.rgb[:, :, :1], "rgb"),                                # one channel
+    ("rgb", lambda f: f.rgb[:-1], "rgb"),                                     # wrong height
+    ("rgb", lambda f: f.rgb.transpose(1, 0, 2), "rgb"),                       # transposed
+    ("depth", lambda f: f.depth[:, :-1], "depth"),                            # wrong width
+    ("depth", lambda f: f.depth[..., None], "depth"),                         # (H, W, 1)
+])
+def test_track_rejects_bad_input(scene, which, make, name):
+    slam = SLAM(_cfg(), scene.intrinsics)
+    f = scene[0]
+    rgb, depth = (make(f), f.depth) if which == "rgb" else (f.rgb, make(f))
+    with pytest.raises(ValueError, match=name):
+        slam.track(rgb, depth)
+    assert slam.trajectory().shape == (0, 4, 4)                               # nothing was processed
+
+
+@pytest.mark.xfail(strict=True, reason="slam.py _check_frame: integer depth (e.g. uint16 millimetres) is accepted "
+                                       "and used as metres (max_depth becomes ~4700 m); it should raise a "
+                                       "ValueError naming depth")
+def test_track_rejects_integer_depth(scene):
+    slam = SLAM(_cfg("mapping.first_iters=1"), scene.intrinsics)
+    f = scene[0]
+    with pytest.raises(ValueError, match="depth"):
+        slam.track(f.rgb, (f.depth * 1000).astype(np.uint16))
+
+
+def test_first_frame_without_depth_raises_single_map(scene):
+    slam = SLAM(_cfg("submaps.enabled=false"), scene.intrinsics)
+    f = scene[0]
+    with pytest.raises(ValueError, match="no valid depth"):
+        slam.track(f.rgb, np.zeros_like(f.depth))
+    with pytest.raises(ValueError, match="no valid depth"):
+        slam.track(f.rgb, np.full_like(f.depth, np.nan))                       # NaN is missing too
+    # the failed frame left no state behind: a good frame starts the run normally
+    T = slam.track(f.rgb, f.depth)
+    np.testing.assert_allclose(T, np.eye(4), atol=1e-6)
+    assert slam.trajectory().shape == (1, 4, 4)
+
+
+@pytest.mark.xfail(strict=True, reason="slam.py _start_map: with submaps enabled (the default) a first frame "
+                                       "without valid depth is accepted silently (a submap is allocated and "
+                                       "mapped on nothing); only the submaps.enabled=False path raises")
+def test_first_frame_without_depth_raises_default(scene):
+    slam = SLAM(_cfg("mapping.first_iters=1"), scene.intrinsics)
+    f = scene[0]
+    with pytest.raises(ValueError, match="no valid depth"):
+        slam.track(f.rgb, np.zeros_like(f.depth))
+
+
+def test_single_growing_map_path(scene):
+    slam = SLAM(_cfg("submaps.enabled=false"))
+    res = slam.run(scene, max_frames=6)
+    assert res.poses.shape == (6, 4, 4) and np.isfinite(res.poses).all()
+    assert len(slam.submaps) == 1 and slam.events == [(0, "allocated", 0)]
+    # the one map covers every frame's observed points (it grows with the scene)
+    f = slam.field
+    K = slam.K
+    for i in range(6):
+        d = torch.from_numpy(scene[i].depth)
+        ys, xs = torch.nonzero(d > 0, as_tuple=True)
+        pc = torch.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], torch.ones_like(d[ys, xs])], -1) \
+            * d[ys, xs][:, None]
+        T = torch.from_numpy(res.poses[i]).float()
+        pw = pc @ T[:3, :3].T + T[:3, 3]
+        assert f.contains(pw).float().mean() > 0.99
+    assert ev.ate(res.poses, res.gt_poses)["rmse_cm"] < 6.0    # measured 3.6 cm at 12 frames, first_iters=30
+
+
+def test_submap_switching_runs_global_ba(scene):
+    # a 5 cm core with 1 cm hysteresis: the camera (2.5 cm/frame) leaves it at frames 3 and 5
+    slam = SLAM(_cfg("submaps.size=0.05", "submaps.hysteresis=0.01", "submaps.margin=2.0"))
+    res = slam.run(scene, max_frames=6)
+    assert np.isfinite(res.poses).all()
+    allocated = [e for e in slam.events if e[1] == "allocated"]
+    assert len(allocated) >= 2 and len(slam.submaps) == len(allocated)
+    assert len({k.submap for k in slam.keyframes.frames}) >= 2
+    assert slam.timings["global_ba"] > 0                       # a switch with > 2 keyframes triggers global BA
+    # frozen submaps live on the host; the active one on the device (here both cpu)
+    assert all(s.field.features.device.type == "cpu" for s in slam.submaps.submaps)
+    assert len(res.mesh.vertices) == 0 or np.isfinite(res.mesh.vertices).all()
+
+
+def _short_run(seed, frames=5):
+    slam = SLAM(_cfg(f"seed={seed}", "mapping.first_iters=10"))
+    return slam.run(SyntheticScene(width=W, height=H, n_frames=frames)).poses
+
+
+@pytest.fixture
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_deterministic_on_cpu_one_thread(one_thread):
+    a, b = _short_run(3), _short_run(3)
+    np.testing.assert_array_equal(a, b)
+    assert np.abs(a[-1, :3, 3]).sum() > 0.01                   # it moved: the comparison is not vacuous
+    c = _short_run(4, frames=3)
+    assert not np.array_equal(a[:3], c)                        # the seed matters
+
+
+@pytest.mark.xfail(torch.get_num_threads() > 1, strict=True,
+                   reason="with >1 CPU thread, runs differ by ~1e-8: the torch reference triplane_sample "
+                          "(kernels/reference/triplane.py) gathers with features[base], whose backward "
+                          "(index_put_ accumulate) is non-deterministic on multi-threaded CPU; "
+                          "features.index_select(0, base) makes the runs identical")
+def test_deterministic_on_cpu_default_threads():
+    runs = [_short_run(3, frames=4) for _ in range(3)]
+    for r in runs[1:]:
+        np.testing.assert_array_equal(runs[0], r)
+
+
+@pytest.mark.xfail(strict=True, reason="config.py SLAMConfig.dtype is never read: dtype=float64 (or any string) "
+                                       "is accepted and silently ignored; it should be used or rejected")
+def test_dtype_option_is_used_or_rejected(scene):
+    try:
+        slam = SLAM(_cfg("dtype=float64", "mapping.first_iters=1"), scene.intrinsics)
+    except ValueError:
+        return
+    f = scene[0]
+    slam.track(f.rgb, f.depth)
+    assert slam.field.features.dtype == torch.float64
+
+
+def test_config_sources(tmp_path, scene):
+    p = tmp_path / "c.yaml"
+    p.write_text("tracking:\n  iters: 2\n")
+    s = SLAM(str(p), overrides=["seed=5"])
+    assert s.cfg.tracking.iters == 2 and s.cfg.seed == 5
+    s2 = SLAM(_cfg(), overrides=["tracking.iters=1"])
+    assert s2.cfg.tracking.iters == 1 and s2.cfg.mapping.first_iters == 20
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="no CUDA"):
+            SLAM(_cfg("device=cuda"))

@@ -1,0 +1,200 @@
+"""Progressive submaps: allocation, the switching rule with hysteresis, freezing, and IDW fusion."""
+import pytest
+import torch
+
+from plgslam.config import FieldConfig, SubmapConfig
+from plgslam.field import TriplaneField
+from plgslam.submaps import FusedField, SubmapManager
+
+from _common import seeded
+
+FCFG = FieldConfig(geo_voxels=(0.5, 0.25), app_voxels=(0.5, 0.25), channels=4, hidden=16, oneblob_bins=4)
+SCFG = SubmapConfig(size=2.0, margin=0.5, hysteresis=0.3)
+
+
+def _manager(**kw):
+    cfg = SubmapConfig(**{**SCFG.__dict__, **kw})
+    return SubmapManager(cfg, FCFG, "torch", "cpu", generator=seeded(0))
+
+
+def _record_moves(manager, log):
+    """Wrap every submap field's .to so the device it is sent to is recorded in ``log``."""
+    for i, s in enumerate(manager.submaps):
+        if getattr(s.field, "_wrapped", False):
+            continue
+        orig = s.field.to
+
+        def to(*args, _i=i, _orig=orig, **kw):
+            log.append((_i, str(args[0]) if args else str(kw.get("device"))))
+            return _orig(*args, **kw)
+        s.field.to = to
+        s.field._wrapped = True
+    return log
+
+
+def test_allocate_box_and_active():
+    m = _manager()
+    assert len(m) == 0
+    c = torch.tensor([0.3, -0.2, 1.1])
+    assert m.allocate(c) == 0 and m.active == 0 and len(m) == 1
+    s = m.submaps[0]
+    assert s.half == pytest.approx(1.0)
+    assert s.centre.dtype == torch.float64 and torch.allclose(s.centre, c.double())
+    ext = s.half + SCFG.margin
+    assert (m.field.lo <= c - ext + 1e-6).all() and (m.field.hi >= c + ext - 1e-6).all()
+    assert m.field is s.field
+
+
+def test_stays_inside_core_plus_hysteresis():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    for p in ([0.5, 0.0, 0.0], [1.0, -1.0, 0.9], [1.29, 1.29, -1.29], [-1.25, 0.0, 0.0], [0.0, 0.0, 0.0]):
+        assert m.update(torch.tensor(p)) is None, p
+    assert len(m) == 1 and m.active == 0
+
+
+def test_switches_when_leaving_and_reactivates_old_submap_on_return():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    assert m.update(torch.tensor([1.35, 0.0, 0.0])) == "allocated"       # beyond 1.0 + 0.3
+    assert len(m) == 2 and m.active == 1
+    assert torch.allclose(m.submaps[1].centre, torch.tensor([1.35, 0.0, 0.0], dtype=torch.float64))
+    # back towards the first one, but still inside the new core + hysteresis: no change
+    assert m.update(torch.tensor([0.2, 0.0, 0.0])) is None and m.active == 1
+    # further back: the first submap's core holds the camera -> re-activated, nothing new
+    assert m.update(torch.tensor([-0.5, 0.0, 0.0])) == "reactivated"
+    assert m.active == 0 and len(m) == 2
+    # somewhere new in y: a third submap
+    assert m.update(torch.tensor([-0.5, 2.0, 0.0])) == "allocated" and m.active == 2 and len(m) == 3
+
+
+def test_frozen_submap_moves_to_host_and_active_to_device():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    log = []
+    _record_moves(m, log)
+    m.update(torch.tensor([2.0, 0.0, 0.0]))                  # allocates submap 1
+    assert (0, "cpu") in log
+    _record_moves(m, log)
+    log.clear()
+    m.update(torch.tensor([0.0, 0.0, 0.0]))                  # re-activates submap 0
+    assert (1, "cpu") in log and (0, "cpu") in log           # 1 frozen to host, 0 to m.device (= cpu)
+    assert log.index((1, "cpu")) < log.index((0, "cpu"))
+    log.clear()
+    m.release(keep=[])
+    assert log == [(1, "cpu")]                               # only non-active submaps are released
+
+
+def test_covering():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    m.update(torch.tensor([2.5, 0.0, 0.0]))
+    assert m.covering(torch.tensor([[0.0, 0.0, 0.0]])) == [0]
+    assert m.covering(torch.tensor([[2.5, 0.0, 0.0]])) == [1]
+    assert m.covering(torch.tensor([[1.25, 0.0, 0.0]])) == [0, 1]             # overlap
+    assert m.covering(torch.tensor([[9.0, 9.0, 9.0]])) == []
+    assert m.covering(torch.tensor([[9.0, 9.0, 9.0], [0.0, 0.0, 0.0]])) == [0]
+
+
+# ---- FusedField ----------------------------------------------------------------------------------
+
+def _two_fields():
+    torch.manual_seed(0)
+    a = TriplaneField(torch.tensor([-1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0]), FCFG, "torch",
+                      generator=seeded(1))
+    torch.manual_seed(1)
+    b = TriplaneField(torch.tensor([0.5, -1.0, -1.0]), torch.tensor([2.5, 1.0, 1.0]), FCFG, "torch",
+                      generator=seeded(2))
+    with torch.no_grad():
+        a.features.normal_(0, 0.3, generator=seeded(3))
+        b.features.normal_(0, 0.3, generator=seeded(4))
+    ca, cb = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([1.5, 0.0, 0.0])
+    return a, b, FusedField([a, b], [ca, cb], power=2.0)
+
+
+def _line(x0, x1, n):
+    x = torch.linspace(x0, x1, n)
+    return torch.stack([x, torch.full_like(x, 0.1), torch.full_like(x, -0.2)], -1)
+
+
+def test_fused_equals_the_only_submap_that_contains_the_point():
+    a, b, f = _two_fields()
+    only_a = _line(-0.9, 0.4, 30)
+    only_b = _line(1.1, 2.4, 30)
+    assert a.contains(only_a).all() and not b.contains(only_a).any()
+    assert b.contains(only_b).all() and not a.contains(only_b).any()
+    with torch.no_grad():
+        for x, g in ((only_a, a), (only_b, b)):
+            s, c = f(x)
+            s_ref, c_ref = g(x)
+            torch.testing.assert_close(s, s_ref, atol=1e-6, rtol=0)
+            torch.testing.assert_close(c, c_ref, atol=1e-6, rtol=0)
+            torch.testing.assert_close(f.sdf(x), s_ref, atol=1e-6, rtol=0)
+        out = torch.tensor([[5.0, 0.0, 0.0], [-3.0, 0.0, 0.0]])
+        assert torch.equal(f(out)[0], torch.ones(2)) and not f.contains(out).any()
+
+
+def test_idw_weights_normalised():
+    a, b, f = _two_fields()
+    x = torch.cat([_line(-0.9, 2.4, 200), torch.tensor([[5.0, 0.0, 0.0]])])
+    w, any_in = f._weights(x)
+    assert w.shape == (201, 2)
+    torch.testing.assert_close(w[:-1].sum(-1), torch.ones(200))
+    assert any_in[:-1].all() and not any_in[-1] and torch.equal(w[-1], torch.zeros(2))
+    assert (w >= 0).all()
+    # inside the overlap: weights are 1/d^2 normalised, the nearer centre weighs more
+    ov = _line(0.55, 0.95, 9)
+    wo, _ = f._weights(ov)
+    da, db = ov.norm(dim=-1), (ov - torch.tensor([1.5, 0.0, 0.0])).norm(dim=-1)
+    torch.testing.assert_close(wo[:, 0], db ** 2 / (da ** 2 + db ** 2))
+    # the fused value is the convex combination of the two submaps
+    with torch.no_grad():
+        s = f.sdf(ov)
+        sa, sb = a.sdf(ov), b.sdf(ov)
+    torch.testing.assert_close(s, wo[:, 0] * sa + wo[:, 1] * sb)
+
+
+def test_fused_is_continuous_inside_the_overlap():
+    _, _, f = _two_fields()
+    x = _line(0.55, 0.95, 401)                                # strictly inside both boxes
+    with torch.no_grad():
+        s, c = f(x)
+    assert (s[1:] - s[:-1]).abs().max() < 0.05
+    assert (c[1:] - c[:-1]).abs().max() < 0.05
+    # over 2e-4 m inside the overlap the SDF changes by far less than the 1e-2 allowed at the faces below
+    y = torch.stack([_line(0.75 - 1e-4, 0.75 - 1e-4, 1)[0], _line(0.75 + 1e-4, 0.75 + 1e-4, 1)[0]])
+    with torch.no_grad():
+        sy = f.sdf(y)
+    assert abs(float(sy[1] - sy[0])) < 1e-3
+
+
+@pytest.mark.xfail(strict=True, reason="submaps.py FusedField._weights: a submap's IDW weight jumps from 0 to "
+                                       "d^-p at its box face, so the fused SDF/colour is discontinuous where "
+                                       "the overlap begins and ends (seams in the mesh)")
+def test_fused_is_continuous_across_the_box_faces():
+    _, _, f = _two_fields()
+    eps = 1e-4
+    x = torch.stack([_line(0.5 - eps, 0.5 - eps, 1)[0], _line(0.5 + eps, 0.5 + eps, 1)[0],
+                     _line(1.0 - eps, 1.0 - eps, 1)[0], _line(1.0 + eps, 1.0 + eps, 1)[0]])
+    with torch.no_grad():
+        s = f.sdf(x)
+    assert abs(float(s[1] - s[0])) < 1e-2 and abs(float(s[3] - s[2])) < 1e-2
+
+
+def test_single_field_fusion_is_the_field():
+    a, _, _ = _two_fields()
+    f = FusedField([a], [torch.zeros(3)])
+    x = _line(-0.9, 0.9, 20)
+    with torch.no_grad():
+        torch.testing.assert_close(f(x)[0], a(x)[0])
+    assert torch.equal(f.beta, a.beta) and f.features is a.features and f.backend == "torch"
+
+
+def test_manager_fused_covers_all_submaps():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    m.update(torch.tensor([2.0, 0.0, 0.0]))
+    f = m.fused()
+    assert len(f.fields) == 2 and f.fields[0] is m.submaps[0].field
+    torch.testing.assert_close(f.centres, torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))
+    assert len(m.fused([1]).fields) == 1

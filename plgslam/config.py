@@ -126,7 +126,6 @@ class SLAMConfig:
     backend: str = "auto"                 #: kernel backend: auto | torch | warp | taichi
     device: str = "auto"                  #: auto (cuda if present) | cpu | cuda
     seed: int = 0
-    dtype: str = "float32"
 
 
 class ConfigError(ValueError):
@@ -144,6 +143,11 @@ def _coerce(name: str, value, default):
             raise ConfigError(f"{name} must be true or false, got {value!r}")
         return value
     if isinstance(default, (int, float)) and not isinstance(default, bool):
+        if isinstance(value, str):                   # YAML 1.1 reads 1e-3 as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name} must be a number, got {value!r}")
         if isinstance(default, int) and not float(value).is_integer():
@@ -212,6 +216,10 @@ def parse_overrides(items) -> dict:
         parts = key.strip().split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r} conflicts with an earlier value for {p!r}")
+        if isinstance(node.get(parts[-1]), dict):
+            raise ConfigError(f"override {item!r} conflicts with earlier keys under {key!r}")
         node[parts[-1]] = yaml.safe_load(raw)
     return out
 

@@ -55,6 +55,10 @@ class TriplaneField(nn.Module):
         self.voxels = tuple(cfg.geo_voxels) + tuple(cfg.app_voxels)
         self.n_geo = len(cfg.geo_voxels)
         self.step = max(self.voxels)
+        for v in self.voxels:
+            if abs(self.step / v - round(self.step / v)) > 1e-6:
+                raise ValueError(f"field voxel sizes must divide the coarsest one ({self.step} m); "
+                                 f"{v} m does not (geo_voxels={cfg.geo_voxels}, app_voxels={cfg.app_voxels})")
         self.cells = snap_box(lo, hi, self.step)           # integer box in units of step
         self.register_buffer("lo", torch.zeros(3))
         self.register_buffer("hi", torch.zeros(3))

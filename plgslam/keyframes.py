@@ -95,7 +95,7 @@ class KeyframeDatabase:
         z = pc[..., 2]
         u = self.K[0, 0] * pc[..., 0] / z.clamp_min(1e-6) + self.K[0, 2]
         v = self.K[1, 1] * pc[..., 1] / z.clamp_min(1e-6) + self.K[1, 2]
-        inside = (z > 0.05) & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+        inside = (z > 0.05) & (u >= -0.5) & (u < self.width - 0.5) & (v >= -0.5) & (v < self.height - 0.5)
         return inside.float().mean(-1)
 
 

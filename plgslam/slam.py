@@ -116,6 +116,9 @@ class SLAM:
             raise ValueError(f"rgb must be uint8 of shape {(self.height, self.width, 3)}, got {rgb.dtype} {rgb.shape}")
         if depth.shape != (self.height, self.width):
             raise ValueError(f"depth must have shape {(self.height, self.width)}, got {depth.shape}")
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise ValueError(f"depth must be floating-point metres, got {depth.dtype} (divide raw sensor "
+                             "values by the depth scale, e.g. 1000 or 5000)")
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
         return (torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device),
                 torch.from_numpy(depth).to(self.device))
@@ -154,6 +157,8 @@ class SLAM:
         return T.detach().cpu().numpy().astype(np.float64)
 
     def _start_map(self, depth, T, i):
+        if not bool((depth > 0).any()):
+            raise ValueError(f"frame {i}: the first frame has no valid depth; cannot start the map")
         if self.cfg.submaps.enabled:
             self.submaps.allocate(T[:3, 3])
         else:                                    # one map over the observed bounds, grown later

@@ -31,8 +31,10 @@ class FusedField(torch.nn.Module):
     whose box contains it, blended with weights 1 / |x - centre|^p (PLGSLAM's IDW fusion).
     Exposes the interface of :class:`TriplaneField` that rendering and meshing use."""
 
-    def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0):
+    def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0,
+                 taper: float = 0.25):
         super().__init__()
+        self.taper = taper
         self.fields = torch.nn.ModuleList(fields)
         self.register_buffer("centres", torch.stack([c.float() for c in centres]))
         self.power = power
@@ -47,9 +49,12 @@ class FusedField(torch.nn.Module):
         return self.fields[0].features
 
     def _weights(self, x):
+        """(N, S) normalised weights: 1/d^p, tapered linearly to 0 over the last ``taper`` metres
+        inside each box so that the blend has no seam at a box face."""
         d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
-        inside = torch.stack([f.contains(x) for f in self.fields], -1)        # (N, S)
-        w = torch.where(inside, d.pow(-self.power), torch.zeros_like(d))
+        to_face = torch.stack([torch.minimum(x - f.lo, f.hi - x).min(-1).values for f in self.fields], -1)
+        taper = (to_face / self.taper).clamp(0, 1)
+        w = torch.where(to_face >= 0, d.pow(-self.power) * taper, torch.zeros_like(d))
         total = w.sum(-1, keepdim=True)
         return w / total.clamp_min(1e-12), total[:, 0] > 0
 

@@ -113,15 +113,11 @@ def test_parse_overrides_needs_equals():
         parse_overrides(["mapping.iters"])
 
 
-@pytest.mark.xfail(strict=True, reason="parse_overrides: a scalar then a nested key for the same name "
-                                       "crashes with TypeError instead of ConfigError (config.py parse_overrides)")
 def test_parse_overrides_conflicting_keys_is_a_config_error():
     with pytest.raises(ConfigError):
         parse_overrides(["mapping=3", "mapping.iters=5"])
 
 
-@pytest.mark.xfail(strict=True, reason="PyYAML (YAML 1.1) reads '1e-3' as a string, so "
-                                       "'--set mapping.lr_pose=1e-3' is rejected as not a number (config.py _coerce)")
 def test_exponent_notation_override_is_a_number():
     assert load_config(None, ["mapping.lr_pose=1e-3"]).mapping.lr_pose == pytest.approx(1e-3)
 

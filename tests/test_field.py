@@ -97,9 +97,6 @@ def test_grow_inside_the_box_is_a_no_op():
     assert f.features is feats
 
 
-@pytest.mark.xfail(strict=True, reason="field.py: voxel sizes that do not divide the coarsest voxel are accepted, "
-                                       "the lattice spacing then differs from the voxel and grow() silently "
-                                       "misaligns the old features")
 def test_grow_with_non_dividing_voxels_is_refused_or_exact():
     cfg = FieldConfig(**{**CFG.__dict__, "geo_voxels": (0.4, 0.15), "app_voxels": (0.4, 0.15)})
     try:

@@ -111,9 +111,6 @@ def test_overlap_own_points_and_points_behind(scene):
     assert db.overlap(pts, []).numel() == 0
 
 
-@pytest.mark.xfail(strict=True, reason="keyframes.py overlap(): the inside test is u >= 0 and u < W, but pixel "
-                                       "centres sit at integer coordinates, so a keyframe's own first-row/column "
-                                       "pixels reproject to u = -1e-6 and count as outside (use [-0.5, W - 0.5))")
 def test_overlap_is_one_for_all_own_points_including_the_border(scene):
     db = _db(scene, 1)
     _, depth = db.image(0)

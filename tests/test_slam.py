@@ -113,9 +113,6 @@ def test_track_rejects_bad_input(scene, which, make, name):
     assert slam.trajectory().shape == (0, 4, 4)                               # nothing was processed
 
 
-@pytest.mark.xfail(strict=True, reason="slam.py _check_frame: integer depth (e.g. uint16 millimetres) is accepted "
-                                       "and used as metres (max_depth becomes ~4700 m); it should raise a "
-                                       "ValueError naming depth")
 def test_track_rejects_integer_depth(scene):
     slam = SLAM(_cfg("mapping.first_iters=1"), scene.intrinsics)
     f = scene[0]
@@ -136,9 +133,6 @@ def test_first_frame_without_depth_raises_single_map(scene):
     assert slam.trajectory().shape == (1, 4, 4)
 
 
-@pytest.mark.xfail(strict=True, reason="slam.py _start_map: with submaps enabled (the default) a first frame "
-                                       "without valid depth is accepted silently (a submap is allocated and "
-                                       "mapped on nothing); only the submaps.enabled=False path raises")
 def test_first_frame_without_depth_raises_default(scene):
     slam = SLAM(_cfg("mapping.first_iters=1"), scene.intrinsics)
     f = scene[0]
@@ -200,19 +194,12 @@ def test_deterministic_on_cpu_one_thread(one_thread):
     assert not np.array_equal(a[:3], c)                        # the seed matters
 
 
-@pytest.mark.xfail(torch.get_num_threads() > 1, strict=True,
-                   reason="with >1 CPU thread, runs differ by ~1e-8: the torch reference triplane_sample "
-                          "(kernels/reference/triplane.py) gathers with features[base], whose backward "
-                          "(index_put_ accumulate) is non-deterministic on multi-threaded CPU; "
-                          "features.index_select(0, base) makes the runs identical")
 def test_deterministic_on_cpu_default_threads():
     runs = [_short_run(3, frames=4) for _ in range(3)]
     for r in runs[1:]:
         np.testing.assert_array_equal(runs[0], r)
 
 
-@pytest.mark.xfail(strict=True, reason="config.py SLAMConfig.dtype is never read: dtype=float64 (or any string) "
-                                       "is accepted and silently ignored; it should be used or rejected")
 def test_dtype_option_is_used_or_rejected(scene):
     try:
         slam = SLAM(_cfg("dtype=float64", "mapping.first_iters=1"), scene.intrinsics)

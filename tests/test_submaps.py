@@ -142,11 +142,14 @@ def test_idw_weights_normalised():
     torch.testing.assert_close(w[:-1].sum(-1), torch.ones(200))
     assert any_in[:-1].all() and not any_in[-1] and torch.equal(w[-1], torch.zeros(2))
     assert (w >= 0).all()
-    # inside the overlap: weights are 1/d^2 normalised, the nearer centre weighs more
+    # inside the overlap: weights are 1/d^2, tapered to 0 over the last f.taper metres of each box
     ov = _line(0.55, 0.95, 9)
     wo, _ = f._weights(ov)
     da, db = ov.norm(dim=-1), (ov - torch.tensor([1.5, 0.0, 0.0])).norm(dim=-1)
-    torch.testing.assert_close(wo[:, 0], db ** 2 / (da ** 2 + db ** 2))
+    ta = (torch.minimum(ov - a.lo, a.hi - ov).min(-1).values / f.taper).clamp(0, 1)
+    tb = (torch.minimum(ov - b.lo, b.hi - ov).min(-1).values / f.taper).clamp(0, 1)
+    ua, ub = ta / da ** 2, tb / db ** 2
+    torch.testing.assert_close(wo[:, 0], ua / (ua + ub))
     # the fused value is the convex combination of the two submaps
     with torch.no_grad():
         s = f.sdf(ov)
@@ -168,9 +171,6 @@ def test_fused_is_continuous_inside_the_overlap():
     assert abs(float(sy[1] - sy[0])) < 1e-3
 
 
-@pytest.mark.xfail(strict=True, reason="submaps.py FusedField._weights: a submap's IDW weight jumps from 0 to "
-                                       "d^-p at its box face, so the fused SDF/colour is discontinuous where "
-                                       "the overlap begins and ends (seams in the mesh)")
 def test_fused_is_continuous_across_the_box_faces():
     _, _, f = _two_fields()
     eps = 1e-4

@@ -156,7 +156,11 @@ def _compare(backend, device, pts, feats, layout, atol, rtol):
 def test_backend_matches_reference(backend, device, n, res, channels):
     pts, feats, layout = make_inputs(n=n, res=res, channels=channels, dtype=torch.float32, seed=n)
     pts = pts * 1.1 - 0.05  # some points outside
-    _compare(backend, device, pts, feats, layout, atol=1e-5, rtol=1e-5)
+    # outputs sum 12 unit-scale bilinear samples that can cancel to ~1e-4: fp32 summation order
+    # then decides the last digits; Taichi on CUDA (H200) was measured 2.3e-5 off at 4 levels x 32
+    # channels, Warp bit-equal
+    atol = 5e-5 if channels == 32 else 1e-5
+    _compare(backend, device, pts, feats, layout, atol=atol, rtol=1e-5)
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)

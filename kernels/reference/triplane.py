@@ -44,8 +44,9 @@ def triplane_sample(points: torch.Tensor, features: torch.Tensor, layout: PlaneL
             r0, fr = _cell(u[:, b] * (res[b] - 1), h)
             base = off + r0 * w + c0
             fc, fr = fc[:, None], fr[:, None]
-            val = (features[base] * (1 - fc) * (1 - fr) + features[base + 1] * fc * (1 - fr)
-                   + features[base + w] * (1 - fc) * fr + features[base + w + 1] * fc * fr)
+            at = lambda i: features.index_select(0, i)  # noqa: E731 (deterministic backward on CPU)
+            val = (at(base) * (1 - fc) * (1 - fr) + at(base + 1) * fc * (1 - fr)
+                   + at(base + w) * (1 - fc) * fr + at(base + w + 1) * fc * fr)
             acc = val if acc is None else acc + val
         levels.append(acc)
     out = torch.cat(levels, dim=-1)

@@ -24,8 +24,12 @@ _INSTALL_HINT = {
     "warp": "pip install warp-lang",
     "taichi": "pip install taichi dill",
 }
-#: preference order of backend="auto" per device type; override with PLGSLAM_BACKEND
-AUTO_ORDER = {"cuda": ("warp", "taichi", "torch"), "cpu": ("torch",)}
+#: preference order of backend="auto" per device type and op ("*": the rest), from the
+#: measured benchmarks (benchmarks/README.md); override with PLGSLAM_BACKEND
+AUTO_ORDER = {
+    "cuda": {"triplane_sample": ("taichi", "warp", "torch"), "*": ("warp", "taichi", "torch")},
+    "cpu": {"triplane_sample": ("warp", "torch"), "sample_along_rays": ("warp", "torch"), "*": ("torch",)},
+}
 _cache: dict = {}
 
 
@@ -61,7 +65,8 @@ def resolve_backend(backend: str, device: torch.device, op: str | None = None) -
         if backend != "auto":
             return resolve_backend(backend, device, op)
         usable = available_backends(op)
-        for b in AUTO_ORDER.get(torch.device(device).type, ("torch",)):
+        order = AUTO_ORDER.get(torch.device(device).type, {})
+        for b in order.get(op, order.get("*", ("torch",))):
             if b in usable:
                 return b
         return "torch"

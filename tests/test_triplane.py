@@ -143,9 +143,10 @@ def _compare(backend, device, pts, feats, layout, atol, rtol):
     torch.testing.assert_close(grads[1][1], grads[0][1], atol=atol, rtol=rtol)
     # d/dpoints sums 3 L C terms of size |g| |f| (n - 1) that largely cancel: at 2000 points x 4
     # levels x 32 channels (|grad| up to 5e3) fp32 round-off alone puts the torch reference 1.4e-2
-    # from fp64 and backends differ from it by up to 6e-4, so atol grows with the gradient scale
+    # from fp64 and backends differ from it by up to 6e-4 (Warp, CPU) and 1.03e-2 (Taichi on an
+    # H100, atomics in another order: 2.05e-6 of the scale), so atol grows with the gradient scale
     gscale = float(grads[0][0].abs().max()) if grads[0][0].numel() else 0.0
-    torch.testing.assert_close(grads[1][0], grads[0][0], atol=max(atol * 10, 2e-6 * gscale), rtol=rtol)
+    torch.testing.assert_close(grads[1][0], grads[0][0], atol=max(atol * 10, 4e-6 * gscale), rtol=rtol)
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)

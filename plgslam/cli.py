@@ -42,7 +42,12 @@ def _eval(args) -> int:
 
 
 def _bench(args) -> int:
-    from benchmarks.__main__ import main as bench_main  # noqa: F401  (source checkout)
+    try:
+        from benchmarks.__main__ import main as bench_main   # benchmarks/ of a source checkout
+    except ImportError:
+        print("plgslam bench: the benchmarks live in the source tree; run it from a checkout of "
+              "plgslam (python -m benchmarks)", file=sys.stderr)
+        return 2
     return bench_main(["--device", args.device] + (["--quick"] if args.quick else []))
 
 

@@ -226,7 +226,7 @@ def warping_loss(r, o, d, which, partner, poses, images, K):
     uv, z = project(K, poses[tgt[ok]], x)
     h, w = images[0][1].shape
     inside = (z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
-    c_err, d_err, n = [], [], 0
+    c_err, d_err = [], []
     for s in torch.unique(tgt[ok]).tolist():
         m = inside & (tgt[ok] == s)
         if not bool(m.any()):

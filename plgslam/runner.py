@@ -53,6 +53,7 @@ def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 20000
         metrics["seconds_per_frame"] = {k: v / n for k, v in slam.timings.items()}
         metrics["keyframes"] = len(slam.keyframes)
         metrics["keyframe_bytes"] = slam.keyframes.nbytes
+        metrics["events"] = [{"frame": f, "event": e, "submap": m} for f, e, m in slam.events]
     return metrics
 
 

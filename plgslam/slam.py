@@ -80,7 +80,7 @@ class SLAM:
         self.timings = {"track": 0.0, "map": 0.0, "global_ba": 0.0}
         self.sift: dict[int, object] = {}                   # keyframe id -> SIFT features
         self.matches: dict[tuple[int, int], object] = {}   # (kf a, kf b) -> consistent matches
-        self.events: list[tuple[int, str, int]] = []       # (frame, event, submap)
+        self.events: list[tuple[int, str, int]] = []       # (frame, what happened, submap)
         self._kf_since_gba = 0
         self.intrinsics = None
         if intrinsics is not None:
@@ -144,8 +144,9 @@ class SLAM:
             T_init = predict_pose(self.trajectory_tensors(), self.cfg.tracking.const_velocity)
             res = self.tracker.track(self.field, rgb_f, depth_t, T_init, self.max_depth)
             T = res.pose
-            if res.failed:
+            if res.failed:                        # the pose is the constant-velocity prediction
                 self.failures.append(i)
+                self.events.append((i, f"tracking failed: {res.reason}", self.submaps.active))
             event = self._update_submaps(depth_t, T, i)
         t1 = time.perf_counter()
         self.timings["track"] += t1 - t0

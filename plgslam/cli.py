@@ -20,6 +20,8 @@ def _run(args) -> int:
         opts["stride"] = args.stride
     if args.resize:
         opts["resize"] = args.resize
+    if args.skip_bad_frames:
+        opts["on_bad_frame"] = "skip"
     if args.data == "demo":
         opts.update(n_frames=args.demo_frames)
     try:
@@ -65,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. mapping.iters=20")
     r.add_argument("--frames", type=int, help="process at most this many frames")
     r.add_argument("--stride", type=int, help="use every n-th frame")
+    r.add_argument("--skip-bad-frames", action="store_true",
+                   help="skip unreadable frames with a warning (counted in metrics.json) instead of stopping")
     r.add_argument("--resize", type=float, metavar="FACTOR", help="scale the images (and intrinsics), e.g. 0.5")
     r.add_argument("--demo-frames", type=int, default=100, help="length of the synthetic demo sequence")
     r.add_argument("--quiet", action="store_true", help="no progress output")

@@ -11,6 +11,7 @@ import sys
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from . import eval as ev
 from .config import SLAMConfig, load_config, save_config
@@ -18,24 +19,29 @@ from .datasets import open_dataset
 from .slam import SLAM
 
 
-def _logger(out: pathlib.Path, quiet: bool) -> logging.Logger:
-    log = logging.getLogger(f"plgslam.run.{out}")
-    log.handlers.clear()
-    log.setLevel(logging.INFO)
-    log.propagate = False
+def _loggers(out: pathlib.Path, quiet: bool) -> tuple[logging.Logger, logging.Logger]:
+    """(messages: log file + stderr unless quiet, progress: log file only)."""
     fh = logging.FileHandler(out / "log.txt", mode="a")
     fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    log.addHandler(fh)
-    if not quiet:
-        sh = logging.StreamHandler(sys.stderr)
-        sh.setFormatter(logging.Formatter("%(message)s"))
-        log.addHandler(sh)
-    return log
+    loggers = []
+    for name, to_stderr in ((f"plgslam.run.{out}", not quiet), (f"plgslam.run.{out}.progress", False)):
+        log = logging.getLogger(name)
+        log.handlers.clear()
+        log.setLevel(logging.INFO)
+        log.propagate = False
+        log.addHandler(fh)
+        if to_stderr:
+            sh = logging.StreamHandler(sys.stderr)
+            sh.setFormatter(logging.Formatter("%(message)s"))
+            log.addHandler(sh)
+        loggers.append(log)
+    return loggers[0], loggers[1]
 
 
 def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 200000) -> dict:
     """Metrics of a finished run: ATE when GT poses exist, mesh metrics when a GT mesh exists."""
-    metrics: dict = {"frames": int(len(result.poses)), "tracking_failures": len(result.tracking_failures)}
+    metrics: dict = {"frames": int(len(result.poses)), "tracking_failures": len(result.tracking_failures),
+                     "bad_frames_skipped": len(getattr(dataset, "bad_frames", []))}
     if result.gt_poses is not None and np.isfinite(result.gt_poses).all() and len(result.poses) > 1:
         a = ev.ate(result.poses, result.gt_poses)
         metrics["ate"] = {k: a[k] for k in ("rmse_cm", "mean_cm", "median_cm", "max_cm")}
@@ -85,7 +91,7 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
     (``data`` and the config then come from the run folder)."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    log = _logger(out, quiet)
+    log, file_log = _loggers(out, quiet)
     meta_path = out / "run.json"
     if resume:
         if not (out / CHECKPOINT).is_file() or not meta_path.is_file():
@@ -110,17 +116,27 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
     log.info(f"device {slam.device}, backend {cfg.backend}")
     t0, start = time.perf_counter(), len(slam.refs)
 
+    gt = dataset.gt_poses() if getattr(dataset, "has_gt", False) else None
+    bar = None if quiet else tqdm(total=n, initial=start, unit="frame", dynamic_ncols=True, file=sys.stderr)
+
     def progress(i, total, s):
         if checkpoint_every and (i + 1) % checkpoint_every == 0:
             s.save(out / CHECKPOINT)
-        if quiet or (i + 1) % max(1, total // 20) and i + 1 != total:
-            return
-        fps = (i + 1 - start) / (time.perf_counter() - t0)
-        log.info(f"frame {i + 1}/{total}  {fps:.2f} frames/s  submap {s.submaps.active}  keyframes "
-                 f"{len(s.keyframes)}  failures {len(s.failures)}")
+        status = {"submap": s.submaps.active, "kf": len(s.keyframes), "fail": len(s.failures)}
+        if gt is not None and (i + 1) % 10 == 0 and i > 0 and np.isfinite(gt[:i + 1]).all():
+            status["ATE_cm"] = f"{ev.ate(s.trajectory(), gt[:i + 1])['rmse_cm']:.2f}"
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(status, refresh=False)
+        if (i + 1) % max(1, total // 20) == 0 or i + 1 == total:
+            fps = (i + 1 - start) / (time.perf_counter() - t0)
+            file_log.info(f"frame {i + 1}/{total}  {fps:.2f} frames/s  "
+                          + "  ".join(f"{k} {v}" for k, v in status.items()))
 
     try:
         result = slam.run(dataset, max_frames=n, progress=progress)
+        if bar is not None:
+            bar.close()
     except KeyboardInterrupt:
         slam.save(out / CHECKPOINT)
         log.info(f"interrupted at frame {len(slam.refs)}; checkpoint saved, continue with --resume")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import pathlib
 import time
+import warnings
 from dataclasses import dataclass, field as dc_field
 
 import numpy as np
@@ -120,6 +121,11 @@ class SLAM:
             raise ValueError(f"depth must be floating-point metres, got {depth.dtype} (divide raw sensor "
                              "values by the depth scale, e.g. 1000 or 5000)")
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+        valid = depth[depth > 0]
+        if valid.size and float(np.median(valid)) > 20.0:
+            warnings.warn(f"frame {len(self.refs)}: median depth {float(np.median(valid)):.0f} looks like "
+                          "millimetres, not metres; dividing by 1000", stacklevel=3)
+            depth = depth / 1000.0
         return (torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device),
                 torch.from_numpy(depth).to(self.device))
 
@@ -293,16 +299,16 @@ class SLAM:
                          "state": {k: cpu(v) for k, v in s.field.state_dict().items()}} for s in self.submaps.submaps],
             "active": self.submaps.active,
             "keyframes": [(k.frame, cpu(k.rgb), cpu(k.depth_mm), k.submap) for k in self.keyframes.frames]
-            if self.keyframes else [],
-            "kf_poses": cpu(self.keyframes.poses) if self.keyframes else None,
+            if self.keyframes is not None else [],
+            "kf_poses": cpu(self.keyframes.poses) if self.keyframes is not None else None,
             "refs": [(k, cpu(rel)) for k, rel in self.refs], "timestamps": list(self.timestamps),
             "failures": list(self.failures), "max_depth": self.max_depth, "timings": dict(self.timings),
             "events": list(self.events), "sift": self.sift, "matches": self.matches,
             "kf_since_gba": self._kf_since_gba,
             "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state(),
-                    "tracker": self.tracker.gen.get_state() if self.keyframes else None,
-                    "mapper": self.mapper.gen.get_state() if self.keyframes else None},
-            "steps": (self.tracker.step, self.mapper.step) if self.keyframes else (0, 0),
+                    "tracker": self.tracker.gen.get_state() if self.keyframes is not None else None,
+                    "mapper": self.mapper.gen.get_state() if self.keyframes is not None else None},
+            "steps": (self.tracker.step, self.mapper.step) if self.keyframes is not None else (0, 0),
             "optim": optim,
         }
 

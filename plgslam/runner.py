@@ -38,19 +38,25 @@ def _loggers(out: pathlib.Path, quiet: bool) -> tuple[logging.Logger, logging.Lo
     return loggers[0], loggers[1]
 
 
-def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 200000) -> dict:
-    """Metrics of a finished run: ATE when GT poses exist, mesh metrics when a GT mesh exists."""
+def trajectory_error(result) -> dict | None:
+    """ATE of a run against its GT poses (None without usable GT)."""
+    if result.gt_poses is None or not np.isfinite(result.gt_poses).all() or len(result.poses) < 2:
+        return None
+    return ev.ate(result.poses, result.gt_poses)
+
+
+def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 200000, ate: dict | None = None) -> dict:
+    """Metrics of a finished run: ATE when GT poses exist, mesh metrics when a GT mesh exists.
+    ``ate`` is :func:`trajectory_error` of the run, when already computed."""
     metrics: dict = {"frames": int(len(result.poses)), "tracking_failures": len(result.tracking_failures),
                      "bad_frames_skipped": len(getattr(dataset, "bad_frames", []))}
-    if result.gt_poses is not None and np.isfinite(result.gt_poses).all() and len(result.poses) > 1:
-        a = ev.ate(result.poses, result.gt_poses)
+    a = trajectory_error(result) if ate is None else ate
+    if a is not None:
         metrics["ate"] = {k: a[k] for k in ("rmse_cm", "mean_cm", "median_cm", "max_cm")}
     gt_mesh = getattr(dataset, "gt_mesh", None)
-    if gt_mesh is not None and len(result.mesh.faces) and metrics.get("ate"):
-        # compare in the GT frame: move the estimated mesh with the ATE alignment
-        T = ev.ate(result.poses, result.gt_poses)["transform"]
+    if gt_mesh is not None and len(result.mesh.faces) and a is not None:
         est = result.mesh.copy()
-        est.apply_transform(T)
+        est.apply_transform(a["transform"])              # compare in the GT frame
         intr = dataset.intrinsics
         m = ev.mesh_metrics(est, gt_mesh(), poses=result.gt_poses, intrinsics=intr, n_points=mesh_points)
         metrics["mesh"] = {k: m[k] for k in ("accuracy_cm", "completion_cm", "completion_ratio_pct")}
@@ -63,13 +69,14 @@ def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 20000
     return metrics
 
 
-def write_outputs(out: pathlib.Path, result, metrics: dict) -> None:
+def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = None) -> None:
+    """Trajectory (TUM), mesh (PLY), metrics (JSON) and plots; ``ate`` as in :func:`evaluate`."""
     ev.save_trajectory_tum(out / "trajectory.txt", result.timestamps, result.poses)
     if len(result.mesh.faces):
         ev.save_mesh_ply(out / "mesh.ply", result.mesh)
     ev.save_metrics_json(out / "metrics.json", metrics)
-    if result.gt_poses is not None and "ate" in metrics:
-        a = ev.ate(result.poses, result.gt_poses)
+    a = trajectory_error(result) if ate is None else ate
+    if a is not None:
         aligned = np.einsum("ij,njk->nik", a["transform"], result.poses)
         ev.save_trajectory_tum(out / "groundtruth.txt", result.timestamps, result.gt_poses)
         ev.plot_trajectory(out / "trajectory.png", aligned, result.gt_poses, a["errors_cm"])
@@ -147,8 +154,9 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         raise
     slam.save(out / CHECKPOINT)
     log.info(f"tracked {n} frames in {time.perf_counter() - t0:.1f} s; evaluating")
-    metrics = evaluate(result, dataset, slam)
-    write_outputs(out, result, metrics)
+    a = trajectory_error(result)
+    metrics = evaluate(result, dataset, slam, ate=a)
+    write_outputs(out, result, metrics, ate=a)
     log.info("metrics: " + json.dumps({k: v for k, v in metrics.items() if k in ("ate", "mesh")}))
     log.info(f"wrote {', '.join(sorted(p.name for p in out.iterdir()))}")
     return metrics

@@ -125,7 +125,21 @@ class SLAMConfig:
     mesh: MeshConfig = dc_field(default_factory=MeshConfig)
     backend: str = "auto"                 #: kernel backend: auto | torch | warp | taichi
     device: str = "auto"                  #: auto (cuda if present) | cpu | cuda
+    mode: str = "auto"                    #: auto (threaded on CUDA, else sequential) | sequential | threaded
+    mapping_queue: int = 8                #: threaded mode: frames tracking may run ahead of mapping
     seed: int = 0
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ConfigError(f"mode must be one of {' | '.join(MODES)}, got {self.mode!r}"
+                              f"{_suggest(str(self.mode), MODES)}")
+        if self.mapping_queue < 1:
+            raise ConfigError(f"mapping_queue must be >= 1, got {self.mapping_queue}")
+
+
+#: SLAMConfig.mode values. sequential: track then map each frame in the caller's thread (deterministic);
+#: threaded: the caller tracks, a mapping thread maps (the paper's design)
+MODES = ("auto", "sequential", "threaded")
 
 
 class ConfigError(ValueError):

@@ -3,12 +3,19 @@
     slam = plgslam.SLAM(config)                 # or SLAM(config, intrinsics) for streaming
     result = slam.run(dataset)                  # trajectory, mesh, metrics
     pose = slam.track(rgb, depth, timestamp)    # one frame at a time
+
+Modes (``SLAMConfig.mode``): sequential tracks and maps each frame in the caller's thread
+(deterministic); threaded tracks in the caller's thread while a mapping thread maps the
+frames queued behind it, tracking against a frozen copy of the active field.
 """
 from __future__ import annotations
 
+import copy
 import pathlib
+import threading
 import time
 import warnings
+import weakref
 from dataclasses import dataclass, field as dc_field
 
 import numpy as np
@@ -22,6 +29,7 @@ from .keyframes import KeyframeDatabase, backproject
 from .mapper import Mapper
 from .mesh import extract_mesh, seen_mask
 from .submaps import Submap, SubmapManager
+from .threads import MappingThread
 from .tracker import Tracker, predict_pose
 
 
@@ -42,6 +50,44 @@ def _resolve_device(name: str) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("config device='cuda' but no CUDA GPU is available; use device='cpu' or 'auto'")
     return dev
+
+
+def _resolve_threaded(mode: str, device: torch.device) -> bool:
+    """Whether SLAMConfig ``mode`` means the threaded mode on ``device``."""
+    return mode == "threaded" or (mode == "auto" and device.type == "cuda")
+
+
+def frozen_copy(field: TriplaneField) -> TriplaneField:
+    """A copy of ``field`` that tracking may read while the mapper trains the original:
+    its own tensors, no gradients."""
+    params = list(field.parameters())
+    grads = [p.grad for p in params]
+    try:
+        for p in params:                     # keep the gradients out of the copy
+            p.grad = None
+        with torch.no_grad():
+            snap = copy.deepcopy(field)
+    finally:
+        for p, g in zip(params, grads):
+            p.grad = g
+    return snap.requires_grad_(False)
+
+
+@dataclass
+class _Frame:
+    """One tracked frame on its way to mapping."""
+    index: int
+    rgb_u8: torch.Tensor                   #: (H, W, 3) uint8
+    rgb: torch.Tensor                      #: (H, W, 3) float in [0, 1]
+    depth: torch.Tensor                    #: (H, W) metres, 0 = missing
+    timestamp: float
+    max_depth: float                       #: the running maximum depth when it was tracked
+    pose: torch.Tensor | None = None       #: (4, 4) tracked T_wc
+    failure: str | None = None             #: why tracking failed (the pose is then the prediction)
+    starts_map: bool = False               #: the first frame: it allocated the map
+
+    def __str__(self) -> str:
+        return f"frame {self.index}"
 
 
 def _intrinsics_tuple(intr):
@@ -83,6 +129,13 @@ class SLAM:
         self.matches: dict[tuple[int, int], object] = {}   # (kf a, kf b) -> consistent matches
         self.events: list[tuple[int, str, int]] = []       # (frame, what happened, submap)
         self._kf_since_gba = 0
+        self.mode = "threaded" if _resolve_threaded(config.mode, self.device) else "sequential"
+        self._mapping: MappingThread | None = None       # threaded: the mapping thread, started on frame 1
+        self._view_lock = threading.Lock()              # guards refs and what the caller's thread reads:
+        self._pending: dict[int, torch.Tensor] = {}     # threaded: tracked pose of every queued frame
+        self._tail: dict[int, torch.Tensor] = {}        # threaded: poses of the two newest mapped frames
+        self._kf_view: torch.Tensor | None = None       # threaded: keyframe poses (K, 4, 4) as last mapped
+        self._track_field: TriplaneField | None = None  # threaded: frozen copy of the active field
         self.intrinsics = None
         if intrinsics is not None:
             self._setup(intrinsics)
@@ -123,7 +176,7 @@ class SLAM:
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
         valid = depth[depth > 0]
         if valid.size and float(np.median(valid)) > 20.0:
-            warnings.warn(f"frame {len(self.refs)}: median depth {float(np.median(valid)):.0f} looks like "
+            warnings.warn(f"frame {self._frames_in()}: median depth {float(np.median(valid)):.0f} looks like "
                           "millimetres, not metres; dividing by 1000", stacklevel=3)
             depth = depth / 1000.0
         return (torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device),
@@ -132,36 +185,143 @@ class SLAM:
     # ---- the per-frame loop ------------------------------------------------------------
     def track(self, rgb, depth, timestamp: float | None = None) -> np.ndarray:
         """Process one frame: rgb (H, W, 3) uint8, depth (H, W) metres (0 = missing).
-        Returns the estimated pose T_wc (4, 4)."""
+        Returns the estimated pose T_wc (4, 4): after local BA in sequential mode, as tracked
+        in threaded mode (mapping refines it later; see :meth:`trajectory`)."""
         if self.keyframes is None:
             raise RuntimeError("SLAM.track needs intrinsics: SLAM(config, intrinsics)")
+        if self._mapping is not None:
+            self._mapping.check()
         rgb_u8, depth_t = self._check_frame(rgb, depth)
-        rgb_f = rgb_u8.float() / 255.0
-        i = len(self.refs)
+        i = self._frames_in()
         valid = depth_t[depth_t > 0]
         if valid.numel():
             self.max_depth = max(self.max_depth, float(valid.max()) * 1.1)
+        frame = _Frame(i, rgb_u8, rgb_u8.float() / 255.0, depth_t, float(i if timestamp is None else timestamp),
+                       self.max_depth)
+        if self.mode == "threaded" and len(self.submaps):
+            try:
+                return self._track_threaded(frame)
+            except KeyboardInterrupt:
+                self._stop_mapping()
+                raise
         t0 = time.perf_counter()
-        event = None
-        if self.field is None:
-            T = torch.eye(4, device=self.device)
-            self._start_map(depth_t, T, i)
+        if len(self.submaps) == 0:
+            frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
+            self._start_map(depth_t, frame.pose, i)
         else:
-            T_init = predict_pose(self.trajectory_tensors(), self.cfg.tracking.const_velocity)
-            res = self.tracker.track(self.field, rgb_f, depth_t, T_init, self.max_depth)
-            T = res.pose
-            if res.failed:                        # the pose is the constant-velocity prediction
-                self.failures.append(i)
-                self.events.append((i, f"tracking failed: {res.reason}", self.submaps.active))
-            event = self._update_submaps(depth_t, T, i)
-        t1 = time.perf_counter()
-        self.timings["track"] += t1 - t0
-        T = self._map(i, rgb_u8, rgb_f, depth_t, T, event)
+            self._track_pose(frame, self.field, self.trajectory_tensors())
+        self.timings["track"] += time.perf_counter() - t0
+        return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
+
+    def _track_pose(self, frame: _Frame, field, poses: list[torch.Tensor]) -> None:
+        """Set ``frame.pose`` by tracking against ``field`` from the prediction of ``poses``
+        (the newest last); a failure keeps the prediction and records why."""
+        T_init = predict_pose(poses, self.cfg.tracking.const_velocity)
+        res = self.tracker.track(field, frame.rgb, frame.depth, T_init, frame.max_depth)
+        frame.pose = res.pose
+        if res.failed:
+            frame.failure = res.reason
+
+    def _map_frame(self, frame: _Frame) -> torch.Tensor:
+        """The mapping side of one tracked frame: failure record, submap update, keyframe and
+        BA (:meth:`_map`), trajectory entry. Returns the final pose T_wc (4, 4)."""
+        i, event = frame.index, None
+        if frame.failure is not None:             # the pose is the constant-velocity prediction
+            self.failures.append(i)
+            self.events.append((i, f"tracking failed: {frame.failure}", self.submaps.active))
+        if not frame.starts_map:
+            t0 = time.perf_counter()
+            event = self._update_submaps(frame.depth, frame.pose, i)
+            self.timings["map"] += time.perf_counter() - t0
+        T = self._map(i, frame.rgb_u8, frame.rgb, frame.depth, frame.pose, event, frame.max_depth)
+        return self._record(frame, T)
+
+    def _record(self, frame: _Frame, T: torch.Tensor) -> torch.Tensor:
+        """Append ``frame``'s trajectory entry: its pose relative to the newest keyframe."""
         ref = len(self.keyframes) - 1
         T = orthonormalize(T)
-        self.refs.append((ref, orthonormalize(invert(self.keyframes.poses[ref]) @ T)))
-        self.timestamps.append(float(i if timestamp is None else timestamp))
+        entry = (ref, orthonormalize(invert(self.keyframes.poses[ref]) @ T))
+        with self._view_lock:
+            self.refs.append(entry)
+            self.timestamps.append(frame.timestamp)
+            if self.mode == "threaded":
+                self._publish_poses(frame.index)
+        return T
+
+    def _frames_in(self) -> int:
+        """Frames given to :meth:`track` so far (mapped or queued)."""
+        with self._view_lock:
+            return len(self.refs) + len(self._pending)
+
+    # ---- threaded mode -------------------------------------------------------------------
+    def _track_threaded(self, frame: _Frame) -> np.ndarray:
+        """Track ``frame`` against the frozen field and queue it for the mapping thread."""
+        if self._mapping is None:
+            self._start_mapping()
+        t0 = time.perf_counter()
+        with self._view_lock:
+            field, known = self._track_field, {**self._tail, **self._pending}
+        self._track_pose(frame, field, [known[j] for j in range(max(0, frame.index - 2), frame.index)])
+        self.timings["track"] += time.perf_counter() - t0
+        T = orthonormalize(frame.pose)
+        with self._view_lock:
+            self._pending[frame.index] = T
+        self._mapping.put(frame)
         return T.detach().cpu().numpy().astype(np.float64)
+
+    def _start_mapping(self) -> None:
+        """Threaded mode (mapping idle): the tracker's view of the map, then the mapping thread."""
+        self._refresh_track_field()
+        with self._view_lock:
+            self._publish_poses()
+        self._mapping = MappingThread(self._map_queued, self.cfg.mapping_queue)
+        weakref.finalize(self, self._mapping.stop, False)
+
+    def _map_queued(self, frame: _Frame) -> None:
+        """Mapping thread: map one queued frame, then refresh the tracker's field if the map changed."""
+        before = (self.mapper.step, len(self.events))
+        self._map_frame(frame)
+        if (frame.index % self.cfg.mapping.every == 0 or not self.cfg.submaps.enabled
+                or (self.mapper.step, len(self.events)) != before):
+            self._refresh_track_field()
+
+    def _refresh_track_field(self) -> None:
+        snap = frozen_copy(self.field)
+        with self._view_lock:
+            self._track_field = snap
+
+    def _publish_poses(self, mapped: int | None = None) -> None:
+        """(Holding the view lock.) Frame ``mapped`` leaves the queue; the caller's thread gets
+        the keyframe poses and the current poses T_wc (4, 4) of the two newest mapped frames."""
+        self._pending.pop(mapped, None)
+        self._kf_view = self.keyframes.poses.clone()
+        n = len(self.refs)
+        self._tail = {j: self._kf_view[k] @ rel for j, (k, rel) in enumerate(self.refs[-2:], start=max(0, n - 2))}
+
+    def _stop_mapping(self) -> None:
+        """End the mapping thread after the frame in hand; frames still queued are dropped, so
+        the next :meth:`track` is frame ``len(refs)`` (what a checkpoint resumes from)."""
+        if self._mapping is None:
+            return
+        self._mapping.stop()
+        self._mapping = None
+        with self._view_lock:
+            self._pending.clear()
+
+    def _wait_idle(self) -> None:
+        if self._mapping is not None:
+            self._mapping.wait_idle()
+
+    def flush(self) -> None:
+        """Wait until every tracked frame is mapped (threaded mode; sequential: nothing to do).
+        Raises :class:`~plgslam.threads.MappingThreadError` if the mapping thread failed."""
+        if self._mapping is not None:
+            self._mapping.flush()
+
+    def close(self) -> None:
+        """:meth:`flush`, then end the mapping thread (a later :meth:`track` starts another)."""
+        self.flush()
+        self._stop_mapping()
 
     def _start_map(self, depth, T, i):
         if not bool((depth > 0).any()):
@@ -201,7 +361,7 @@ class SLAM:
         self._kf_since_gba += 1
         return kf
 
-    def _map(self, i, rgb_u8, rgb_f, depth, T, event):
+    def _map(self, i, rgb_u8, rgb_f, depth, T, event, max_depth):
         """Keyframe selection, new-submap training, local BA and global BA for frame ``i``."""
         t1 = time.perf_counter()
         mc, c = self.cfg.mapping, self.cfg
@@ -214,11 +374,11 @@ class SLAM:
             near = [k for k, f in enumerate(self.keyframes.frames) if k != kf_id
                     and self.submaps.submaps[active].core_contains(self.keyframes.poses[k][:3, 3], c.submaps.margin)]
             self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
-                            self.max_depth, optimize_poses=False)
+                            max_depth, optimize_poses=False)
         if i % mc.every == 0 or event is not None:
             window = self.mapper.select_window(depth, T, candidates)
             iters = mc.first_iters if i == 0 else mc.iters
-            T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, self.max_depth,
+            T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, max_depth,
                                 optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches)
         if kf_id >= 0:
             self.keyframes.poses[kf_id] = orthonormalize(T)
@@ -230,7 +390,7 @@ class SLAM:
         if g.enabled and len(self.keyframes) > 2 and (self._kf_since_gba >= g.every_keyframes or event is not None):
             subs = {f.submap for f in self.keyframes.frames}
             fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
-            self.mapper.global_ba(fields, self.max_depth, self.matches)
+            self.mapper.global_ba(fields, max_depth, self.matches)
             for s in subs:
                 if s != active:
                     self.mapper.forget(fields[s])
@@ -242,15 +402,19 @@ class SLAM:
         return T
 
     def trajectory_tensors(self) -> list[torch.Tensor]:
-        """Current pose of every frame: its keyframe's (possibly refined) pose times the
+        """Current pose of every mapped frame: its keyframe's (possibly refined) pose times the
         relative pose it was tracked with."""
         return [self.keyframes.poses[k] @ rel for k, rel in self.refs]
 
     def trajectory(self) -> np.ndarray:
-        """(N, 4, 4) estimated T_wc of every frame so far."""
-        if not self.refs:
-            return np.zeros((0, 4, 4))
-        return torch.stack(self.trajectory_tensors()).cpu().numpy().astype(np.float64)
+        """(N, 4, 4) estimated T_wc of every frame so far (in threaded mode: the mapped frames,
+        then the tracked poses of those still queued)."""
+        with self._view_lock:
+            if not self.refs:
+                return np.zeros((0, 4, 4))
+            kf = self.keyframes.poses if self._mapping is None else self._kf_view
+            poses = [kf[k] @ rel for k, rel in self.refs] + [self._pending[j] for j in sorted(self._pending)]
+        return torch.stack(poses).cpu().numpy().astype(np.float64)
 
     # ---- whole sequences -----------------------------------------------------------------
     def run(self, dataset, max_frames: int | None = None, progress=None) -> SLAMResult:
@@ -258,11 +422,12 @@ class SLAM:
         if self.keyframes is None:
             self._setup(dataset.intrinsics)
         n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
-        for i in range(len(self.refs), n):
+        for i in range(self._frames_in(), n):
             frame = dataset[i]
             self.track(frame.rgb, frame.depth, frame.timestamp)
             if progress is not None:
                 progress(i, n, self)
+        self.flush()
         gt = dataset.gt_poses() if getattr(dataset, "has_gt", False) else None
         return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(), {},
                           list(self.failures), None if gt is None else np.asarray(gt)[:n])
@@ -272,6 +437,7 @@ class SLAM:
         """Mesh (trimesh) of all submaps fused by IDW (or of one ``submap``), limited to
         space seen by a keyframe."""
         import trimesh
+        self.flush()
         if self.field is None:
             return trimesh.Trimesh()
         with torch.no_grad():
@@ -286,8 +452,10 @@ class SLAM:
 
     # ---- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Everything needed to continue the run exactly (CPU tensors, numpy, plain Python)."""
+        """Everything needed to continue the run exactly (CPU tensors, numpy, plain Python).
+        In threaded mode it first waits for the mapping thread to map the queued frames."""
         from .config import to_dict
+        self._wait_idle()
         cpu = lambda t: t.detach().cpu()  # noqa: E731
         active = self.field
         optim = []

@@ -66,24 +66,14 @@ class KeyframeDatabase:
         kf = self.frames[i]
         return kf.rgb.to(self.device).float() / 255.0, _decode_depth(kf.depth_mm.to(self.device))
 
+    def batch(self, ids: list[int], extra: list[tuple[torch.Tensor, torch.Tensor]] = ()) -> "FrameBatch":
+        """Keyframes ``ids`` (then the ``extra`` (rgb, depth) frames) stacked on the device."""
+        frames = [self.image(i) for i in ids] + list(extra)
+        return FrameBatch(torch.stack([f[0] for f in frames]), torch.stack([f[1] for f in frames]))
+
     def sample(self, ids: list[int], n: int, generator: torch.Generator, border: int = 0):
-        """``n`` random pixels spread evenly over keyframes ``ids``.
-        Returns (which (n,) index into ids, uv (n, 2), rgb (n, 3), depth (n,)) on the device."""
-        per = [n // len(ids) + (1 if j < n % len(ids) else 0) for j in range(len(ids))]
-        which, uvs, cols, deps = [], [], [], []
-        for j, (i, m) in enumerate(zip(ids, per)):
-            if m == 0:
-                continue
-            kf = self.frames[i]
-            ys = torch.randint(border, self.height - border, (m,), generator=generator)
-            xs = torch.randint(border, self.width - border, (m,), generator=generator)
-            dev = kf.rgb.device
-            ys_d, xs_d = ys.to(dev), xs.to(dev)
-            cols.append(kf.rgb[ys_d, xs_d].to(self.device).float() / 255.0)
-            deps.append(_decode_depth(kf.depth_mm[ys_d, xs_d].to(self.device)))
-            uvs.append(torch.stack([xs, ys], -1).float())
-            which.append(torch.full((m,), j, dtype=torch.long))
-        return (torch.cat(which).to(self.device), torch.cat(uvs).to(self.device), torch.cat(cols), torch.cat(deps))
+        """``n`` random pixels spread evenly over keyframes ``ids``: see :meth:`FrameBatch.sample`."""
+        return self.batch(ids).sample(n, generator, border)
 
     def overlap(self, points_w: torch.Tensor, ids=None) -> torch.Tensor:
         """Fraction of world points (M, 3) that project inside each keyframe (len(ids),)."""
@@ -97,6 +87,32 @@ class KeyframeDatabase:
         v = self.K[1, 1] * pc[..., 1] / z.clamp_min(1e-6) + self.K[1, 2]
         inside = (z > 0.05) & (u >= -0.5) & (u < self.width - 0.5) & (v >= -0.5) & (v < self.height - 0.5)
         return inside.float().mean(-1)
+
+
+@dataclass
+class FrameBatch:
+    """S frames stacked on one device, for ray sampling and warping without host round trips."""
+    rgb: torch.Tensor          #: (S, H, W, 3) float in [0, 1]
+    depth: torch.Tensor        #: (S, H, W) metres, 0 = missing
+
+    def __len__(self) -> int:
+        return self.rgb.shape[0]
+
+    def slot_starts(self, n: int) -> list[int]:
+        """Where each slot's rays begin among ``n`` sampled rays (S + 1 values, last = n)."""
+        s = len(self)
+        return [-(-j * n // s) for j in range(s + 1)]
+
+    def sample(self, n: int, generator: torch.Generator, border: int = 0):
+        """``n`` random pixels, slot j owning rays ``slot_starts(n)[j]`` to ``[j + 1]`` (counts differ
+        by at most one); ``generator`` lives on the batch's device.
+        Returns (which (n,) slot, uv (n, 2), rgb (n, 3), depth (n,))."""
+        s, h, w = self.depth.shape
+        dev = self.depth.device
+        which = torch.arange(n, device=dev) * s // n
+        ys = torch.randint(border, h - border, (n,), generator=generator, device=dev)
+        xs = torch.randint(border, w - border, (n,), generator=generator, device=dev)
+        return which, torch.stack([xs, ys], -1).float(), self.rgb[which, ys, xs], self.depth[which, ys, xs]
 
 
 def backproject(depth: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, n: int, generator) -> torch.Tensor:

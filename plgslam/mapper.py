@@ -5,10 +5,14 @@ current frame; the oldest keyframe of the window (and keyframe 0, the world anch
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
+from . import ops
 from .config import LossConfig, MappingConfig, RenderConfig
 from .geometry import apply_delta
+from .kernels.transfer import upload
 from .keyframes import KeyframeDatabase, backproject
 from .losses import rendering_loss, smoothness
 from .render import pixel_dirs, render_rays, rays_world
@@ -35,8 +39,10 @@ class Mapper:
         self.ba = ba_cfg or GlobalBAConfig()
         self.truncation, self.kfs = truncation, keyframes
         self.gen = torch.Generator().manual_seed(seed + 1)
+        self.dgen = torch.Generator(device=keyframes.device).manual_seed(seed + 2)   # ray sampling
         self.optimizers: dict = {}
         self.step = 0
+        self.recoveries = 0                  #: optimisation calls undone for a non-finite loss
 
     def _optimizer_for(self, field, scale: float = 1.0):
         key = (id(field), id(field.features), scale)
@@ -69,69 +75,60 @@ class Mapper:
             seen = [seen[i] for i in sorted(perm)]
         return sorted(set(seen + [candidates[-1]]))
 
-    def _ba_terms(self, r, o, d, which, poses, images, slot_of, matches):
+    def _ba_terms(self, r, o, d, which, poses, batch, packed):
         """Warping (each slot into the next, the last into the one before) + reprojection."""
         n = poses.shape[0]
-        partner = torch.arange(1, n + 1, device=poses.device)
-        partner[-1] = n - 2
         loss = r["depth"].sum() * 0
         if n < 2:
             return loss
         if self.ba.warp_color > 0 or self.ba.warp_depth > 0:
-            lc, ld = warping_loss(r, o, d, which, partner, poses, images, self.kfs.K)
+            partner = torch.arange(1, n + 1, device=poses.device)
+            partner[-1] = n - 2
+            lc, ld = warping_loss(r, o, d, which, partner, poses, (batch.rgb, batch.depth), self.kfs.K)
             loss = loss + self.ba.warp_color * lc + self.ba.warp_depth * ld
-        if self.ba.reprojection > 0 and matches:
-            loss = loss + self.ba.reprojection * reprojection_loss(matches, slot_of, poses, self.kfs.K)
+        if self.ba.reprojection > 0 and packed is not None:
+            loss = loss + self.ba.reprojection * packed_reprojection_loss(packed, poses, self.kfs.K)
         return loss
 
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
             optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None):
         """Local BA: optimise ``field`` and the poses of the window keyframes and of the current
         frame (the oldest window keyframe and keyframe 0 fixed). Refined keyframe poses are
-        written back; returns the refined current pose (4, 4)."""
+        written back; returns the refined current pose (4, 4). A non-finite loss restores the
+        map and poses from before the call (counted in ``self.recoveries``)."""
         cfg = self.cfg
         optimize_poses = cfg.optimize_poses if optimize_poses is None else optimize_poses
         dev = depth.device
         opt = self._optimizer_for(field)
         n_w = len(window)
-        fixed = torch.tensor([j == 0 or k == 0 for j, k in enumerate(window)] + [n_w == 0], device=dev)
+        fixed = [j == 0 or k == 0 for j, k in enumerate(window)] + [n_w == 0]
+        free = upload([[0.0 if f else 1.0] for f in fixed], torch.float32, dev)
         base = torch.cat([self.kfs.poses[window], T_wc.detach()[None]])
+        optimize_poses = optimize_poses and not all(fixed)
         delta = torch.zeros(n_w + 1, 6, device=dev, requires_grad=optimize_poses)
-        pose_opt = torch.optim.Adam([delta], lr=cfg.lr_pose) if optimize_poses and not bool(fixed.all()) else None
-        images = [self.kfs.image(k) for k in window] + [(rgb, depth)]
+        pose_opt = torch.optim.Adam([delta], lr=cfg.lr_pose) if optimize_poses else None
+        batch = self.kfs.batch(window, extra=[(rgb, depth)])
         slot_of = {k: j for j, k in enumerate(window)}
         if current_kf >= 0:
             slot_of[current_kf] = n_w
-        h, w = depth.shape
-        n_cur = max(cfg.pixels // (n_w + 1), 1)
-        for _ in range(iters):
-            poses = apply_delta(base, torch.where(fixed[:, None], torch.zeros_like(delta), delta))
-            uv_c = torch.stack([torch.randint(0, w, (n_cur,), generator=self.gen),
-                                torch.randint(0, h, (n_cur,), generator=self.gen)], -1).to(dev)
-            which = [torch.full((n_cur,), n_w, dtype=torch.long, device=dev)]
-            uvs, cols, deps = [uv_c.float()], [rgb[uv_c[:, 1], uv_c[:, 0]]], [depth[uv_c[:, 1], uv_c[:, 0]]]
-            if n_w:
-                wh, uv, c, dd = self.kfs.sample(window, cfg.pixels - n_cur, self.gen)
-                which, uvs, cols, deps = [wh] + which, [uv] + uvs, [c] + cols, [dd] + deps
-            which, uv, col, dep = torch.cat(which), torch.cat(uvs), torch.cat(cols), torch.cat(deps)
-            o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
-            r = render_rays(field, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
-            self.step += 1
-            loss, _ = rendering_loss(r, col, dep, torch.ones_like(dep, dtype=torch.bool), self.loss_cfg,
-                                     self.truncation)
-            if self.loss_cfg.smooth > 0:
-                loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
-            if pose_opt is not None:
-                loss = loss + self._ba_terms(r, o, d, which, poses, images, slot_of, matches)
-            opt.zero_grad(set_to_none=True)
-            if pose_opt is not None:
-                pose_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if pose_opt is not None:
-                pose_opt.step()
+        packed = pack_matches(matches, slot_of, dev) if optimize_poses and self.ba.reprojection > 0 else None
+        steps = [opt] + ([pose_opt] if pose_opt is not None else [])
+        with _guarded(self, field, steps) as finite:
+            for _ in range(iters):
+                poses = apply_delta(base, delta * free)
+                which, uv, col, dep = batch.sample(cfg.pixels, self.dgen)
+                o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
+                r = render_rays(field, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
+                self.step += 1
+                loss, _ = rendering_loss(r, col, dep, torch.ones_like(dep, dtype=torch.bool), self.loss_cfg,
+                                         self.truncation)
+                if self.loss_cfg.smooth > 0:
+                    loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
+                if pose_opt is not None:
+                    loss = loss + self._ba_terms(r, o, d, which, poses, batch, packed)
+                finite.step(loss)
         with torch.no_grad():
-            final = apply_delta(base, torch.where(fixed[:, None], torch.zeros_like(delta), delta))
+            final = apply_delta(base, delta * free) if finite.ok else base
             if n_w and pose_opt is not None:
                 self.kfs.poses[window] = final[:n_w]
         return final[-1].detach()
@@ -144,58 +141,98 @@ class Mapper:
         if n < 2:
             return []
         k = min(self.ba.keyframes, n)
-        ids = sorted(torch.randperm(n, generator=self.gen)[:k].tolist())
+        drawn = torch.randperm(n, generator=self.gen)[:k].tolist()
+        ids = sorted(drawn, key=lambda i: (self.kfs.frames[i].submap, i))   # rays of a submap contiguous
         dev = self.kfs.poses.device
         subs = [self.kfs.frames[i].submap for i in ids]
-        opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in sorted(set(subs))]
-        fixed = torch.tensor([i == 0 for i in ids], device=dev)
+        free = upload([[0.0 if i == 0 else 1.0] for i in ids], torch.float32, dev)
         base = self.kfs.poses[ids].clone()
         delta = torch.zeros(len(ids), 6, device=dev, requires_grad=True)
         pose_opt = torch.optim.Adam([delta], lr=self.ba.lr_pose)
-        images = [self.kfs.image(i) for i in ids]
+        batch = self.kfs.batch(ids)
+        starts = batch.slot_starts(self.ba.pixels)
+        spans = {s: (starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)}
         slot_of = {i: j for j, i in enumerate(ids)}
-        sub_of_slot = torch.tensor(subs, device=dev)
-        for _ in range(self.ba.iters):
-            poses = apply_delta(base, torch.where(fixed[:, None], torch.zeros_like(delta), delta))
-            which, uv, col, dep = self.kfs.sample(ids, self.ba.pixels, self.gen)
-            o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
-            parts = {}
-            loss = 0
-            for s in sorted(set(subs)):
-                m = sub_of_slot[which] == s
-                r = render_rays(fields[s], o[m], d[m], dep[m], self.render_cfg, seed=20_000_033 + self.step,
-                                max_depth=max_depth)
-                l, _ = rendering_loss(r, col[m], dep[m], torch.ones_like(dep[m], dtype=torch.bool),
-                                      self.loss_cfg, self.truncation)
-                loss = loss + l * m.float().mean()
-                parts[s] = (m, r)
-            self.step += 1
-            r_all = {key: torch.zeros(len(dep), *parts[subs[0]][1][key].shape[1:], device=dev)
-                     for key in ("depth", "color")}
-            for m, r in parts.values():
-                for key in r_all:
-                    r_all[key] = r_all[key].index_put((m.nonzero()[:, 0],), r[key])
-            loss = loss + self._ba_terms(r_all, o, d, which, poses, images, slot_of, matches)
-            for opt in opts:
-                opt.zero_grad(set_to_none=True)
-            pose_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            for opt in opts:
-                opt.step()
-            pose_opt.step()
-        with torch.no_grad():
-            self.kfs.poses[ids] = apply_delta(base, torch.where(fixed[:, None], torch.zeros_like(delta), delta))
+        packed = pack_matches(matches, slot_of, dev) if self.ba.reprojection > 0 else None
+        opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in spans]
+        with _guarded(self, [fields[s] for s in spans], opts + [pose_opt]) as finite:
+            for _ in range(self.ba.iters):
+                poses = apply_delta(base, delta * free)
+                which, uv, col, dep = batch.sample(self.ba.pixels, self.dgen)
+                o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
+                loss, renders = 0, []
+                for s, (a, b) in spans.items():
+                    if b == a:
+                        continue
+                    r = render_rays(fields[s], o[a:b], d[a:b], dep[a:b], self.render_cfg,
+                                    seed=20_000_033 + self.step, max_depth=max_depth)
+                    l, _ = rendering_loss(r, col[a:b], dep[a:b], torch.ones_like(dep[a:b], dtype=torch.bool),
+                                          self.loss_cfg, self.truncation)
+                    loss = loss + l * ((b - a) / len(dep))
+                    renders.append(r)
+                self.step += 1
+                r_all = {key: torch.cat([r[key] for r in renders]) for key in ("depth", "color")}
+                finite.step(loss + self._ba_terms(r_all, o, d, which, poses, batch, packed))
+        if finite.ok:
+            with torch.no_grad():
+                self.kfs.poses[ids] = apply_delta(base, delta * free)
         return ids
+
+
+class _Finite:
+    """Steps optimisers on a loss and remembers, on the device, whether every loss was finite."""
+
+    def __init__(self, optimizers, device):
+        self.optimizers, self.bad, self.ok = optimizers, torch.zeros((), dtype=torch.bool, device=device), True
+
+    def step(self, loss: torch.Tensor) -> None:
+        self.bad |= ~torch.isfinite(loss.detach())
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        for opt in self.optimizers:
+            opt.step()
+
+
+@contextlib.contextmanager
+def _guarded(mapper: Mapper, fields, optimizers):
+    """Run an optimisation loop with the ops' value checks off (no host-device syncs); one check
+    at the end: a non-finite loss restores the fields' parameters and drops their optimiser state."""
+    fields = fields if isinstance(fields, list) else [fields]
+    saved = [[p.detach().clone() for p in f.parameters()] for f in fields]
+    finite = _Finite(optimizers, saved[0][0].device)
+    with ops.trusted_inputs():
+        yield finite
+    if bool(finite.bad):
+        finite.ok = False
+        mapper.recoveries += 1
+        with torch.no_grad():
+            for f, ps in zip(fields, saved):
+                for p, v in zip(f.parameters(), ps):
+                    p.copy_(v)
+                mapper.forget(f)
 
 
 # ---- terms of the bundle adjustment between keyframe pairs -------------------------------------
 
-def _bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Sample (H, W, C) ``img`` at (M, 2) pixel coordinates -> (M, C)."""
-    h, w = img.shape[:2]
-    g = torch.stack([uv[:, 0] / (w - 1) * 2 - 1, uv[:, 1] / (h - 1) * 2 - 1], -1).view(1, 1, -1, 2)
-    out = torch.nn.functional.grid_sample(img.permute(2, 0, 1)[None], g, align_corners=True)
-    return out[0, :, 0].t()
+def _bilinear(img: torch.Tensor, uv: torch.Tensor, slot: torch.Tensor | None = None) -> torch.Tensor:
+    """Bilinear samples of (H, W, C) ``img``, or of (S, H, W, C) images at ``slot`` (M,), at
+    (M, 2) pixel coordinates (clamped to the image, NaN read as 0) -> (M, C); differentiable
+    w.r.t. uv."""
+    imgs = img[None] if slot is None else img
+    s, h, w, c = imgs.shape
+    slot = torch.zeros(len(uv), dtype=torch.long, device=uv.device) if slot is None else slot
+    uv = torch.nan_to_num(uv)                 # a NaN coordinate must not become a wild index
+    x, y = uv[:, 0].clamp(0, w - 1), uv[:, 1].clamp(0, h - 1)
+    x0 = x.detach().floor().clamp(max=max(w - 2, 0)).long()
+    y0 = y.detach().floor().clamp(max=max(h - 2, 0)).long()
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    flat = imgs.reshape(-1, c)
+    i00 = (slot * h + y0) * w + x0
+    dx, dy = int(w > 1), int(h > 1) * w
+    top = flat[i00] * (1 - fx) + flat[i00 + dx] * fx
+    bottom = flat[i00 + dy] * (1 - fx) + flat[i00 + dy + dx] * fx
+    return top * (1 - fy) + bottom * fy
 
 
 def project(K: torch.Tensor, T_wc: torch.Tensor, x_w: torch.Tensor):
@@ -215,46 +252,55 @@ def warping_loss(r, o, d, which, partner, poses, images, K):
 
     Args: r: render dict; o, d: (R, 3) rays; which: (R,) frame slot of each ray;
         partner: (S,) long, the slot each slot warps into (-1: none); poses: (S, 4, 4);
-        images: list of S (rgb (H, W, 3), depth (H, W)).
-    Returns: (colour loss, depth loss) scalars."""
+        images: (rgb (S, H, W, 3), depth (S, H, W)) or a list of S (rgb, depth) pairs.
+    Returns: (colour loss, depth loss) scalars, means over the rays that land inside their
+    partner frame (no host-device synchronisation)."""
+    rgb_t, dep_t = images if isinstance(images, tuple) else (torch.stack([i[0] for i in images]),
+                                                             torch.stack([i[1] for i in images]))
     tgt = partner[which]
-    ok = tgt >= 0
-    if not bool(ok.any()):
-        z = r["depth"].sum() * 0
-        return z, z
-    x = o[ok] + r["depth"][ok, None] * d[ok]
-    uv, z = project(K, poses[tgt[ok]], x)
-    h, w = images[0][1].shape
-    inside = (z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
-    c_err, d_err = [], []
-    for s in torch.unique(tgt[ok]).tolist():
-        m = inside & (tgt[ok] == s)
-        if not bool(m.any()):
-            continue
-        rgb_t, dep_t = images[s]
-        col = _bilinear(rgb_t, uv[m])
-        dep = _bilinear(dep_t[..., None], uv[m])[:, 0]
-        valid = dep > 0
-        c_err.append((r["color"][ok][m] - col).abs().sum(-1))
-        d_err.append(torch.where(valid & ((dep - z[m]).abs() < 0.2), (dep - z[m]).abs(), torch.zeros_like(dep)))
-    if not c_err:
-        zero = r["depth"].sum() * 0
-        return zero, zero
-    return torch.cat(c_err).mean(), torch.cat(d_err).mean()
+    slot = tgt.clamp_min(0)
+    x = o + r["depth"][:, None] * d
+    uv, z = project(K, poses[slot], x)
+    h, w = dep_t.shape[1:]
+    inside = (tgt >= 0) & (z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    col = _bilinear(rgb_t, uv, slot)
+    dep = _bilinear(dep_t[..., None], uv, slot)[:, 0]
+    gap = (dep - z).abs()
+    c_err = (r["color"] - col).abs().sum(-1)
+    d_err = torch.where((dep > 0) & (gap < 0.2), gap, torch.zeros_like(gap))
+    m = inside.to(c_err.dtype)
+    count = m.sum().clamp_min(1)
+    return (c_err * m).sum() / count, (d_err * m).sum() / count
+
+
+def pack_matches(matches: dict | None, slot_of: dict, device):
+    """The SIFT matches of every keyframe pair (a, b) with both in ``slot_of`` (keyframe id ->
+    pose slot), concatenated on ``device``: (slot_a (M,), slot_b (M,), P_a (M, 3) points in
+    camera a, uv_b (M, 2) pixels in b), or None when there are none."""
+    parts = [(slot_of[a], slot_of[b], m[0], m[1]) for (a, b), m in (matches or {}).items()
+             if m is not None and a in slot_of and b in slot_of and len(m[0])]
+    if not parts:
+        return None
+    sa = torch.cat([torch.full((len(p),), a, dtype=torch.long) for a, _, p, _ in parts])
+    sb = torch.cat([torch.full((len(p),), b, dtype=torch.long) for _, b, p, _ in parts])
+    P = torch.cat([torch.as_tensor(p, dtype=torch.float32) for _, _, p, _ in parts])
+    uv = torch.cat([torch.as_tensor(q, dtype=torch.float32) for _, _, _, q in parts])
+    dev = torch.device(device)
+    move = (lambda t: t.pin_memory().to(dev, non_blocking=True)) if dev.type == "cuda" else (lambda t: t.to(dev))
+    return move(sa), move(sb), move(P), move(uv)
+
+
+def packed_reprojection_loss(packed, poses: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Huber(3 px) reprojection error of :func:`pack_matches` output under ``poses`` (S, 4, 4)."""
+    sa, sb, P_a, uv_b = packed
+    Ta = poses[sa]
+    x_w = (Ta[:, :3, :3] @ P_a[..., None])[..., 0] + Ta[:, :3, 3]
+    uv, _ = project(K, poses[sb], x_w)
+    return torch.nn.functional.huber_loss(uv, uv_b, delta=3.0, reduction="none").sum(-1).mean()
 
 
 def reprojection_loss(matches: dict, slot_of: dict, poses: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """SIFT reprojection error (PLGSLAM eq. 7), Huber(3 px), mean over the matches of every
     keyframe pair (a, b) with both a and b in ``slot_of`` (keyframe id -> pose slot)."""
-    terms = []
-    for (a, b), m in matches.items():
-        if m is None or a not in slot_of or b not in slot_of:
-            continue
-        P_a, uv_b = m[0].to(poses.device), m[1].to(poses.device)
-        Ta, Tb = poses[slot_of[a]], poses[slot_of[b]]
-        x_w = (Ta[:3, :3] @ P_a.t()).t() + Ta[:3, 3]
-        uv, _ = project(K, Tb, x_w)
-        terms.append(torch.nn.functional.huber_loss(uv, uv_b, delta=3.0, reduction="none").sum(-1))
-    if not terms:
-        return poses.sum() * 0
-    return torch.cat(terms).mean()
+    packed = pack_matches(matches, slot_of, poses.device)
+    return poses.sum() * 0 if packed is None else packed_reprojection_loss(packed, poses, K)

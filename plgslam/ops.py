@@ -1,7 +1,9 @@
 """The four kernel ops of plgslam, each with ``backend="auto" | "torch" | "warp" | "taichi"``.
 
 Every op checks its inputs (shape, dtype, device, finiteness) and raises a ``ValueError`` or
-``TypeError`` naming the argument, then runs the chosen backend. All backends agree with the
+``TypeError`` naming the argument, then runs the chosen backend. Inside :func:`trusted_inputs`
+the checks that read tensor values (finiteness, near < far, beta > 0) are skipped: on a GPU
+each is a host-device synchronisation, so the SLAM's inner loops use it and check their losses. All backends agree with the
 pure-torch reference (``plgslam.kernels.reference``) within the tolerances in tests/.
 
 Example::
@@ -12,7 +14,9 @@ Example::
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 
 import torch
 
@@ -23,8 +27,26 @@ from .kernels.reference.smoothness import random_regions
 __all__ = [
     "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
     "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
+    "trusted_inputs",
 ]
 _FLOATS = (torch.float32, torch.float64)
+_local = threading.local()
+
+
+@contextlib.contextmanager
+def trusted_inputs(enabled: bool = True):
+    """Within this block (in this thread) the ops skip the checks that read tensor values;
+    shape, dtype and device checks stay. For loops whose inputs the caller vouches for."""
+    before = getattr(_local, "trusted", False)
+    _local.trusted = enabled
+    try:
+        yield
+    finally:
+        _local.trusted = before
+
+
+def _check_values() -> bool:
+    return not getattr(_local, "trusted", False)
 
 
 def _check_tensor(name: str, x, ndim: int | None = None, dtypes=_FLOATS, finite: bool = True):
@@ -34,7 +56,7 @@ def _check_tensor(name: str, x, ndim: int | None = None, dtypes=_FLOATS, finite:
         raise TypeError(f"{name} must have dtype in {[str(d) for d in dtypes]}, got {x.dtype}")
     if ndim is not None and x.dim() != ndim:
         raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(x.shape)}")
-    if finite and x.numel() and not bool(torch.isfinite(x).all()):
+    if finite and x.numel() and _check_values() and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or infinite values")
 
 
@@ -118,7 +140,7 @@ def sample_along_rays(depth: torch.Tensor, near, far, n_stratified: int = 32, n_
         raise TypeError(f"seed must be an int, got {type(seed).__name__}")
     near_t = _as_per_ray("near", near, depth)
     far_t = _as_per_ray("far", far, depth)
-    if depth.numel() and not bool(((near_t >= 0) & (far_t > near_t)).all()):
+    if depth.numel() and _check_values() and not bool(((near_t >= 0) & (far_t > near_t)).all()):
         raise ValueError("near and far must satisfy 0 <= near < far on every ray")
     fn = get_op("sample_along_rays", backend, depth.device)
     with torch.no_grad():
@@ -156,7 +178,7 @@ def composite(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, beta,
     if beta.numel() != 1:
         raise ValueError(f"beta must be a single value, got shape {tuple(beta.shape)}")
     beta = beta.reshape(())
-    if not bool(beta > 0):
+    if _check_values() and not bool(beta > 0):
         raise ValueError(f"beta must be > 0, got {float(beta)}")
     depth, color, weights = get_op("composite", backend, sdf.device)(sdf, rgb, z, beta)
     return (depth, color, weights) if return_weights else (depth, color)

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import ops
 from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize
 from .losses import rendering_loss
@@ -70,31 +71,10 @@ class Tracker:
         keep = torch.nonzero(known)[:, 0][:cfg.pixels]
         uv, ys, xs, dirs = uv[keep], ys[keep], xs[keep], dirs[keep]
         obs_c, obs_d = rgb[ys, xs], depth[ys, xs]
-        rot = torch.zeros(3, device=depth.device, requires_grad=True)
-        trans = torch.zeros(3, device=depth.device, requires_grad=True)
-        opt = torch.optim.Adam([{"params": [rot], "lr": cfg.lr_rot}, {"params": [trans], "lr": cfg.lr_trans}])
-        best_loss = torch.tensor(float("inf"), device=depth.device)
-        best_delta = torch.zeros(6, device=depth.device)
-        first_loss = None
         field.requires_grad_(False)
         try:
-            for it in range(cfg.iters):
-                delta = torch.cat([rot, trans])
-                T = apply_delta(T_init, delta)
-                o, d = rays_world(T, dirs)
-                r = render_rays(field, o, d, obs_d, self.render_cfg, seed=self.step, max_depth=max_depth)
-                self.step += 1
-                err = (r["depth"] - obs_d).abs().detach()
-                mask = err < cfg.robust_k * err.median().clamp_min(1e-3)
-                loss, _ = rendering_loss(r, obs_c, obs_d, mask, self.loss_cfg, self.truncation, cfg.use_sdf_losses)
-                better = loss.detach() < best_loss
-                best_delta = torch.where(better, delta.detach(), best_delta)
-                best_loss = torch.where(better, loss.detach(), best_loss)
-                if first_loss is None:
-                    first_loss = loss.detach()
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
+            with ops.trusted_inputs():           # no host-device syncs in the loop; the loss is checked after
+                best_loss, best_delta = self._optimise(field, T_init, dirs, obs_c, obs_d, max_depth)
         finally:
             field.requires_grad_(True)
         loss_val = float(best_loss)
@@ -106,3 +86,28 @@ class Tracker:
             return TrackResult(T_init, loss_val, True,
                                f"pose jumped {step_t:.2f} m / {step_r:.2f} rad from the prediction")
         return TrackResult(apply_delta(T_init, best_delta), loss_val)
+
+    def _optimise(self, field, T_init, dirs, obs_c, obs_d, max_depth):
+        """Adam on the 6-vector update of ``T_init``; returns (lowest loss, its update), both on
+        the device (the lowest loss is kept, not the last: a late step may overshoot)."""
+        cfg, dev = self.cfg, obs_d.device
+        rot = torch.zeros(3, device=dev, requires_grad=True)
+        trans = torch.zeros(3, device=dev, requires_grad=True)
+        opt = torch.optim.Adam([{"params": [rot], "lr": cfg.lr_rot}, {"params": [trans], "lr": cfg.lr_trans}])
+        best_loss = torch.tensor(float("inf"), device=dev)
+        best_delta = torch.zeros(6, device=dev)
+        for _ in range(cfg.iters):
+            delta = torch.cat([rot, trans])
+            o, d = rays_world(apply_delta(T_init, delta), dirs)
+            r = render_rays(field, o, d, obs_d, self.render_cfg, seed=self.step, max_depth=max_depth)
+            self.step += 1
+            err = (r["depth"] - obs_d).abs().detach()
+            mask = err < cfg.robust_k * err.median().clamp_min(1e-3)
+            loss, _ = rendering_loss(r, obs_c, obs_d, mask, self.loss_cfg, self.truncation, cfg.use_sdf_losses)
+            better = loss.detach() < best_loss      # NaN is never better
+            best_delta = torch.where(better, delta.detach(), best_delta)
+            best_loss = torch.where(better, loss.detach(), best_loss)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        return best_loss, best_delta

@@ -5,6 +5,7 @@ import torch
 
 from ...kernels.taichi import _runtime as rt
 from ...kernels.taichi import smoothness as K
+from ...kernels.transfer import upload
 
 
 def _tables(layout, regions: torch.Tensor, device):
@@ -17,7 +18,7 @@ def _tables(layout, regions: torch.Tensor, device):
         rows += [layout.offsets[p], layout.plane_shapes[p][1], r0, c0, h, w]
         fwd.append(fwd[-1] + h * w)
         win.append(win[-1] + ((h + 1) * (w + 1) if h else 0))
-    buf = torch.tensor(rows + fwd + win, dtype=torch.int32).to(device)
+    buf = upload(rows + fwd + win, torch.int32, device)
     n = len(rows)
     return buf[:n].view(-1, 6), buf[n:n + len(fwd)], buf[n + len(fwd):], fwd[-1], win[-1]
 

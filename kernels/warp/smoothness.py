@@ -15,6 +15,7 @@ import torch
 import warp as wp
 
 from . import _runtime as R
+from ..transfer import upload
 
 
 def region_table(offsets, widths, regions: torch.Tensor, device) -> tuple[torch.Tensor, int]:
@@ -26,7 +27,7 @@ def region_table(offsets, widths, regions: torch.Tensor, device) -> tuple[torch.
         if h > 0 and w > 0:
             rows.append((m, offsets[p], widths[p], r0, c0, w))
             m += h * w
-    table = torch.tensor(rows or [(0, 0, 1, 0, 0, 1)], dtype=torch.int32).to(device)
+    table = upload(rows or [(0, 0, 1, 0, 0, 1)], torch.int32, device)
     return table, m
 
 

@@ -144,3 +144,87 @@ def test_render_speed():
     cached = time.perf_counter() - t
     print(f"\nsynthetic render: {len(s)} frames {s.intrinsics.width}x{s.intrinsics.height} in {dt:.2f} s "
           f"({1000 * dt / len(s):.1f} ms/frame; cached read {1000 * cached:.2f} ms)")
+
+
+# ---- the single-room layout (issue #6) and the long tour (issue #8) ----------------------------
+
+@pytest.fixture(scope="module")
+def room():
+    return SyntheticScene(layout="single_room", n_frames=100)
+
+
+def test_single_room_is_one_closed_room(room):
+    lo, hi = room.scene_bounds()
+    assert room.layout == "single_room" and len(room) == 100 and room.has_gt
+    assert 4.2 <= hi[0] <= 4.8 and 4.2 <= hi[1] <= 4.8 and hi[2] == 2.5
+    assert len(room._lo) == 7 and (room._kind == 3).all()                 # 7 furniture boxes, no inner walls
+    for i in (0, 50, 99):
+        assert (room[i].depth > 0.1).all() and room[i].depth.max() < np.linalg.norm(hi - lo)   # closed
+    # the furniture boxes stand inside the room and apart from each other
+    assert ((room._lo >= lo - 1e-9) & (room._hi <= hi + 1e-9)).all()
+    for a in range(len(room._lo)):
+        for b in range(a + 1, len(room._lo)):
+            overlap = np.minimum(room._hi[a], room._hi[b]) - np.maximum(room._lo[a], room._lo[b])
+            on_top = overlap[2] == 0 and (overlap[:2] > 0).all()           # the box on the table
+            assert (overlap <= 0).any() or on_top, (a, b)
+    assert not np.array_equal(room[0].rgb, SyntheticScene(n_frames=1)[0].rgb)
+    with pytest.raises(ValueError, match="layout"):
+        SyntheticScene(layout="three_rooms")
+
+
+def test_single_room_path_stays_in_the_room_and_looks_around(room):
+    P = room.gt_poses()
+    c = P[:, :3, 3]
+    lo, hi = room.scene_bounds()
+    assert (c[:, :2] > lo[:2] + 1.2).all() and (c[:, :2] < hi[:2] - 1.2).all()   # >= 1.2 m from every wall
+    gap = np.maximum(np.maximum(room._lo[None] - c[:, None], c[:, None] - room._hi[None]), 0)
+    assert np.linalg.norm(gap, axis=2).min() > 0.4                              # and from the furniture
+    step = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    assert 0.02 < step.min() and step.max() < 0.03
+    R = np.einsum("nji,njk->nik", P[:-1, :3, :3], P[1:, :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert ang.max() < 2.5                                                      # measured 1.9 (seed 0)
+    assert np.linalg.norm(np.diff(c, 2, axis=0), axis=1).max() < 0.003
+    fwd = P[:, :3, 2]
+    yaw = np.degrees(np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0])))
+    assert yaw.max() - yaw.min() > 120                                          # measured 154 deg in 100 frames
+    loop = SyntheticScene(layout="single_room", n_frames=400)
+    k = round(loop.frames_per_tour)
+    assert 200 < k < 300 and np.linalg.norm(loop.gt_poses()[k, :3, 3] - c[0]) < 0.05   # a closed loop
+
+
+def test_single_room_depth_matches_ray_cast_of_gt_mesh(room):
+    tris = np.asarray(room.gt_mesh().triangles)
+    K = room.intrinsics
+    u, v = np.meshgrid(np.arange(1, K.width, 4), np.arange(1, K.height, 4))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+    hit_furniture = 0.0
+    for i in (0, 30, 60, 99):
+        T = room.gt_poses()[i]
+        t_mesh = _ray_mesh(T[:3, 3], rays @ T[:3, :3].T, tris)
+        err = np.abs(t_mesh - room[i].depth[v.ravel(), u.ravel()])
+        assert np.isfinite(t_mesh).all()
+        assert np.mean(err < 1e-4) > 0.99 and np.median(err) < 1e-5, (i, np.sort(err)[-5:])
+        hit_furniture += (room.cast(T[:3, 3], rays @ T[:3, :3].T)[3] >= 0).mean() / 4
+    assert hit_furniture > 0.05                                                 # it sees furniture, not only walls
+
+
+def test_single_room_gt_mesh_faces_free_space(room):
+    mesh = room.gt_mesh()
+    lo, hi = room.scene_bounds()
+    solid = lambda c: ((c[:, None] > room._lo[None]) & (c[:, None] < room._hi[None])).all(2).any(1)
+    front = mesh.triangles_center + 0.01 * mesh.face_normals
+    assert ((front > lo) & (front < hi)).all(1).all() and not solid(front).any()
+    back = mesh.triangles_center - 0.01 * mesh.face_normals
+    assert (solid(back) | ~((back > lo) & (back < hi)).all(1)).all()
+
+
+def test_long_tour_leaves_and_reenters_every_room():
+    """issue #8's long sequence: the default tour at 1500 frames goes round about three times."""
+    s = SyntheticScene(n_frames=1500)
+    rooms = s._room_of(s.gt_poses()[:, :3, 3])
+    entered = rooms[1:][rooms[1:] != rooms[:-1]]                 # the room of each frame after a door
+    counts = np.bincount(entered, minlength=4)
+    assert set(rooms.tolist()) == {0, 1, 2, 3}
+    # measured (seeds 0-2): 13-14 door crossings, each room entered 3-4 times, 316-457 frames in each
+    assert len(entered) >= 12 and (counts >= 3).all() and (np.bincount(rooms, minlength=4) > 250).all(), counts

@@ -13,6 +13,16 @@ look-around, pitch, roll and height changes (< 2 degrees per frame). Frame 0 is 
 about 0.9 m before the door to room B; the full tour is ``frames_per_tour`` frames (about 500
 at the default speed), after which the path repeats (loop closure). ``speed=None`` instead
 fits exactly one tour into ``n_frames``.
+
+Long sequences: past ``frames_per_tour`` the camera goes round again, so ``n_frames=1500``
+(about three tours) leaves and re-enters each of the four rooms three times, along the same
+path each time.
+
+``layout="single_room"`` instead renders one closed room (4.2-4.8 m square, no doors) with a
+piece of furniture against each wall and tall blocks in two opposite corners; the camera
+circles its centre on an ellipse (about 6 m round, 240 frames at the default speed) looking
+ahead and about 30 degrees outwards, so that it sweeps the walls and furniture. Frame 0 is
+on the ellipse's +x end.
 """
 from __future__ import annotations
 
@@ -20,7 +30,9 @@ import numpy as np
 
 from .base import Intrinsics, RGBDDataset
 
-__all__ = ["SyntheticScene"]
+__all__ = ["LAYOUTS", "SyntheticScene"]
+
+LAYOUTS = ("four_rooms", "single_room")
 
 HEIGHT, WALL, DOOR_W, DOOR_H = 2.5, 0.12, 0.9, 2.1
 FLOOR, CEILING, WALLS, FURNITURE = 0, 1, 2, 3
@@ -28,10 +40,11 @@ _SHADE = np.array([[0.80, 0.92], [0.72, 0.86], [0.70, 1.0]])  # [axis, normal>0]
 
 
 class SyntheticScene(RGBDDataset):
-    """Procedural 4-room RGB-D sequence (``name='synthetic'``, exact GT poses, depth and mesh).
+    """Procedural 4-room (or 1-room) RGB-D sequence (``name='synthetic'``, exact GT poses, depth and mesh).
 
     Args:
         seed: layout, furniture, colours and textures.
+        layout: 'four_rooms' (the tour through four rooms) or 'single_room' (one room, a loop inside it).
         width, height: image size (intrinsics fx = fy = 0.75 * width, centred principal point).
         n_frames: raw frame count (before ``stride``/``start``/``end``).
         speed: metres per frame along the tour, or None to fit one tour into ``n_frames``.
@@ -42,17 +55,25 @@ class SyntheticScene(RGBDDataset):
     name = "synthetic"
     depth_scale = 1.0
 
-    def __init__(self, seed=0, width=160, height=120, n_frames=100, *, speed=0.025,
+    def __init__(self, seed=0, width=160, height=120, n_frames=100, *, layout="four_rooms", speed=0.025,
                  depth_noise=0.0, cache_frames=256, **options):
         super().__init__(**options)
         if int(n_frames) < 1:
             raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        self.layout = layout
         self.seed, self.depth_noise, self._cache_max = int(seed), float(depth_noise), int(cache_frames)
         self._cache: dict[int, tuple] = {}
         rng = np.random.default_rng(self.seed)
-        self._build_layout(rng)
-        self._build_texture(rng)
-        self._build_path(rng)
+        if layout == "four_rooms":
+            self._build_layout(rng)
+            self._build_texture(rng)
+            self._build_path(rng)
+        else:
+            self._build_single_room(rng)
+            self._build_texture(rng)
+            self._build_room_path(rng)
         n = int(n_frames)
         self.speed = self.tour_length / n if speed is None else float(speed)
         self.frames_per_tour = self.tour_length / self.speed
@@ -92,6 +113,47 @@ class SyntheticScene(RGBDDataset):
         self._lo = np.stack([b[0] for b in boxes])
         self._hi = np.stack([b[1] for b in boxes])
         self._kind = np.array(kinds)
+
+    def _build_single_room(self, rng):
+        """One closed room [0, X] x [0, Y]: the shell's walls plus furniture boxes."""
+        X, Y = rng.uniform(4.2, 4.8, 2)
+        self._wx, self._wy = np.array([X]), np.array([Y])
+        self._shell = (np.zeros(3), np.array([X, Y, HEIGHT]))
+        self._col_c, self._row_c = np.array([X / 2]), np.array([Y / 2])
+        boxes = self._room_furniture(rng, X, Y)
+        self._lo = np.stack([b[0] for b in boxes])
+        self._hi = np.stack([b[1] for b in boxes])
+        self._kind = np.full(len(boxes), FURNITURE)
+
+    @staticmethod
+    def _room_furniture(rng, X, Y):
+        """(lo, hi) boxes of a room [0, X] x [0, Y]: one piece against the middle of each wall
+        (a tall cabinet, a table with a box on it, a low sideboard, a shallow shelf), each more
+        than 1 m from the corners so that none touches another, and a tall block in the
+        corners (0, 0) and (X, Y)."""
+        def against(wall, dep, ln, h):
+            """Box of depth ``dep``, length ``ln`` and height ``h`` against ``wall`` (axis, at 0 or far side)."""
+            axis, far = wall
+            L = (Y, X)[axis]                                 # the wall x = . runs along y and vice versa
+            c = L * rng.uniform(0.4, 0.6)
+            lo, hi = np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, h])
+            side = (X, Y)[axis]
+            lo[axis], hi[axis] = (side - dep, side) if far else (0.0, dep)
+            lo[1 - axis], hi[1 - axis] = c - ln / 2, c + ln / 2
+            return lo, hi
+
+        out = [against((0, False), rng.uniform(0.35, 0.6), rng.uniform(0.8, 1.2), rng.uniform(1.2, 1.9)),
+               against((1, False), rng.uniform(0.5, 0.8), rng.uniform(0.9, 1.2), rng.uniform(0.45, 0.8))]
+        (tx0, ty0, _), (tx1, ty1, th) = out[1]
+        s, hs = rng.uniform(0.2, 0.35), rng.uniform(0.15, 0.35)
+        px, py = (tx0 + tx1) / 2 + rng.uniform(-0.2, 0.2), (ty0 + ty1) / 2
+        out.append((np.array([px - s / 2, py - s / 2, th]), np.array([px + s / 2, py + s / 2, th + hs])))
+        out += [against((0, True), rng.uniform(0.4, 0.6), rng.uniform(0.8, 1.2), rng.uniform(0.5, 1.0)),
+                against((1, True), rng.uniform(0.3, 0.45), rng.uniform(0.8, 1.2), rng.uniform(1.4, 2.0))]
+        s, t = rng.uniform(0.35, 0.55, 2)
+        out += [(np.zeros(3), np.array([s, s, rng.uniform(1.0, 2.0)])),
+                (np.array([X - t, Y - t, 0.0]), np.array([X, Y, rng.uniform(1.0, 2.0)]))]
+        return out
 
     @staticmethod
     def _spans(a, b, doors, gaps):
@@ -159,6 +221,8 @@ class SyntheticScene(RGBDDataset):
         return np.sin(p @ self._waves.T.astype(np.float32) + self._phase.astype(np.float32)) @ self._amp.astype(np.float32)
 
     def _room_of(self, p):
+        if self.layout == "single_room":
+            return np.zeros(len(p), int)
         return (p[:, 0] > self._wx[0]).astype(int) + 2 * (p[:, 1] > self._wy[0]).astype(int)
 
     def shade(self, p, axis, sign, box):
@@ -207,6 +271,26 @@ class SyntheticScene(RGBDDataset):
                         [cx[1], cy[1]], [x0, cy[1]], [cx[0], cy[1]], [cx[0], y0]])
         pts = _resample(np.vstack([way, way[:1]]), step)[:-1]
         pts = _circular_smooth(pts, sigma / step)
+        self._set_loop(pts, step)
+        self._phases = rng.uniform(0, 2 * np.pi, 4)
+        self._wiggles = (5, 3, 4, 6)
+        start = np.array([x0 - 0.9, cy[0]])
+        self._s0 = float(np.argmin(np.linalg.norm(self._path - start, axis=1)) * step)
+
+    def _build_room_path(self, rng, step=0.01, clearance=1.25, outwards=0.5):
+        """Anticlockwise ellipse about the room's centre, ``clearance`` m inside the walls;
+        the view turns ``outwards`` rad from the direction of travel towards the walls."""
+        X, Y = self._wx[0], self._wy[0]
+        a = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+        ellipse = np.stack([X / 2 + (X / 2 - clearance) * np.cos(a), Y / 2 + (Y / 2 - clearance) * np.sin(a)], 1)
+        self._set_loop(ellipse, step)
+        self._yaw = self._yaw - outwards
+        self._phases = rng.uniform(0, 2 * np.pi, 4)
+        self._wiggles = (2, 1, 2, 3)
+        self._s0 = 0.0
+
+    def _set_loop(self, pts, step):
+        """Closed camera path through points (P, 2): resampled every ``step`` m, yaw along it."""
         pts = _resample(np.vstack([pts, pts[:1]]), step)[:-1]
         self._path, self._path_step = pts, step
         self.tour_length = len(pts) * step
@@ -215,23 +299,20 @@ class SyntheticScene(RGBDDataset):
         turns = (yaw[-1] - yaw[0]) + (np.arctan2(np.sin(yaw[0] - yaw[-1]), np.cos(yaw[0] - yaw[-1])))
         ramp = turns * np.arange(len(yaw)) / len(yaw)
         self._yaw = _circular_smooth((yaw - ramp)[:, None], 0.6 / step)[:, 0] + ramp
-        self._phases = rng.uniform(0, 2 * np.pi, 4)
-        start = np.array([x0 - 0.9, cy[0]])
-        self._s0 = float(np.argmin(np.linalg.norm(pts - start, axis=1)) * step)
 
     def _pose_at(self, s) -> np.ndarray:
         """T_wc (4, 4) at arc length s (m) along the tour."""
-        L, ph = self.tour_length, self._phases
+        L, ph, (ky, kp, kr, kz) = self.tour_length, self._phases, self._wiggles
         k = s / self._path_step
         i0 = int(np.floor(k)) % len(self._path)
         i1, w = (i0 + 1) % len(self._path), k - np.floor(k)
         xy = (1 - w) * self._path[i0] + w * self._path[i1]
         dyaw = np.angle(np.exp(1j * (self._yaw[i1] - self._yaw[i0])))
         a = 2 * np.pi * s / L
-        yaw = self._yaw[i0] + w * dyaw + 0.18 * np.sin(5 * a + ph[0])
-        pitch = -0.18 + 0.08 * np.sin(3 * a + ph[1])
-        roll = 0.03 * np.sin(4 * a + ph[2])
-        z = 1.4 + 0.06 * np.sin(6 * a + ph[3])
+        yaw = self._yaw[i0] + w * dyaw + 0.18 * np.sin(ky * a + ph[0])
+        pitch = -0.18 + 0.08 * np.sin(kp * a + ph[1])
+        roll = 0.03 * np.sin(kr * a + ph[2])
+        z = 1.4 + 0.06 * np.sin(kz * a + ph[3])
         f = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
         right = np.cross(f, [0.0, 0.0, 1.0])
         right /= np.linalg.norm(right)

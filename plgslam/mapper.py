@@ -24,7 +24,7 @@ def map_optimizer(field, cfg: MappingConfig) -> torch.optim.Optimizer:
         {"params": [field.features], "lr": cfg.lr_features},
         {"params": decoders, "lr": cfg.lr_decoders},
         {"params": [field.log_beta], "lr": cfg.lr_beta},
-    ])
+    ], fused=field.features.is_cuda)        # one kernel per step on a GPU
 
 
 class Mapper:
@@ -106,7 +106,7 @@ class Mapper:
         base = torch.cat([self.kfs.poses[window], T_wc.detach()[None]])
         optimize_poses = optimize_poses and not all(fixed)
         delta = torch.zeros(n_w + 1, 6, device=dev, requires_grad=optimize_poses)
-        pose_opt = torch.optim.Adam([delta], lr=cfg.lr_pose) if optimize_poses else None
+        pose_opt = torch.optim.Adam([delta], lr=cfg.lr_pose, fused=delta.is_cuda) if optimize_poses else None
         batch = self.kfs.batch(window, extra=[(rgb, depth)])
         slot_of = {k: j for j, k in enumerate(window)}
         if current_kf >= 0:
@@ -148,7 +148,7 @@ class Mapper:
         free = upload([[0.0 if i == 0 else 1.0] for i in ids], torch.float32, dev)
         base = self.kfs.poses[ids].clone()
         delta = torch.zeros(len(ids), 6, device=dev, requires_grad=True)
-        pose_opt = torch.optim.Adam([delta], lr=self.ba.lr_pose)
+        pose_opt = torch.optim.Adam([delta], lr=self.ba.lr_pose, fused=delta.is_cuda)
         batch = self.kfs.batch(ids)
         starts = batch.slot_starts(self.ba.pixels)
         spans = {s: (starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)}

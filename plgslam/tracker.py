@@ -93,7 +93,8 @@ class Tracker:
         cfg, dev = self.cfg, obs_d.device
         rot = torch.zeros(3, device=dev, requires_grad=True)
         trans = torch.zeros(3, device=dev, requires_grad=True)
-        opt = torch.optim.Adam([{"params": [rot], "lr": cfg.lr_rot}, {"params": [trans], "lr": cfg.lr_trans}])
+        opt = torch.optim.Adam([{"params": [rot], "lr": cfg.lr_rot}, {"params": [trans], "lr": cfg.lr_trans}],
+                               fused=dev.type == "cuda")
         best_loss = torch.tensor(float("inf"), device=dev)
         best_delta = torch.zeros(6, device=dev)
         for _ in range(cfg.iters):

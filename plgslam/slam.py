@@ -10,6 +10,7 @@ frames queued behind it, tracking against a frozen copy of the active field.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import pathlib
 import threading
@@ -107,6 +108,9 @@ class SLAM:
         config: :class:`SLAMConfig`, a YAML path, or None for the defaults.
         intrinsics: needed for :meth:`track`; :meth:`run` takes them from the dataset.
         overrides: ``["mapping.iters=20", ...]`` applied on top of ``config``.
+
+    Call it from one thread. In threaded mode (``self.mode``) the map, keyframes and events
+    lag behind :meth:`track` until :meth:`flush`; :meth:`run`, :meth:`mesh` and :meth:`save` flush.
     """
 
     def __init__(self, config=None, intrinsics=None, overrides=None):
@@ -279,11 +283,15 @@ class SLAM:
 
     def _map_queued(self, frame: _Frame) -> None:
         """Mapping thread: map one queued frame, then refresh the tracker's field if the map changed."""
-        before = (self.mapper.step, len(self.events))
-        self._map_frame(frame)
-        if (frame.index % self.cfg.mapping.every == 0 or not self.cfg.submaps.enabled
-                or (self.mapper.step, len(self.events)) != before):
-            self._refresh_track_field()
+        with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+            before = self._map_version()
+            self._map_frame(frame)
+            if frame.index % self.cfg.mapping.every == 0 or self._map_version() != before:
+                self._refresh_track_field()
+
+    def _map_version(self) -> tuple:
+        """Changes whenever the active field may have: training steps, submap events, growth."""
+        return self.mapper.step, len(self.events), tuple(self.field.features.shape)
 
     def _refresh_track_field(self) -> None:
         snap = frozen_copy(self.field)

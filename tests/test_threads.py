@@ -108,6 +108,21 @@ def test_state_dict_and_mesh_after_a_threaded_run(threaded_run, tmp_path):
     np.testing.assert_array_equal(back.trajectory(), res.poses)
 
 
+@pytest.mark.parametrize("extra", [
+    ["submaps.enabled=false"],                                                   # one map that grows
+    ["submaps.size=0.05", "submaps.hysteresis=0.01", "submaps.margin=2.0"],     # switches at frames 3, 5
+], ids=["single-map", "switching"])
+def test_threaded_submap_updates_reach_the_tracker(scene, extra):
+    slam = SLAM(_threaded(*extra))
+    res = slam.run(scene, max_frames=6)
+    assert np.isfinite(res.poses).all() and len(slam.refs) == 6
+    if "submaps.enabled=false" not in extra:
+        assert len([e for e in slam.events if e[1] == "allocated"]) >= 2 and slam.timings["global_ba"] > 0
+    live, snap = slam.field, slam._track_field
+    assert snap.cells == live.cells and torch.equal(snap.lo, live.lo)            # a copy of the active field
+    torch.testing.assert_close(snap.features, live.features.detach(), rtol=0, atol=0)
+
+
 # ---- the queue: bounded, drained by flush ---------------------------------------------------
 
 def test_queue_is_bounded_and_flush_drains_it(scene, monkeypatch):

@@ -1,0 +1,205 @@
+"""Issue #8: the full system and the ablation rows on a long multi-room synthetic sequence.
+
+The sequence is the default SyntheticScene tour (four rooms, about 440-470 frames a round):
+1500 frames go round about three times, leaving and re-entering every room. Each setting runs
+in its own process, one after the other, and records ATE (mean, RMSE), mesh accuracy,
+completion and completion ratio (plgslam.runner.evaluate), seconds per frame, and the peak GPU
+memory (torch.cuda.max_memory_allocated) and peak RSS of the frames up to 25 %, 25-50 % and
+50-100 % of the run (each segment's peaks reset at its start; 'mesh' is the final meshing and
+evaluation).
+
+    python -m benchmarks.long_sequence --device cuda --frames 1500 --out benchmarks/results/long-sequence.json
+    python -m benchmarks.long_sequence --device cpu --frames 12 --size 80x60 --set mapping.iters=5   # smoke test
+
+A run longer than one sitting: ``--stop-after S`` stops cleanly after S seconds (checkpoint
+in ``--runs``/<setting>/), ``--resume`` continues it and skips settings already finished.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import subprocess
+import sys
+import time
+from collections import Counter
+
+from benchmarks.ablation import SETTINGS
+from benchmarks.slam_runs import (
+    MemoryMeter,
+    evaluate_run,
+    paper_table,
+    read_json,
+    write_json,
+)
+
+ROWS = ["full", "no_submaps", "no_global_ba", "no_joint_encoding"]
+FRACTIONS = (0.25, 0.5, 1.0)
+
+
+class _Stop(Exception):
+    """Raised from the progress callback when the time budget is spent."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=1500)
+    p.add_argument("--size", default="320x240", help="rendered image size WxH")
+    p.add_argument("--resize", type=float, help="scale the rendered images (and intrinsics) by this factor")
+    p.add_argument("--seed", type=int, default=0, help="the scene's seed")
+    p.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
+    p.add_argument("--only", nargs="+", default=ROWS, choices=list(SETTINGS))
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every setting")
+    p.add_argument("--out", default="benchmarks/results/long-sequence.json")
+    p.add_argument("--runs", default="runs/long_sequence", help="per-setting folders (checkpoints, row JSON)")
+    p.add_argument("--stop-after", type=float, metavar="S", help="stop cleanly after S seconds in all")
+    p.add_argument("--resume", action="store_true", help="continue stopped settings, skip finished ones")
+    p.add_argument("--checkpoint-every", type=int, default=250, metavar="N")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    return p
+
+
+def make_dataset(args):
+    from plgslam.datasets import SyntheticScene
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    opts = {} if args.resize is None else {"resize": args.resize}
+    return SyntheticScene(seed=args.seed, width=w, height=h, n_frames=args.frames, **opts)
+
+
+def segment_ends(n: int) -> dict[int, float]:
+    """Frame count at which each memory segment ends -> its fraction (25 %, 50 %, 100 % of ``n``;
+    the larger one where two fall on the same frame)."""
+    return {max(1, math.ceil(f * n)): f for f in FRACTIONS}
+
+
+# ---- one setting, in its own process ---------------------------------------------------------
+
+def run_setting(name: str, args) -> dict:
+    """Run (or continue) setting ``name``; returns its row (also written to runs/<name>/row.json)."""
+    import numpy as np
+    import torch
+
+    from plgslam import eval as ev
+    from plgslam.slam import SLAM
+
+    folder = pathlib.Path(args.runs) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    ckpt, state_path = folder / "checkpoint.pt", folder / "state.json"
+    dataset = make_dataset(args)
+    n, gt = len(dataset), dataset.gt_poses()
+    overrides = [f"device={args.device}", *SETTINGS[name], *args.set]
+    resumed = args.resume and ckpt.is_file() and state_path.is_file()
+    slam = SLAM.load(ckpt, [f"device={args.device}"]) if resumed else SLAM(overrides=overrides)
+    state = read_json(state_path) if resumed else {"segments": [], "partial": {}, "wall_s": 0.0, "resumed_at": []}
+    if resumed:
+        state["resumed_at"].append(len(slam.refs))
+    meter, ends = MemoryMeter(slam.device), segment_ends(n)
+    meter.reset()
+    t0 = time.perf_counter()
+    deadline = t0 + args.stop_after if args.stop_after else math.inf
+
+    def peaks():
+        """This segment's peaks so far, merged with those of the process that was stopped in it."""
+        now = meter.peaks()
+        return {k: max(v, state["partial"].get(k, -math.inf)) if "peak" in k else v for k, v in now.items()}
+
+    def save():
+        """Checkpoint with the segments so far and the current one's peaks."""
+        slam.save(ckpt)
+        write_json(state_path, {**state, "partial": peaks(), "wall_s": state["wall_s"] + time.perf_counter() - t0})
+
+    def progress(i, total, s):
+        if (i + 1) % max(1, n // 10) == 0:
+            print(f"[{name}] frame {i + 1}/{n}  {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        if i + 1 in ends:
+            rec = {"frames": i + 1, "fraction": ends[i + 1], **peaks(),
+                   "wall_s": state["wall_s"] + time.perf_counter() - t0,
+                   "ate_rmse_cm_so_far": ev.ate(s.trajectory(), gt[:i + 1])["rmse_cm"] if i > 0 else 0.0}
+            state["segments"].append(rec)
+            state["partial"] = {}
+            meter.reset()
+        if i + 1 < n and (time.perf_counter() > deadline
+                          or args.checkpoint_every and (i + 1) % args.checkpoint_every == 0):
+            save()
+        if i + 1 < n and time.perf_counter() > deadline:
+            raise _Stop
+
+    try:
+        result = slam.run(dataset, progress=progress)
+    except _Stop:
+        row = {"incomplete": True, "frames_done": len(slam.refs), "frames_total": n, "overrides": overrides}
+        write_json(folder / "row.json", row)
+        return row
+    state["wall_s"] += time.perf_counter() - t0
+    metrics = evaluate_run(result, dataset, slam)
+    state["segments"].append({"frames": n, "fraction": "mesh", **meter.peaks()})
+    metrics.update(overrides=overrides, memory=state["segments"], wall_s=state["wall_s"],
+                   resumed_at=state["resumed_at"], submaps=len(slam.submaps),
+                   device_name=torch.cuda.get_device_name(slam.device) if slam.device.type == "cuda" else "cpu",
+                   trajectory_finite=bool(np.isfinite(result.poses).all()))
+    metrics["events"] = dict(Counter(e for _, e, _ in slam.events))
+    write_json(folder / "row.json", metrics)
+    ckpt.unlink(missing_ok=True)
+    state_path.unlink(missing_ok=True)
+    return metrics
+
+
+# ---- the driver --------------------------------------------------------------------------------
+
+def _memory_cell(m: dict, fraction: float, key: str) -> str:
+    v = next((s.get(key) for s in m.get("memory", []) if s["fraction"] == fraction), None)
+    return "-" if v is None or math.isnan(v) else f"{v:.0f}"
+
+
+def table(results: dict) -> str:
+    spf = lambda m: f"{sum(m.get('seconds_per_frame', {}).values()):.3f}"
+    extra = [("s/frame", spf)]
+    for f in FRACTIONS:
+        extra.append((f"GPU peak {int(f * 100)}% [MiB]", lambda m, f=f: _memory_cell(m, f, "gpu_peak_mb")))
+    for f in FRACTIONS:
+        extra.append((f"RSS peak {int(f * 100)}% [MiB]", lambda m, f=f: _memory_cell(m, f, "rss_peak_mb")))
+    return paper_table(results, extra)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    if args.worker:
+        try:
+            run_setting(args.worker, args)
+        except Exception as e:
+            write_json(pathlib.Path(args.runs) / args.worker / "row.json", {"error": f"{type(e).__name__}: {e}"})
+            raise
+        return 0
+    import torch
+
+    from benchmarks.harness import machine
+    out = read_json(args.out) if args.resume else {}
+    results = out.get("results", {})
+    record = {"frames": args.frames, "size": args.size, "resize": args.resize, "seed": args.seed,
+              "overrides": args.set, "machine": machine(torch.device(args.device))}
+    start = time.perf_counter()
+    for name in args.only:
+        done = results.get(name, {})
+        if args.resume and done and not done.get("incomplete") and "error" not in done:
+            continue
+        cmd = [sys.executable, "-m", "benchmarks.long_sequence", *argv, "--worker", name]
+        if args.stop_after:
+            cmd += ["--stop-after", str(max(args.stop_after - (time.perf_counter() - start), 1.0))]
+        print(f"[long_sequence] {name}: {' '.join(SETTINGS[name]) or 'defaults'}", file=sys.stderr, flush=True)
+        row_path = pathlib.Path(args.runs) / name / "row.json"
+        row_path.unlink(missing_ok=True)
+        rc = subprocess.run(cmd, check=False).returncode
+        results[name] = read_json(row_path) or {"error": f"exit code {rc} (see the log above)"}
+        row_path.unlink(missing_ok=True)
+        write_json(args.out, {**record, "results": results})
+        if results[name].get("incomplete"):
+            print(f"[long_sequence] stopped in {name}; continue with the same command plus --resume",
+                  file=sys.stderr)
+            break
+    print(table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Issue #6: reconstruction and tracking quality against the targets.
+
+Cases (each run once, in this process, one after the other):
+    synthetic_room  SyntheticScene(layout='single_room'), 100 frames at 320x240: ATE RMSE,
+                    mesh accuracy, completion, completion ratio (5 cm); targets ATE RMSE <= 1.0 cm,
+                    accuracy <= 2 cm, completion ratio >= 90 %
+    teddy_320       TUM fr3/teddy (95 frames) resized to 320x240: ATE (no GT mesh)
+    teddy_640       the same at the native 640x480
+Each case records the wall time per frame of the frame loop (mesh extraction and evaluation
+apart), the SLAM module times per frame, and the peak GPU memory.
+
+    python -m benchmarks.quality --device cuda --out benchmarks/results/quality.json
+    python -m benchmarks.quality --device cpu --frames 6 --set mapping.iters=5   # smoke test
+
+The teddy clip is looked for in ../shared/data/tum_fr3_teddy and shared/data/tum_fr3_teddy
+(from the repository root); --teddy PATH names another folder.
+"""
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+
+from benchmarks.slam_runs import MemoryMeter, evaluate_run, paper_table, write_json
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+TEDDY = [ROOT.parent / "shared/data/tum_fr3_teddy", ROOT / "shared/data/tum_fr3_teddy"]
+CASES = ("synthetic_room", "teddy_320", "teddy_640")
+#: issue #6's targets: metrics section, key, bound, whether the value must stay below it
+TARGETS = {"synthetic_room": [("ate", "rmse_cm", 1.0, True), ("mesh", "accuracy_cm", 2.0, True),
+                              ("mesh", "completion_ratio_pct", 90.0, False)]}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
+    p.add_argument("--only", nargs="+", default=list(CASES), choices=CASES)
+    p.add_argument("--frames", type=int, help="at most this many frames per case (default: all: 100 and 95)")
+    p.add_argument("--teddy", help="TUM fr3/teddy folder (default: the first of "
+                   f"{', '.join(str(t) for t in TEDDY)} that exists)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for every case")
+    p.add_argument("--out", default="benchmarks/results/quality.json")
+    return p
+
+
+def teddy_folder(arg: str | None) -> pathlib.Path:
+    found = [pathlib.Path(arg)] if arg else [t for t in TEDDY if t.is_dir()]
+    if not found or not found[0].is_dir():
+        raise FileNotFoundError(f"TUM fr3/teddy not found ({arg or ', '.join(map(str, TEDDY))}); pass --teddy PATH")
+    return found[0]
+
+
+def make_dataset(case: str, args):
+    from plgslam.datasets import SyntheticScene, open_dataset
+    if case == "synthetic_room":
+        return SyntheticScene(layout="single_room", width=320, height=240, n_frames=args.frames or 100)
+    return open_dataset(teddy_folder(args.teddy), **({"resize": (320, 240)} if case == "teddy_320" else {}))
+
+
+def check_targets(case: str, metrics: dict) -> dict:
+    """{'ate.rmse_cm <= 1.0': True/False/None (not measured), ...} for the case's targets."""
+    out = {}
+    for section, key, bound, below in TARGETS.get(case, []):
+        v = metrics.get(section, {}).get(key)
+        out[f"{section}.{key} {'<=' if below else '>='} {bound}"] = None if v is None else (
+            v <= bound if below else v >= bound)
+    return out
+
+
+def run_case(case: str, args) -> dict:
+    """One SLAM run on ``case``: metrics (plgslam.runner.evaluate), times, peak memory, targets."""
+    from plgslam.slam import SLAM
+    dataset = make_dataset(case, args)
+    n = len(dataset) if args.frames is None else min(args.frames, len(dataset))
+    slam = SLAM(overrides=[f"device={args.device}", *args.set])
+    meter = MemoryMeter(slam.device)
+    meter.reset()
+    marks = {}
+    t0 = time.perf_counter()
+    result = slam.run(dataset, max_frames=n, progress=lambda i, total, s: marks.update(last=time.perf_counter()))
+    t1 = time.perf_counter()
+    metrics = evaluate_run(result, dataset, slam)
+    loop_s = marks["last"] - t0
+    K = dataset.intrinsics
+    metrics.update(size=f"{K.width}x{K.height}", wall_s_per_frame=loop_s / n, loop_s=loop_s,
+                   mesh_s=t1 - marks["last"], eval_s=time.perf_counter() - t1, memory=meter.peaks(),
+                   overrides=[f"device={args.device}", *args.set], targets=check_targets(case, metrics))
+    metrics.pop("events", None)
+    return metrics
+
+
+def table(results: dict) -> str:
+    def targets(m):
+        t = m.get("targets") or {}
+        return "-" if not t else "all met" if all(t.values()) else "missed: " + ", ".join(
+            k for k, v in t.items() if not v)
+
+    def gpu(m):
+        v = m.get("memory", {}).get("gpu_peak_mb")
+        return "-" if v is None else f"{v:.0f}"
+    extra = [("size", lambda m: m.get("size", "-")), ("frames", lambda m: str(m.get("frames", "-"))),
+             ("wall s/frame", lambda m: f"{m['wall_s_per_frame']:.3f}"), ("GPU peak [MiB]", gpu),
+             ("targets", targets)]
+    return paper_table(results, extra)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch
+
+    from benchmarks.harness import machine
+    record = {"frames": args.frames, "overrides": args.set, "machine": machine(torch.device(args.device))}
+    results = {}
+    for case in args.only:
+        print(f"[quality] {case}", file=sys.stderr, flush=True)
+        try:
+            results[case] = run_case(case, args)
+        except (FileNotFoundError, ValueError, RuntimeError) as e:
+            results[case] = {"error": f"{type(e).__name__}: {e}"}
+            print(f"[quality] {case} failed: {e}", file=sys.stderr)
+        write_json(args.out, {**record, "results": results})
+    print(table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

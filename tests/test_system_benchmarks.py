@@ -1,0 +1,69 @@
+"""Helpers of the whole-system benchmarks (benchmarks/long_sequence.py, benchmarks/quality.py):
+memory segments, peak meters, targets and the paper's table. The runs themselves are checked by
+hand (they take minutes)."""
+import pathlib
+import sys
+
+import pytest
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks.long_sequence import build_parser, segment_ends, table  # noqa: E402
+from benchmarks.quality import check_targets, teddy_folder  # noqa: E402
+from benchmarks.slam_runs import MemoryMeter, paper_table  # noqa: E402
+
+
+def test_segment_ends_at_quarter_half_and_end():
+    assert segment_ends(1500) == {375: 0.25, 750: 0.5, 1500: 1.0}
+    assert segment_ends(10) == {3: 0.25, 5: 0.5, 10: 1.0}
+    assert segment_ends(1) == {1: 1.0}                          # coinciding ends keep the larger fraction
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self/clear_refs").exists(), reason="Linux /proc only")
+def test_memory_meter_peak_rss_resets():
+    meter = MemoryMeter(torch.device("cpu"))
+    meter.reset()
+    block = bytearray(200 * 2**20)
+    block[::4096] = b"x" * len(block[::4096])                  # touch every page
+    high = meter.peaks()["rss_peak_mb"]
+    del block
+    meter.reset()
+    low = meter.peaks()
+    assert "gpu_peak_mb" not in low
+    assert high - low["rss_peak_mb"] > 150, (high, low)        # the 200 MiB peak was forgotten
+
+
+def test_targets_and_tables():
+    good = {"ate": {"rmse_cm": 0.9, "mean_cm": 0.8}, "mesh": {"accuracy_cm": 1.5, "completion_cm": 2.0,
+                                                          "completion_ratio_pct": 93.0}}
+    assert all(check_targets("synthetic_room", good).values())
+    bad = {**good, "mesh": {**good["mesh"], "completion_ratio_pct": 80.0}}
+    assert check_targets("synthetic_room", bad) == {"ate.rmse_cm <= 1.0": True, "mesh.accuracy_cm <= 2.0": True,
+                                                    "mesh.completion_ratio_pct >= 90.0": False}
+    assert check_targets("synthetic_room", {"ate": good["ate"]})["mesh.accuracy_cm <= 2.0"] is None
+    assert check_targets("teddy_320", good) == {}
+    t = paper_table({"full": good, "broken": {"error": "boom"}}).splitlines()
+    assert t[0].split("|")[2:7] == [" Acc. [cm] ", " Comp. [cm] ", " Comp. ratio [%] ", " ATE mean [cm] ",
+                                    " ATE RMSE [cm] "]
+    assert "| full | 1.50 | 2.00 | 93.00 | 0.80 | 0.90 |" in t[2] and "boom" in t[3]
+    row = {**good, "seconds_per_frame": {"track": 0.1, "map": 0.2},
+           "memory": [{"fraction": 0.25, "gpu_peak_mb": 100.0, "rss_peak_mb": 900.0},
+                      {"fraction": 0.5, "gpu_peak_mb": 120.0, "rss_peak_mb": 950.0},
+                      {"fraction": 1.0, "gpu_peak_mb": 150.0, "rss_peak_mb": 990.0},
+                      {"fraction": "mesh", "gpu_peak_mb": 999.0, "rss_peak_mb": 999.0}]}
+    line = table({"full": row, "no_submaps": {"incomplete": True, "frames_done": 400, "frames_total": 1500}})
+    assert "| 0.300 | 100 | 120 | 150 | 900 | 950 | 990 |" in line and "incomplete: 400 of 1500" in line
+
+
+def test_long_sequence_defaults_are_issue_8s():
+    a = build_parser().parse_args([])
+    assert a.frames >= 1500 and a.only == ["full", "no_submaps", "no_global_ba", "no_joint_encoding"]
+
+
+def test_teddy_folder(tmp_path):
+    assert teddy_folder(str(tmp_path)) == tmp_path
+    with pytest.raises(FileNotFoundError, match="--teddy"):
+        teddy_folder(str(tmp_path / "missing"))

@@ -87,7 +87,8 @@ def test_threaded_run_ate_bound(threaded_run):
     _, res = threaded_run
     a = ev.ate(res.poses, res.gt_poses)
     # the bound of tests/test_slam.py (a static camera scores 8.8 cm on this path). Measured with this
-    # config over seeds 0-3: rmse 1.6-2.2 cm (max 2.2-3.6 cm); the sequential mode 1.6-2.0 cm (2.3-3.4 cm)
+    # config over seeds 0-3: rmse 1.7-3.3 cm (max 2.3-5.2 cm; seed 0: 2.2 cm in 5 of 5 runs); the
+    # sequential mode 1.6-2.5 cm (max 2.7-4.2 cm)
     assert a["rmse_cm"] < 4.0 and a["max_cm"] < 8.0, a["rmse_cm"]
 
 
@@ -253,3 +254,16 @@ def test_mapping_thread_ends_with_its_owner():
     assert not t._thread.is_alive()
     with pytest.raises(ValueError, match="maxsize"):
         MappingThread(Owner().work, 0)
+
+
+def test_mapping_thread_ends_when_the_slam_is_collected(scene):
+    import gc
+    slam = SLAM(_threaded("mapping.first_iters=2"), scene.intrinsics)
+    for i in range(2):
+        slam.track(scene[i].rgb, scene[i].depth)
+    worker = slam._mapping._thread
+    assert worker.is_alive() and worker.daemon
+    del slam
+    gc.collect()
+    worker.join(10)
+    assert not worker.is_alive()

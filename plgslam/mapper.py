@@ -12,7 +12,6 @@ import torch
 from . import ops
 from .config import LossConfig, MappingConfig, RenderConfig
 from .geometry import apply_delta
-from .kernels.transfer import upload
 from .keyframes import KeyframeDatabase, backproject
 from .losses import rendering_loss, smoothness
 from .render import pixel_dirs, render_rays, rays_world
@@ -102,7 +101,7 @@ class Mapper:
         opt = self._optimizer_for(field)
         n_w = len(window)
         fixed = [j == 0 or k == 0 for j, k in enumerate(window)] + [n_w == 0]
-        free = upload([[0.0 if f else 1.0] for f in fixed], torch.float32, dev)
+        free = ops.upload([[0.0 if f else 1.0] for f in fixed], torch.float32, dev)
         base = torch.cat([self.kfs.poses[window], T_wc.detach()[None]])
         optimize_poses = optimize_poses and not all(fixed)
         delta = torch.zeros(n_w + 1, 6, device=dev, requires_grad=optimize_poses)
@@ -145,7 +144,7 @@ class Mapper:
         ids = sorted(drawn, key=lambda i: (self.kfs.frames[i].submap, i))   # rays of a submap contiguous
         dev = self.kfs.poses.device
         subs = [self.kfs.frames[i].submap for i in ids]
-        free = upload([[0.0 if i == 0 else 1.0] for i in ids], torch.float32, dev)
+        free = ops.upload([[0.0 if i == 0 else 1.0] for i in ids], torch.float32, dev)
         base = self.kfs.poses[ids].clone()
         delta = torch.zeros(len(ids), 6, device=dev, requires_grad=True)
         pose_opt = torch.optim.Adam([delta], lr=self.ba.lr_pose, fused=delta.is_cuda)

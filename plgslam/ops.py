@@ -23,11 +23,12 @@ import torch
 from .bindings.registry import available_backends, get_op, resolve_backend
 from .kernels.layout import PLANE_AXES, PLANE_NAMES, PlaneLayout
 from .kernels.reference.smoothness import random_regions
+from .kernels.transfer import upload
 
 __all__ = [
     "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
     "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
-    "trusted_inputs",
+    "trusted_inputs", "upload",
 ]
 _FLOATS = (torch.float32, torch.float64)
 _local = threading.local()

@@ -85,6 +85,7 @@ class SubmapConfig:
     enabled: bool = True                  #: False: one map that grows with the scene (ablation)
     size: float = 4.0                     #: edge of a submap's core box around its first camera (m)
     margin: float = 1.5                   #: the field box extends this far beyond the core (overlap)
+    max_margin: float = 4.0               #: the active box grows to observed points up to this far beyond the core
     hysteresis: float = 0.3               #: leave the core by this much before switching
     init_iters: int = 60                  #: iterations that train a new submap on overlapping frames
     init_frames: int = 4                  #: keyframes (most recent, inside the new box) it trains on

@@ -119,7 +119,7 @@ class Mapper:
                 o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
                 r = render_rays(field, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
                 self.step += 1
-                loss, _ = rendering_loss(r, col, dep, torch.ones_like(dep, dtype=torch.bool), self.loss_cfg,
+                loss, _ = rendering_loss(r, col, dep, _ends_inside(field, o, d, dep), self.loss_cfg,
                                          self.truncation)
                 if self.loss_cfg.smooth > 0:
                     loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
@@ -165,7 +165,7 @@ class Mapper:
                         continue
                     r = render_rays(fields[s], o[a:b], d[a:b], dep[a:b], self.render_cfg,
                                     seed=20_000_033 + self.step, max_depth=max_depth)
-                    l, _ = rendering_loss(r, col[a:b], dep[a:b], torch.ones_like(dep[a:b], dtype=torch.bool),
+                    l, _ = rendering_loss(r, col[a:b], dep[a:b], _ends_inside(fields[s], o[a:b], d[a:b], dep[a:b]),
                                           self.loss_cfg, self.truncation)
                     loss = loss + l * ((b - a) / len(dep))
                     renders.append(r)
@@ -176,6 +176,12 @@ class Mapper:
             with torch.no_grad():
                 self.kfs.poses[ids] = apply_delta(base, delta * free)
         return ids
+
+
+def _ends_inside(field, o, d, depth) -> torch.Tensor:
+    """(R,) bool: rays whose observed surface point lies inside ``field``'s box. The others
+    would render the box's edge as their surface and teach the map a false wall there."""
+    return field.contains(o + depth[:, None] * d)
 
 
 class _Finite:

@@ -213,7 +213,7 @@ class SLAM:
             frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
             self._start_map(depth_t, frame.pose, i)
         else:
-            self._track_pose(frame, self.field, self.trajectory_tensors())
+            self._track_pose(frame, self.field, self.trajectory_tensors(last=2))
         self.timings["track"] += time.perf_counter() - t0
         return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
 
@@ -346,18 +346,29 @@ class SLAM:
         self.events.append((i, "allocated", self.submaps.active))
 
     def _update_submaps(self, depth, T, i):
-        """Switch/allocate submaps (progressive mode) or grow the single map."""
-        if not self.cfg.submaps.enabled:
-            bounds = self._bounds_of(depth, T)
-            if bounds is not None and self.field.grow(*[b.cpu() for b in bounds]):
-                self.field.to(self.device)
-            return None
-        old = self.submaps.field
-        event = self.submaps.update(T[:3, 3])
-        if event is not None:
-            self.mapper.forget(old)
-            self.events.append((i, event, self.submaps.active))
+        """Switch/allocate submaps (progressive mode), then grow the active map to the points
+        the frame observes (a submap up to ``submaps.max_margin`` beyond its core)."""
+        event = None
+        if self.cfg.submaps.enabled:
+            old = self.submaps.field
+            event = self.submaps.update(T[:3, 3])
+            if event is not None:
+                self.mapper.forget(old)
+                self.events.append((i, event, self.submaps.active))
+        self._grow_active(depth, T)
         return event
+
+    def _grow_active(self, depth, T) -> None:
+        bounds = self._bounds_of(depth, T)
+        if bounds is None:
+            return
+        lo, hi = (b.cpu().double() for b in bounds)
+        s = self.submaps.submaps[self.submaps.active]
+        if self.cfg.submaps.enabled:
+            reach = s.half + self.cfg.submaps.max_margin
+            lo, hi = torch.maximum(lo, s.centre - reach), torch.minimum(hi, s.centre + reach)
+        if s.field.grow(lo, hi):
+            s.field.to(self.device)
 
     def _add_keyframe(self, i, rgb_u8, depth, T) -> int:
         kf = self.keyframes.add(i, rgb_u8, depth, T, submap=self.submaps.active)
@@ -409,10 +420,11 @@ class SLAM:
             self.timings["global_ba"] += time.perf_counter() - t2
         return T
 
-    def trajectory_tensors(self) -> list[torch.Tensor]:
-        """Current pose of every mapped frame: its keyframe's (possibly refined) pose times the
-        relative pose it was tracked with."""
-        return [self.keyframes.poses[k] @ rel for k, rel in self.refs]
+    def trajectory_tensors(self, last: int | None = None) -> list[torch.Tensor]:
+        """Current pose of every mapped frame (or of the ``last`` ones): its keyframe's
+        (possibly refined) pose times the relative pose it was tracked with."""
+        refs = self.refs if last is None else self.refs[-last:]
+        return [self.keyframes.poses[k] @ rel for k, rel in refs]
 
     def trajectory(self) -> np.ndarray:
         """(N, 4, 4) estimated T_wc of every frame so far (in threaded mode: the mapped frames,
@@ -468,7 +480,8 @@ class SLAM:
         active = self.field
         optim = []
         if active is not None:
-            optim = [(k[2], opt.state_dict()) for k, opt in self.mapper.optimizers.items() if k[0] == id(active)]
+            optim = [(k[2], opt.state_dict()) for k, opt in self.mapper.optimizers.items()
+                     if k[:2] == (id(active), id(active.features))]    # not those of planes since grown
         return {
             "version": 1, "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
             "submaps": [{"cells": s.field.cells, "centre": s.centre, "half": s.half,
@@ -483,7 +496,8 @@ class SLAM:
             "kf_since_gba": self._kf_since_gba,
             "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state(),
                     "tracker": self.tracker.gen.get_state() if self.keyframes is not None else None,
-                    "mapper": self.mapper.gen.get_state() if self.keyframes is not None else None},
+                    "mapper": self.mapper.gen.get_state() if self.keyframes is not None else None,
+                    "mapper_rays": self.mapper.dgen.get_state() if self.keyframes is not None else None},
             "steps": (self.tracker.step, self.mapper.step) if self.keyframes is not None else (0, 0),
             "optim": optim,
         }
@@ -529,6 +543,8 @@ class SLAM:
         torch.set_rng_state(st["rng"]["torch"])
         slam.tracker.gen.set_state(st["rng"]["tracker"])
         slam.mapper.gen.set_state(st["rng"]["mapper"])
+        if st["rng"].get("mapper_rays") is not None:
+            slam.mapper.dgen.set_state(st["rng"]["mapper_rays"])
         slam.tracker.step, slam.mapper.step = st["steps"]
         for scale, sd in st["optim"]:
             slam.mapper._optimizer_for(slam.field, scale).load_state_dict(sd)

@@ -86,3 +86,22 @@ def test_resume_continues_a_stopped_run(tmp_path, scene):
     assert m["frames"] == 5
     rows = [r for r in open(out / "trajectory.txt").read().splitlines() if r and not r.startswith("#")]
     assert len(rows) == 5
+
+
+@pytest.mark.parametrize("extra", [[], ["submaps.size=0.04", "submaps.hysteresis=0.0"]], ids=["one-submap", "switching"])
+def test_resumed_run_equals_an_uninterrupted_run(tmp_path, scene, extra):
+    """On CPU with a seed, save at frame 3 + load + continue gives the uninterrupted trajectory
+    bit for bit (RNG states, optimiser state, keyframes, submaps and global BA counters)."""
+    cfg = load_config(None, FAST + ["mapping.keyframe_every=2", "global_ba.every_keyframes=1", *extra])
+    whole = SLAM(cfg, scene.intrinsics)
+    for i in range(6):
+        whole.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
+    first = SLAM(cfg, scene.intrinsics)
+    for i in range(3):
+        first.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
+    first.save(tmp_path / "ckpt.pt")
+    second = SLAM.load(tmp_path / "ckpt.pt")
+    for i in range(3, 6):
+        second.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
+    assert len(whole.events) == len(second.events) and (not extra or len(whole.submaps) > 1)
+    np.testing.assert_array_equal(second.trajectory(), whole.trajectory())

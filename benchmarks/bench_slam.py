@@ -83,15 +83,22 @@ def run_sequence(slam, data, frames: int) -> dict:
                            "gpu_peak_mb": torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else None,
                            "gpu_now_mb": torch.cuda.memory_allocated(dev) / 2**20 if dev.type == "cuda" else None,
                            "submaps": len(slam.submaps)})
-    return {"frames": n, "per_frame_s": per_frame, "memory": memory}
+    t0 = time.perf_counter()
+    slam.flush()                          # threaded mode: the frames still queued for mapping
+    _sync(dev)
+    return {"frames": n, "per_frame_s": per_frame, "memory": memory, "flush_s": time.perf_counter() - t0}
 
 
 def summarise(seq: dict, skip: int) -> dict:
-    """FPT statistics over frames after the first ``skip`` (warm-up, JIT compiles)."""
+    """FPT statistics over frames after the first ``skip`` (warm-up, JIT compiles). In threaded
+    mode a frame's 'total' is its tracking plus queueing; the final flush of the mapping queue
+    is spread over the frames in 'total_with_flush'."""
     out = {}
     for k, v in seq["per_frame_s"].items():
         v = v[skip:] or v
         out[k] = {"mean_s": statistics.fmean(v), "median_s": statistics.median(v), "max_s": max(v)}
+    v = seq["per_frame_s"]["total"][skip:] or seq["per_frame_s"]["total"]
+    out["total_with_flush"] = {"mean_s": (sum(v) + seq["flush_s"]) / len(v)}
     return out
 
 
@@ -177,13 +184,13 @@ def count_syncs(slam, data, i: int) -> int | None:
 
 def table(r: dict) -> str:
     f, st = r["fpt"], r["steps"]
-    rows = ["| schedule | backend | card | res | frames | FPT mean [s] | FPT median [s] | track [s] | map [s] | "
+    rows = ["| schedule | mode | backend | card | res | frames | FPT mean [s] | FPT median [s] | track [s] | map [s] | "
             "global BA [s] | track step [ms] | map step [ms] | GPU peak [MB] | RSS peak [MB] | ATE RMSE [cm] |",
-            "| " + " | ".join(["---"] * 15) + " |"]
+            "| " + " | ".join(["---"] * 16) + " |"]
     mem = r["memory"][-1]
     gpu = f"{mem['gpu_peak_mb']:.0f}" if mem["gpu_peak_mb"] is not None else "-"
-    rows.append(f"| {r['schedule']} | {r['backend']} | {r['machine'].get('card') or r['machine']['cpu']} | "
-                f"{r['resolution']} | {r['frames']} | {f['total']['mean_s']:.3f} | {f['total']['median_s']:.3f} | "
+    rows.append(f"| {r['schedule']} | {r['mode']} | {r['backend']} | {r['machine'].get('card') or r['machine']['cpu']} | "
+                f"{r['resolution']} | {r['frames']} | {f['total_with_flush']['mean_s']:.3f} | {f['total']['median_s']:.3f} | "
                 f"{f['track']['mean_s']:.3f} | {f['map']['mean_s']:.3f} | {f['global_ba']['mean_s']:.3f} | "
                 f"{st['tracking']['median_ms']:.2f} | {st['mapping']['median_ms']:.2f} | {gpu} | "
                 f"{mem['peak_rss_mb']:.0f} | {r['ate_rmse_cm']:.2f} |")
@@ -224,7 +231,7 @@ def main(argv=None) -> int:
     result = {
         "schema": "plgslam-bench-slam/1", "machine": H.machine(slam.device), "data": args.data, "resolution": f"{data.intrinsics.width}x{data.intrinsics.height}",
         "schedule": args.schedule, "overrides": overrides, "backend": args.backend, "device": str(slam.device),
-        "frames": n, "wall_s": wall, "fpt": summarise(seq, args.skip), "iterations": iters, "steps": steps,
+        "mode": slam.mode, "frames": n, "wall_s": wall, "fpt": summarise(seq, args.skip), "iterations": iters, "steps": steps,
         "memory": seq["memory"], "syncs_per_frame": syncs, "ate_rmse_cm": err,
         "tracking_failures": len(slam.failures), "submaps": len(slam.submaps),
         "per_frame_s": seq["per_frame_s"],

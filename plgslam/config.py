@@ -99,6 +99,7 @@ class GlobalBAConfig:
     every_keyframes: int = 10             #: run after this many new keyframes (and on a switch)
     iters: int = 20
     keyframes: int = 12                   #: keyframes drawn at random from the whole database
+    max_submaps: int = 3                  #: submaps one call may touch (on the device together)
     pixels: int = 2000
     lr_pose: float = 5e-4
     lr_map_scale: float = 0.5             #: map learning rates times this during global BA

@@ -132,16 +132,30 @@ class Mapper:
                 self.kfs.poses[window] = final[:n_w]
         return final[-1].detach()
 
-    def global_ba(self, fields: dict, max_depth: float, matches: dict | None = None) -> list[int]:
-        """Global BA: keyframes drawn at random from the whole database; their poses and the
+    def global_keyframes(self, max_submaps: int | None = None) -> list[int]:
+        """``ba.keyframes`` keyframes drawn at random from the whole database, from at most
+        ``max_submaps`` submaps (those of the first keyframes drawn)."""
+        n = len(self.kfs)
+        ids, subs = [], set()
+        for i in torch.randperm(n, generator=self.gen).tolist():
+            s = self.kfs.frames[i].submap
+            if s not in subs and max_submaps is not None and len(subs) >= max_submaps:
+                continue
+            subs.add(s)
+            ids.append(i)
+            if len(ids) == min(self.ba.keyframes, n):
+                break
+        return ids
+
+    def global_ba(self, fields: dict, max_depth: float, matches: dict | None = None,
+                  ids: list[int] | None = None) -> list[int]:
+        """Global BA: keyframes ``ids`` (default :meth:`global_keyframes`); their poses and the
         submaps they were mapped into (``fields``: submap index -> field) optimised jointly;
         keyframe 0 fixed. Returns the keyframe ids it refined."""
-        n = len(self.kfs)
-        if n < 2:
+        if len(self.kfs) < 2:
             return []
-        k = min(self.ba.keyframes, n)
-        drawn = torch.randperm(n, generator=self.gen)[:k].tolist()
-        ids = sorted(drawn, key=lambda i: (self.kfs.frames[i].submap, i))   # rays of a submap contiguous
+        ids = self.global_keyframes() if ids is None else ids
+        ids = sorted(ids, key=lambda i: (self.kfs.frames[i].submap, i))   # rays of a submap contiguous
         dev = self.kfs.poses.device
         subs = [self.kfs.frames[i].submap for i in ids]
         free = ops.upload([[0.0 if i == 0 else 1.0] for i in ids], torch.float32, dev)

@@ -407,9 +407,10 @@ class SLAM:
         self.timings["map"] += t2 - t1
         g = c.global_ba
         if g.enabled and len(self.keyframes) > 2 and (self._kf_since_gba >= g.every_keyframes or event is not None):
-            subs = {f.submap for f in self.keyframes.frames}
+            ids = self.mapper.global_keyframes(g.max_submaps)
+            subs = {self.keyframes.frames[k].submap for k in ids}      # only these come to the device
             fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
-            self.mapper.global_ba(fields, max_depth, self.matches)
+            self.mapper.global_ba(fields, max_depth, self.matches, ids=ids)
             for s in subs:
                 if s != active:
                     self.mapper.forget(fields[s])

@@ -105,3 +105,19 @@ def test_non_finite_mapping_loss_restores_the_map_and_poses(setup, monkeypatch):
     assert all(k[0] != id(field) for k in mapper.optimizers)            # the poisoned Adam state is gone
     mapper.run(field, rgb, depth, T, 3, [0], max_depth)                 # and mapping goes on
     assert all(torch.isfinite(p).all() for p in field.parameters())
+
+
+def test_global_keyframes_touch_at_most_max_submaps():
+    cfg = load_config(None, CFG + ["global_ba.keyframes=6"])
+    K = torch.tensor([[20.0, 0, 16], [0, 20, 12], [0, 0, 1]])
+    kfs = KeyframeDatabase(K, H, W, "cpu")
+    for i in range(16):                                               # 4 submaps x 4 keyframes
+        kfs.add(i, torch.zeros(H, W, 3, dtype=torch.uint8), torch.ones(H, W), torch.eye(4), submap=i // 4)
+    mapper = Mapper(cfg.mapping, cfg.loss, cfg.render, cfg.field.truncation, kfs, cfg.global_ba)
+    for limit, want in ((1, 4), (2, 6), (None, 6)):                   # one submap has only 4 keyframes
+        for _ in range(5):
+            ids = mapper.global_keyframes(limit)
+            subs = {kfs.frames[i].submap for i in ids}
+            assert len(ids) == want and len(set(ids)) == want
+            assert limit is None or len(subs) <= limit
+    assert len({kfs.frames[i].submap for _ in range(10) for i in mapper.global_keyframes(None)}) == 4

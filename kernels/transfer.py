@@ -5,10 +5,10 @@ import torch
 
 
 def upload(rows, dtype: torch.dtype, device) -> torch.Tensor:
-    """A tensor of the (nested) Python numbers ``rows`` on ``device``. On CUDA it goes through
-    pinned memory with a non-blocking copy: a copy from pageable memory would wait for the
-    device to finish all queued work first (a host-device synchronisation)."""
-    t = torch.tensor(rows, dtype=dtype)
+    """``rows`` (nested Python numbers or a host tensor) as a ``dtype`` tensor on ``device``.
+    On CUDA it goes through pinned memory with a non-blocking copy: a copy from pageable memory
+    would wait for the device to finish all queued work first (a host-device synchronisation)."""
+    t = rows.to(dtype) if isinstance(rows, torch.Tensor) else torch.tensor(rows, dtype=dtype)
     device = torch.device(device)
     if device.type != "cuda":
         return t.to(device)

@@ -304,9 +304,8 @@ def pack_matches(matches: dict | None, slot_of: dict, device):
     sb = torch.cat([torch.full((len(p),), b, dtype=torch.long) for _, b, p, _ in parts])
     P = torch.cat([torch.as_tensor(p, dtype=torch.float32) for _, _, p, _ in parts])
     uv = torch.cat([torch.as_tensor(q, dtype=torch.float32) for _, _, _, q in parts])
-    dev = torch.device(device)
-    move = (lambda t: t.pin_memory().to(dev, non_blocking=True)) if dev.type == "cuda" else (lambda t: t.to(dev))
-    return move(sa), move(sb), move(P), move(uv)
+    return ops.upload(sa, torch.long, device), ops.upload(sb, torch.long, device), \
+        ops.upload(P, torch.float32, device), ops.upload(uv, torch.float32, device)
 
 
 def packed_reprojection_loss(packed, poses: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

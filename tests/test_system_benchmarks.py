@@ -2,6 +2,7 @@
 memory segments, peak meters, targets and the paper's table. The runs themselves are checked by
 hand (they take minutes)."""
 import pathlib
+import subprocess
 import sys
 
 import pytest
@@ -22,18 +23,30 @@ def test_segment_ends_at_quarter_half_and_end():
     assert segment_ends(1) == {1: 1.0}                          # coinciding ends keep the larger fraction
 
 
+_PEAK_SCRIPT = """
+import torch
+from benchmarks.slam_runs import MemoryMeter
+meter = MemoryMeter(torch.device("cpu"))
+meter.reset()
+block = bytearray(200 * 2**20)
+block[::4096] = b"x" * len(block[::4096])                  # touch every page
+high = meter.peaks()["rss_peak_mb"]
+del block
+meter.reset()
+low = meter.peaks()
+print(high, low["rss_peak_mb"], "gpu_peak_mb" in low)
+"""
+
+
 @pytest.mark.skipif(not pathlib.Path("/proc/self/clear_refs").exists(), reason="Linux /proc only")
 def test_memory_meter_peak_rss_resets():
-    meter = MemoryMeter(torch.device("cpu"))
-    meter.reset()
-    block = bytearray(200 * 2**20)
-    block[::4096] = b"x" * len(block[::4096])                  # touch every page
-    high = meter.peaks()["rss_peak_mb"]
-    del block
-    meter.reset()
-    low = meter.peaks()
-    assert "gpu_peak_mb" not in low
-    assert high - low["rss_peak_mb"] > 150, (high, low)        # the 200 MiB peak was forgotten
+    # A fresh interpreter: inside the suite, libraries loaded by earlier tests may keep freed
+    # pages resident, and the process peak is already above the block (measured: 1090 MB).
+    out = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.split()
+    high, low, has_gpu = float(out[0]), float(out[1]), out[2] == "True"
+    assert not has_gpu
+    assert high - low > 150, (high, low)        # the 200 MiB peak was forgotten
 
 
 def test_targets_and_tables():

@@ -2,7 +2,6 @@
 Mapper.global_ba pulls perturbed keyframe poses back towards the ground truth and keeps
 keyframe 0 (the world anchor) fixed."""
 import numpy as np
-import pytest
 import torch
 
 from plgslam.config import load_config
@@ -76,14 +75,6 @@ def run_global_ba(seed: int = 0, perturbation_seed: int = 1) -> dict:
     refined = mapper.global_ba({0: field}, max_depth, matches)
     return {"before": before, "after": pose_errors(kfs.poses, gt), "refined": refined,
             "anchor_moved": float((kfs.poses[0] - anchor).abs().max()), "matches": matches}
-
-
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_global_ba_lowers_perturbed_keyframe_pose_error(one_thread):

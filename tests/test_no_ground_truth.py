@@ -54,14 +54,6 @@ class BlindDataset:
         raise GroundTruthRead("the SLAM loop read the ground-truth trajectory")
 
 
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _run(dataset):
     slam = SLAM(load_config(None, CFG))
     return slam, slam.run(dataset)

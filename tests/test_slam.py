@@ -8,12 +8,10 @@ from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.slam import SLAM
 
+from _common import FAST_SLAM
+
 W, H = 40, 30
-#: a small, fast configuration: 8-channel planes at 0.24/0.12 m, few pixels and iterations
-FAST = ["device=cpu", "backend=torch", "tracking.pixels=200", "tracking.iters=5", "mapping.pixels=400",
-        "mapping.iters=5", "mapping.first_iters=20", "global_ba.iters=3", "submaps.init_iters=10",
-        "field.channels=8", "field.geo_voxels=[0.24,0.12]", "field.app_voxels=[0.24,0.12]",
-        "render.n_stratified=16", "mesh.voxel=0.1"]
+FAST = FAST_SLAM                          #: the small, fast configuration of _common
 
 
 def _cfg(*extra):
@@ -176,14 +174,6 @@ def test_submap_switching_runs_global_ba(scene):
 def _short_run(seed, frames=5):
     slam = SLAM(_cfg(f"seed={seed}", "mapping.first_iters=10"))
     return slam.run(SyntheticScene(width=W, height=H, n_frames=frames)).poses
-
-
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_deterministic_on_cpu_one_thread(one_thread):

@@ -6,7 +6,6 @@ import subprocess
 import sys
 
 import pytest
-import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -14,7 +13,7 @@ if str(ROOT) not in sys.path:
 
 from benchmarks.long_sequence import build_parser, segment_ends, table  # noqa: E402
 from benchmarks.quality import check_targets, teddy_folder  # noqa: E402
-from benchmarks.slam_runs import MemoryMeter, paper_table  # noqa: E402
+from benchmarks.slam_runs import paper_table  # noqa: E402
 
 
 def test_segment_ends_at_quarter_half_and_end():

@@ -12,12 +12,10 @@ from plgslam.runner import CHECKPOINT, run_to_folder
 from plgslam.slam import SLAM, _resolve_threaded
 from plgslam.threads import MappingThread, MappingThreadError
 
+from _common import FAST_SLAM
+
 W, H = 40, 30
-#: as tests/test_slam.py: 8-channel planes at 0.24/0.12 m, few pixels and iterations
-FAST = ["device=cpu", "backend=torch", "tracking.pixels=200", "tracking.iters=5", "mapping.pixels=400",
-        "mapping.iters=5", "mapping.first_iters=20", "global_ba.iters=3", "submaps.init_iters=10",
-        "field.channels=8", "field.geo_voxels=[0.24,0.12]", "field.app_voxels=[0.24,0.12]",
-        "render.n_stratified=16", "mesh.voxel=0.1"]
+FAST = FAST_SLAM                          #: the small, fast configuration of _common
 
 
 def _threaded(*extra):

@@ -35,11 +35,6 @@ SCHEDULES = {
 }
 
 
-def _sync(dev: torch.device) -> None:
-    if dev.type == "cuda":
-        torch.cuda.synchronize(dev)
-
-
 def _rss_mb() -> float:
     """Current resident set size of this process (MB)."""
     with open("/proc/self/statm") as f:
@@ -71,10 +66,10 @@ def run_sequence(slam, data, frames: int) -> dict:
     for i in range(n):
         fr = data[i]
         before = dict(slam.timings)
-        _sync(dev)
+        H._sync(dev)
         t0 = time.perf_counter()
         slam.track(fr.rgb, fr.depth, fr.timestamp)
-        _sync(dev)
+        H._sync(dev)
         per_frame["total"].append(time.perf_counter() - t0)
         for k in ("track", "map", "global_ba"):
             per_frame[k].append(slam.timings[k] - before[k])
@@ -85,7 +80,7 @@ def run_sequence(slam, data, frames: int) -> dict:
                            "submaps": len(slam.submaps)})
     t0 = time.perf_counter()
     slam.flush()                          # threaded mode: the frames still queued for mapping
-    _sync(dev)
+    H._sync(dev)
     return {"frames": n, "per_frame_s": per_frame, "memory": memory, "flush_s": time.perf_counter() - t0}
 
 
@@ -106,11 +101,11 @@ def _timed(dev, fn) -> float:
     """Seconds of one call of ``fn`` (CUDA events on a GPU)."""
     if dev.type == "cuda":
         a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        _sync(dev)
+        H._sync(dev)
         a.record()
         fn()
         b.record()
-        _sync(dev)
+        H._sync(dev)
         return a.elapsed_time(b) / 1e3
     t0 = time.perf_counter()
     fn()
@@ -161,7 +156,7 @@ def profile(slam, data, start: int, frames: int, rows: int = 40) -> str:
         for i in range(start, min(start + frames, len(data))):
             fr = data[i]
             slam.track(fr.rgb, fr.depth, fr.timestamp)
-        _sync(slam.device)
+        H._sync(slam.device)
     key = "self_cuda_time_total" if slam.device.type == "cuda" else "self_cpu_time_total"
     return p.key_averages().table(sort_by=key, row_limit=rows)
 

@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-after", type=float, metavar="S", help="stop cleanly after S seconds in all")
     p.add_argument("--resume", action="store_true", help="continue stopped settings, skip finished ones")
     p.add_argument("--checkpoint-every", type=int, default=250, metavar="N")
+    p.add_argument("--parallel", action="store_true",
+                   help="run the settings side by side (one process each, the CPU threads shared out); "
+                        "the timings then include their contention, the memory peaks stay per process")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     return p
 
@@ -167,6 +170,20 @@ def table(results: dict) -> str:
     return paper_table(results, extra)
 
 
+def _start_worker(name: str, argv: list, args, start: float, side_by_side: int) -> subprocess.Popen:
+    """Start setting ``name``'s worker process (its share of the CPU threads when side by side)."""
+    import os
+    cmd = [sys.executable, "-m", "benchmarks.long_sequence", *argv, "--worker", name]
+    if args.stop_after:
+        cmd += ["--stop-after", str(max(args.stop_after - (time.perf_counter() - start), 1.0))]
+    env = dict(os.environ)
+    if side_by_side > 1:
+        env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // side_by_side))
+    print(f"[long_sequence] {name}: {' '.join(SETTINGS[name]) or 'defaults'}", file=sys.stderr, flush=True)
+    (pathlib.Path(args.runs) / name / "row.json").unlink(missing_ok=True)
+    return subprocess.Popen(cmd, env=env)
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
@@ -184,23 +201,21 @@ def main(argv=None) -> int:
     results = out.get("results", {})
     record = {"frames": args.frames, "size": args.size, "resize": args.resize, "seed": args.seed,
               "overrides": args.set, "machine": machine(torch.device(args.device))}
+    todo = [name for name in args.only
+            if not (args.resume and results.get(name) and not results[name].get("incomplete")
+                    and "error" not in results[name])]
     start = time.perf_counter()
-    for name in args.only:
-        done = results.get(name, {})
-        if args.resume and done and not done.get("incomplete") and "error" not in done:
-            continue
-        cmd = [sys.executable, "-m", "benchmarks.long_sequence", *argv, "--worker", name]
-        if args.stop_after:
-            cmd += ["--stop-after", str(max(args.stop_after - (time.perf_counter() - start), 1.0))]
-        print(f"[long_sequence] {name}: {' '.join(SETTINGS[name]) or 'defaults'}", file=sys.stderr, flush=True)
-        row_path = pathlib.Path(args.runs) / name / "row.json"
-        row_path.unlink(missing_ok=True)
-        rc = subprocess.run(cmd, check=False).returncode
-        results[name] = read_json(row_path) or {"error": f"exit code {rc} (see the log above)"}
-        row_path.unlink(missing_ok=True)
-        write_json(args.out, {**record, "results": results})
-        if results[name].get("incomplete"):
-            print(f"[long_sequence] stopped in {name}; continue with the same command plus --resume",
+    for batch in ([todo] if args.parallel else [[name] for name in todo]):
+        procs = {name: _start_worker(name, argv, args, start, len(batch)) for name in batch}
+        for name, proc in procs.items():
+            rc = proc.wait()
+            row_path = pathlib.Path(args.runs) / name / "row.json"
+            results[name] = read_json(row_path) or {"error": f"exit code {rc} (see the log above)"}
+            row_path.unlink(missing_ok=True)
+            write_json(args.out, {**record, "results": results})
+        stopped = [name for name in batch if results[name].get("incomplete")]
+        if stopped:
+            print(f"[long_sequence] stopped in {', '.join(stopped)}; continue with the same command plus --resume",
                   file=sys.stderr)
             break
     print(table(results))

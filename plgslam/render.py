@@ -23,25 +23,41 @@ def rays_world(T_wc: torch.Tensor, dirs_cam: torch.Tensor):
     return o, d
 
 
-def render_rays(field, origins, dirs, depth, cfg: RenderConfig, seed: int = 0, jitter: bool = True,
-                max_depth: float = 10.0):
-    """Render R rays of ``field``.
+def sample_depths(depth, cfg: RenderConfig, seed: int = 0, jitter: bool = True, max_depth: float = 10.0,
+                  backend: str = "auto") -> torch.Tensor:
+    """(R,) observed depths (0 = missing) -> (R, K) sorted sample depths: stratified up to
+    ``far_factor`` x depth (``max_depth`` where missing) plus ``n_surface`` around the depth."""
+    far = torch.where(depth > 0, depth * cfg.far_factor, torch.full_like(depth, max_depth))
+    far = torch.maximum(far, torch.full_like(far, cfg.near + 1e-3))
+    return ops.sample_along_rays(depth, cfg.near, far, cfg.n_stratified, cfg.n_surface,
+                                 band=cfg.surface_band, seed=seed, jitter=jitter, backend=backend)
 
-    Args:
-        origins, dirs: (R, 3) world rays; depth: (R,) observed depth (0 = missing).
+
+def render_samples(field, origins, dirs, z):
+    """Render rays (R, 3) of ``field`` at sample depths ``z`` (R, K).
+
     Returns:
         dict with depth (R,), color (R, 3), sdf (R, K), z (R, K).
     """
-    far = torch.where(depth > 0, depth * cfg.far_factor, torch.full_like(depth, max_depth))
-    far = torch.maximum(far, torch.full_like(far, cfg.near + 1e-3))
-    z = ops.sample_along_rays(depth, cfg.near, far, cfg.n_stratified, cfg.n_surface,
-                              band=cfg.surface_band, seed=seed, jitter=jitter, backend=field.backend)
     pts = origins[:, None, :] + z[..., None] * dirs[:, None, :]
     sdf, rgb = field(pts.reshape(-1, 3))
     r, k = z.shape
     sdf, rgb = sdf.view(r, k), rgb.view(r, k, 3)
     d, c = ops.composite(sdf, rgb, z, field.beta, backend=field.backend)
     return {"depth": d, "color": c, "sdf": sdf, "z": z}
+
+
+def render_rays(field, origins, dirs, depth, cfg: RenderConfig, seed: int = 0, jitter: bool = True,
+                max_depth: float = 10.0):
+    """Render R rays of ``field``: :func:`sample_depths` then :func:`render_samples`.
+
+    Args:
+        origins, dirs: (R, 3) world rays; depth: (R,) observed depth (0 = missing).
+    Returns:
+        dict with depth (R,), color (R, 3), sdf (R, K), z (R, K).
+    """
+    z = sample_depths(depth, cfg, seed, jitter, max_depth, field.backend)
+    return render_samples(field, origins, dirs, z)
 
 
 @torch.no_grad()

@@ -2,9 +2,14 @@
 
 The pose is the constant-velocity prediction updated by a minimal 6-vector (rotation about
 the camera centre, translation); outlier pixels (depth error > k x median) are masked out.
+On CUDA the whole optimisation (every iteration's render, loss, gradient and Adam step) is
+captured once as a CUDA graph and replayed for each frame (:class:`TrackingGraph`): one launch
+instead of ~500 kernel launches per iteration.
 """
 from __future__ import annotations
 
+import copy
+import logging
 from dataclasses import dataclass
 
 import torch
@@ -13,7 +18,9 @@ from . import ops
 from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize
 from .losses import rendering_loss
-from .render import pixel_dirs, render_rays, rays_world
+from .render import pixel_dirs, render_samples, rays_world, sample_depths
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -51,6 +58,8 @@ class Tracker:
         self.truncation, self.K = truncation, K
         self.gen = torch.Generator().manual_seed(seed)
         self.step = 0
+        self.graphs: dict = {}                   #: input shapes -> TrackingGraph (CUDA only)
+        self.graph_error: str | None = None      #: why graphs were turned off (None: not tried or working)
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
@@ -65,16 +74,20 @@ class Tracker:
         ys, xs = uv[:, 1].long(), uv[:, 0].long()
         dirs = pixel_dirs(uv, self.K)
         o0, d0 = rays_world(T_init, dirs)
-        known = field.is_seen(o0 + depth[ys, xs][:, None] * d0)   # rays that end in mapped space
-        if float(known.float().mean()) < cfg.min_known_fraction:
-            return TrackResult(T_init, float("nan"), True, f"only {float(known.float().mean()):.1%} of the view is mapped")
-        keep = torch.nonzero(known)[:, 0][:cfg.pixels]
-        uv, ys, xs, dirs = uv[keep], ys[keep], xs[keep], dirs[keep]
+        known = torch.nonzero(field.is_seen(o0 + depth[ys, xs][:, None] * d0))[:, 0]   # rays ending in mapped space
+        n_known = known.numel()
+        if n_known < cfg.min_known_fraction * max(len(uv), 1):
+            return TrackResult(T_init, float("nan"), True, f"only {n_known / max(len(uv), 1):.1%} of the view is mapped")
+        keep = known[torch.arange(cfg.pixels, device=known.device) % n_known]   # always cfg.pixels rays
+        dirs, ys, xs = dirs[keep], ys[keep], xs[keep]
         obs_c, obs_d = rgb[ys, xs], depth[ys, xs]
+        z = sample_depths(obs_d.repeat(cfg.iters), self.render_cfg, seed=self.step, max_depth=max_depth,
+                          backend=field.backend).view(cfg.iters, cfg.pixels, -1)   # every iteration's samples
+        self.step += cfg.iters
         field.requires_grad_(False)
         try:
             with ops.trusted_inputs():           # no host-device syncs in the loop; the loss is checked after
-                best_loss, best_delta = self._optimise(field, T_init, dirs, obs_c, obs_d, max_depth)
+                best_loss, best_delta = self._run(field, T_init, dirs, obs_c, obs_d, z)
         finally:
             field.requires_grad_(True)
         loss_val = float(best_loss)
@@ -87,28 +100,130 @@ class Tracker:
                                f"pose jumped {step_t:.2f} m / {step_r:.2f} rad from the prediction")
         return TrackResult(apply_delta(T_init, best_delta), loss_val)
 
-    def _optimise(self, field, T_init, dirs, obs_c, obs_d, max_depth):
-        """Adam on the 6-vector update of ``T_init``; returns (lowest loss, its update), both on
-        the device (the lowest loss is kept, not the last: a late step may overshoot)."""
+    def _run(self, field, *inputs):
+        """:meth:`optimise`, replayed from a CUDA graph where possible."""
+        if not (self.cfg.cuda_graph and inputs[0].is_cuda and self.graph_error is None):
+            return self.optimise(field, *inputs)
+        try:
+            graph = self._graph_for(field, inputs)
+        except Exception as e:  # noqa: BLE001 - any capture failure: stay correct, run eagerly
+            self.graph_error = f"{type(e).__name__}: {e}"
+            self.graphs.clear()
+            log.warning("tracking runs without CUDA graphs: the capture failed (%s)", self.graph_error)
+            return self.optimise(field, *inputs)
+        return graph(field, *inputs)
+
+    def _graph_for(self, field, inputs) -> "TrackingGraph":
+        """The captured graph for these input shapes (captured now if new); all graphs are
+        dropped when the field's structure changes (growth, another submap size)."""
+        key = tuple((tuple(x.shape), x.dtype) for x in inputs)
+        if self.graphs and not next(iter(self.graphs.values())).fits(field):
+            self.graphs.clear()
+        if key not in self.graphs:
+            static = next(iter(self.graphs.values())).field if self.graphs else None
+            if len(self.graphs) >= 4:                            # a few shapes (benchmarks vary iters)
+                self.graphs.pop(next(iter(self.graphs)))
+            self.graphs[key] = TrackingGraph(self, field, *inputs, static_field=static)
+        return self.graphs[key]
+
+    def optimise(self, field, T_init, dirs, obs_c, obs_d, z):
+        """Adam on the 6-vector update of ``T_init`` (4, 4) over rays dirs (R, 3) with observed
+        colour (R, 3) and depth (R,), iteration i rendering at sample depths ``z[i]`` (R, K).
+        Returns (lowest loss, its update (6,)), both on the device: the lowest loss is kept,
+        not the last, as a late step may overshoot. No host-device sync (CUDA-graph safe)."""
         cfg, dev = self.cfg, obs_d.device
-        rot = torch.zeros(3, device=dev, requires_grad=True)
-        trans = torch.zeros(3, device=dev, requires_grad=True)
-        opt = torch.optim.Adam([{"params": [rot], "lr": cfg.lr_rot}, {"params": [trans], "lr": cfg.lr_trans}],
-                               fused=dev.type == "cuda")
-        best_loss = torch.tensor(float("inf"), device=dev)
+        delta = torch.zeros(6, device=dev, requires_grad=True)
+        adam = _Adam(torch.cat([torch.full((3,), cfg.lr_rot, device=dev),
+                                torch.full((3,), cfg.lr_trans, device=dev)]))
+        best_loss = torch.full((), float("inf"), device=dev)
         best_delta = torch.zeros(6, device=dev)
-        for _ in range(cfg.iters):
-            delta = torch.cat([rot, trans])
+        for i in range(cfg.iters):
             o, d = rays_world(apply_delta(T_init, delta), dirs)
-            r = render_rays(field, o, d, obs_d, self.render_cfg, seed=self.step, max_depth=max_depth)
-            self.step += 1
+            r = render_samples(field, o, d, z[i])
             err = (r["depth"] - obs_d).abs().detach()
             mask = err < cfg.robust_k * err.median().clamp_min(1e-3)
             loss, _ = rendering_loss(r, obs_c, obs_d, mask, self.loss_cfg, self.truncation, cfg.use_sdf_losses)
             better = loss.detach() < best_loss      # NaN is never better
             best_delta = torch.where(better, delta.detach(), best_delta)
             best_loss = torch.where(better, loss.detach(), best_loss)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            (grad,) = torch.autograd.grad(loss, delta)
+            adam.step(delta, grad)
         return best_loss, best_delta
+
+
+class _Adam:
+    """Adam (Kingma & Ba) on one tensor with per-element learning rates ``lr``, in tensor ops only."""
+
+    def __init__(self, lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.lr, self.betas, self.eps, self.t = lr, betas, eps, 0
+        self.m, self.v = torch.zeros_like(lr), torch.zeros_like(lr)
+
+    @torch.no_grad()
+    def step(self, p: torch.Tensor, grad: torch.Tensor) -> None:
+        b1, b2 = self.betas
+        self.t += 1
+        self.m.mul_(b1).add_(grad, alpha=1 - b1)
+        self.v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+        denom = (self.v / (1 - b2 ** self.t)).sqrt_().add_(self.eps)
+        p.sub_(self.lr * (self.m / (1 - b1 ** self.t)) / denom)
+
+
+def graph_backend(backend: str) -> str:
+    """The kernel backend a CUDA graph can capture: Taichi launches outside torch's stream,
+    so ``auto`` uses Warp (or torch without Warp); an explicit ``taichi`` cannot be captured."""
+    if backend == "taichi":
+        raise RuntimeError("backend='taichi' launches outside torch's CUDA stream and cannot be captured; "
+                           "use backend='warp' or 'auto', or tracking.cuda_graph=false")
+    if backend == "auto":
+        return "warp" if "warp" in ops.available_backends() else "torch"
+    return backend
+
+
+class TrackingGraph:
+    """:meth:`Tracker.optimise` captured as one CUDA graph over static copies of the field and
+    the inputs; each call copies the field's tensors and the frame's inputs in, then replays.
+
+    Captured for one field structure (planes, layout, decoders) and one input shape (see
+    :meth:`fits`); graphs of one tracker share their static field (``static_field``)."""
+
+    def __init__(self, tracker: Tracker, field, *inputs, static_field=None, warmup: int = 2):
+        if static_field is None:
+            static_field = copy.deepcopy(field).requires_grad_(False)
+            for p in static_field.parameters():
+                p.grad = None
+            static_field.backend = graph_backend(field.backend)
+        self.field = static_field
+        self.inputs = [x.detach().clone() for x in inputs]
+        self._copy_in(field, inputs)
+        stream = torch.cuda.Stream(device=self.inputs[0].device)
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):              # compile the kernels, settle the allocator
+            for _ in range(warmup):
+                tracker.optimise(self.field, *self.inputs)
+        torch.cuda.current_stream().wait_stream(stream)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
+            self.outputs = tracker.optimise(self.field, *self.inputs)
+
+    @staticmethod
+    def _tensors(field) -> list[torch.Tensor]:
+        return [*field.parameters(), field.lo, field.hi, field.enc_lo, field.enc_hi]
+
+    def fits(self, field, *inputs) -> bool:
+        """Whether this graph can run ``field`` (and ``inputs``, if given): same shapes, layout, config."""
+        return (field.layout == self.field.layout and field.cfg == self.field.cfg
+                and all(a.shape == b.shape for a, b in zip(self._tensors(field), self._tensors(self.field)))
+                and all(a.shape == b.shape and a.dtype == b.dtype for a, b in zip(inputs, self.inputs)))
+
+    @torch.no_grad()
+    def _copy_in(self, field, inputs) -> None:
+        for dst, src in zip(self._tensors(self.field), self._tensors(field)):
+            dst.copy_(src)
+        for dst, src in zip(self.inputs, inputs):
+            dst.copy_(src)
+
+    def __call__(self, field, *inputs):
+        """Run the captured optimisation on ``field`` and ``inputs`` (both must :meth:`fit`)."""
+        self._copy_in(field, inputs)
+        self.graph.replay()
+        return tuple(x.clone() for x in self.outputs)

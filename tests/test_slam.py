@@ -158,9 +158,10 @@ def test_single_growing_map_path(scene):
 
 
 def test_submap_switching_runs_global_ba(scene):
-    # a 5 cm core with 1 cm hysteresis: the camera (2.5 cm/frame) leaves it at frames 3 and 5
-    slam = SLAM(_cfg("submaps.size=0.05", "submaps.hysteresis=0.01", "submaps.margin=2.0"))
-    res = slam.run(scene, max_frames=6)
+    # a 4 cm core with 1 cm hysteresis: the camera (2.5 cm/frame, up to 1.5 cm along one
+    # axis) leaves it at frames 3 and 5 (switching is per axis: 3 cm from the core's centre)
+    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"))
+    res = slam.run(scene, max_frames=7)
     assert np.isfinite(res.poses).all()
     allocated = [e for e in slam.events if e[1] == "allocated"]
     assert len(allocated) >= 2 and len(slam.submaps) == len(allocated)

@@ -1,0 +1,123 @@
+"""The tracker's optimisation: its Adam, the CUDA-graph replay against eager execution, the fallback."""
+import copy
+import logging
+import math
+
+import pytest
+import torch
+
+from plgslam import tracker as T
+from plgslam.config import FieldConfig, LossConfig, RenderConfig, TrackingConfig
+from plgslam.field import TriplaneField
+from plgslam.render import sample_depths
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+
+
+def test_adam_matches_torch_adam():
+    g = torch.Generator().manual_seed(0)
+    target, lr = torch.randn(6, generator=g), torch.tensor([1e-2] * 3 + [3e-2] * 3)
+    p = torch.zeros(6, requires_grad=True)
+    ours = T._Adam(lr)
+    ref_rot, ref_trans = torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [ref_rot], "lr": 1e-2}, {"params": [ref_trans], "lr": 3e-2}])
+    for _ in range(20):
+        (grad,) = torch.autograd.grad(((p - target) ** 4).sum(), p)
+        ours.step(p, grad)
+        opt.zero_grad()
+        ((torch.cat([ref_rot, ref_trans]) - target) ** 4).sum().backward()
+        opt.step()
+    assert torch.allclose(p, torch.cat([ref_rot, ref_trans]), atol=1e-6)
+    assert not torch.allclose(p, torch.zeros(6))
+
+
+def test_graph_backend():
+    assert T.graph_backend("torch") == "torch"
+    assert T.graph_backend("warp") == "warp"
+    assert T.graph_backend("auto") in ("warp", "torch")
+    with pytest.raises(RuntimeError, match="taichi.*cannot be captured"):
+        T.graph_backend("taichi")
+
+
+def _problem(device, seed, pixels=256, iters=4, backend="auto"):
+    """A random field and one frame's tracking inputs: rays from a camera at the origin."""
+    g = torch.Generator().manual_seed(seed)
+    cfg = FieldConfig(channels=8, geo_voxels=(0.24, 0.12), app_voxels=(0.24, 0.12))
+    field = TriplaneField([-1.0, -1.0, 0.0], [1.0, 1.0, 2.0], cfg, backend=backend, generator=g).to(device)
+    tcfg = TrackingConfig(iters=iters, pixels=pixels)
+    rcfg = RenderConfig(n_stratified=16, n_surface=4)
+    tracker = T.Tracker(tcfg, LossConfig(), rcfg, 0.06, torch.eye(3), seed=seed)
+    dirs = torch.cat([torch.rand(pixels, 2, generator=g) - 0.5, torch.ones(pixels, 1)], -1).to(device)
+    obs_c = torch.rand(pixels, 3, generator=g).to(device)
+    obs_d = (0.8 + torch.rand(pixels, generator=g)).to(device)
+    T_init = torch.eye(4, device=device)
+    T_init[:3, 3] = 0.01 * torch.randn(3, generator=g).to(device)
+    z = sample_depths(obs_d.repeat(iters), rcfg, seed=seed, backend=backend).view(iters, pixels, -1)
+    return tracker, field, (T_init, dirs, obs_c, obs_d, z)
+
+
+def test_optimise_lowers_the_loss():
+    tracker, field, inputs = _problem("cpu", 0)
+    field.requires_grad_(False)
+    best_loss, best_delta = tracker.optimise(field, *inputs)
+    tracker.cfg = TrackingConfig(iters=1, pixels=tracker.cfg.pixels)
+    start_loss, zero = tracker.optimise(field, *inputs)       # one iteration: the loss at the prediction
+    assert float(zero.abs().max()) == 0.0 and best_delta.shape == (6,)
+    assert float(best_loss) < float(start_loss)
+
+
+@needs_cuda
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+def test_graph_replay_equals_eager(backend):
+    tracker, field, inputs = _problem("cuda", 1, backend=backend)
+    field.requires_grad_(False)
+    graph = T.TrackingGraph(tracker, field, *inputs)
+    for seed in (1, 2, 3):                                  # new frames and a changed map, one graph
+        if seed > 1:
+            _, field2, inputs = _problem("cuda", seed, backend=backend)
+            with torch.no_grad():
+                for a, b in zip(field.parameters(), field2.parameters()):
+                    a.copy_(b)
+        assert graph.fits(field, *inputs)
+        eager = copy.deepcopy(field)
+        eager.backend = graph.field.backend                  # the kernels the graph captured
+        want = tracker.optimise(eager, *inputs)
+        got = graph(field, *inputs)
+        # measured worst case on an H200: ... (atomics in the backward reorder the sums)
+        assert torch.allclose(got[0], want[0], rtol=1e-4, atol=1e-6), (got[0], want[0])
+        assert torch.allclose(got[1], want[1], rtol=1e-3, atol=1e-6), (got[1], want[1])
+
+
+@needs_cuda
+def test_graph_does_not_fit_a_grown_field():
+    tracker, field, inputs = _problem("cuda", 4)
+    field.requires_grad_(False)
+    graph = T.TrackingGraph(tracker, field, *inputs)
+    field.grow([-1.5, -1.0, 0.0], [1.0, 1.0, 2.0])
+    assert not graph.fits(field, *inputs)
+    assert not graph.fits(graph.field, inputs[0], inputs[1][:10], *inputs[2:])
+
+
+@needs_cuda
+def test_tracker_uses_the_graph_and_falls_back_when_capture_fails(monkeypatch, caplog):
+    tracker, field, inputs = _problem("cuda", 5)
+    field.requires_grad_(False)
+    tracker._run(field, *inputs)
+    assert len(tracker.graphs) == 1 and tracker.graph_error is None
+    T_init, dirs, obs_c, obs_d, z = inputs                  # fewer rays: a second graph, same static field
+    tracker._run(field, T_init, dirs[:100], obs_c[:100], obs_d[:100], z[:, :100])
+    first, second = tracker.graphs.values()
+    assert len(tracker.graphs) == 2 and first.field is second.field
+    field.grow([-1.5, -1.0, 0.0], [1.0, 1.0, 2.0])            # a grown field: graphs captured afresh
+    tracker._run(field, *inputs)
+    assert len(tracker.graphs) == 1 and next(iter(tracker.graphs.values())).fits(field)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("capture not permitted")
+
+    tracker2, _, _ = _problem("cuda", 5)
+    monkeypatch.setattr(T, "TrackingGraph", broken)
+    with caplog.at_level(logging.WARNING, logger="plgslam.tracker"):
+        out = tracker2._run(field, *inputs)
+    assert "capture not permitted" in tracker2.graph_error and "without CUDA graphs" in caplog.text
+    assert math.isfinite(float(out[0]))

@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# There: `stage pN` copies a carried piece to /root/stage; `install` reassembles and installs.
+# There: `stage pN [extra]` copies a carried piece (and the carried folder .gpu/extra) to
+# /root/stage; `install` reassembles and installs.
 set -euo pipefail
 case "$1" in
-  stage) mkdir -p /root/stage && cp ".gpu/$2"/* /root/stage/ && ls -la /root/stage ;;
+  stage) mkdir -p /root/stage && cp ".gpu/$2"/* /root/stage/
+         if [ -n "${3:-}" ]; then cp -r ".gpu/$3" /root/stage/; fi    # e.g. slam: teddy and trimesh
+         ls -la /root/stage ;;
   install)
     cp .gpu/p4/* /root/stage/
     cd /root/stage

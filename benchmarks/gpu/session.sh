@@ -3,6 +3,10 @@
 #   tests     the whole test suite on the GPU machine (CUDA parameters included)
 #   slam      bench_slam at the paper's schedule, 640x480 demo and teddy, with a profile
 #   kernels   the kernel microbenchmarks, full (torch-compile rows) and direct
+#   graphs    the tracker's CUDA-graph tests, then bench_slam (paper schedule, 640x480): the demo
+#             with the Warp/Taichi kernels and with the torch backend, and teddy (staged in
+#             /root/stage/slam by `remote.sh stage p3 slam`)
+#   long      the 1500-frame tour, all four rows side by side, resumable: repeat while warm
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -13,5 +17,17 @@ case "${1:-}" in
              --profile 3 --out "$OUT/slam-paper-demo640.json" > "$OUT/slam.log" 2>&1; head -8 "$OUT/slam.log" ;;
   kernels) python -m benchmarks --device cuda --out "$OUT/cuda.json" "${@:2}" > "$OUT/kernels.log" 2>&1
            tail -40 "$OUT/kernels.log" ;;
-  *) echo "usage: session.sh tests|slam|kernels [args]" >&2; exit 2 ;;
+  graphs)  python -m pytest -q -p no:cacheprovider -rs tests/test_tracker.py > "$OUT/graphs-tests.log" 2>&1
+           tail -4 "$OUT/graphs-tests.log"
+           bench() {  # name, then bench_slam arguments
+             python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$1.json" \
+               "${@:2}" > "$OUT/slam-$1.log" 2>&1; tail -3 "$OUT/slam-$1.log"; }
+           bench demo640-graph --data demo --resize 640x480 --profile 3
+           bench demo640-torch --data demo --resize 640x480 --backend torch
+           bench demo640-eager --data demo --resize 640x480 --set tracking.cuda_graph=false
+           bench teddy-graph --data /root/stage/slam/tum_fr3_teddy ;;
+  long)    python -m benchmarks.long_sequence --device cuda --frames 1500 --size 160x120 --parallel --resume \
+             --stop-after "${2:-540}" --out runs/long_sequence/results.json >> "$OUT/long.log" 2>&1
+           cp runs/long_sequence/results.json "$OUT/"; tail -8 "$OUT/long.log" ;;
+  *) echo "usage: session.sh tests|slam|kernels|graphs|long [args]" >&2; exit 2 ;;
 esac

@@ -221,6 +221,8 @@ def main(argv=None) -> int:
     err = ate(slam.trajectory(), gt)["rmse_cm"] if gt is not None and np.isfinite(gt).all() else float("nan")
     cfg = slam.cfg
     iters = {"tracking_per_s": n * cfg.tracking.iters / max(sum(seq["per_frame_s"]["track"]), 1e-9)}
+    graphs = {"enabled": cfg.tracking.cuda_graph, "captures_in_run": slam.tracker.captures,
+              "error": slam.tracker.graph_error}
     steps = step_times(slam, data)
     syncs = count_syncs(slam, data, n)
     result = {
@@ -228,12 +230,12 @@ def main(argv=None) -> int:
         "schedule": args.schedule, "overrides": overrides, "backend": args.backend, "device": str(slam.device),
         "mode": slam.mode, "frames": n, "wall_s": wall, "fpt": summarise(seq, args.skip), "iterations": iters, "steps": steps,
         "memory": seq["memory"], "syncs_per_frame": syncs, "ate_rmse_cm": err,
-        "tracking_failures": len(slam.failures), "submaps": len(slam.submaps),
+        "tracking_failures": len(slam.failures), "submaps": len(slam.submaps), "tracking_graphs": graphs,
         "per_frame_s": seq["per_frame_s"],
     }
     print(table(result))
     if syncs is not None:
-        print(f"host-device synchronisations in one frame: {syncs}")
+        print(f"host-device synchronisations in one frame: {syncs}; tracking graphs: {graphs}")
     if args.profile:
         print(profile(slam, data, n + 1, args.profile))
     if args.out:

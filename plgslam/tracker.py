@@ -60,6 +60,7 @@ class Tracker:
         self.step = 0
         self.graphs: dict = {}                   #: input shapes -> TrackingGraph (CUDA only)
         self.graph_error: str | None = None      #: why graphs were turned off (None: not tried or working)
+        self.captures = 0                        #: CUDA graphs captured so far
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
@@ -186,7 +187,7 @@ class TrackingGraph:
     Captured for one field structure (planes, layout, decoders) and one input shape (see
     :meth:`fits`); graphs of one tracker share their static field (``static_field``)."""
 
-    def __init__(self, tracker: Tracker, field, *inputs, static_field=None, warmup: int = 2):
+    def __init__(self, tracker: Tracker, field, *inputs, static_field=None, warmup: int = 1):
         if static_field is None:
             static_field = copy.deepcopy(field).requires_grad_(False)
             for p in static_field.parameters():
@@ -197,13 +198,15 @@ class TrackingGraph:
         self._copy_in(field, inputs)
         stream = torch.cuda.Stream(device=self.inputs[0].device)
         stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):              # compile the kernels, settle the allocator
-            for _ in range(warmup):
-                tracker.optimise(self.field, *self.inputs)
-        torch.cuda.current_stream().wait_stream(stream)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
-            self.outputs = tracker.optimise(self.field, *self.inputs)
+        with ops.trusted_inputs():                   # value checks would sync: not allowed in a capture
+            with torch.cuda.stream(stream):          # compile the kernels, settle the allocator
+                for _ in range(warmup):
+                    tracker.optimise(self.field, *self.inputs)
+            torch.cuda.current_stream().wait_stream(stream)
+            self.graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
+                self.outputs = tracker.optimise(self.field, *self.inputs)
+        tracker.captures += 1
 
     @staticmethod
     def _tensors(field) -> list[torch.Tensor]:

@@ -18,7 +18,7 @@ from . import ops
 from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize
 from .losses import rendering_loss
-from .render import pixel_dirs, render_samples, rays_world, sample_depths
+from .render import pixel_dirs, rays_world, render_samples, sample_depths
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +114,7 @@ class Tracker:
             return self.optimise(field, *inputs)
         return graph(field, *inputs)
 
-    def _graph_for(self, field, inputs) -> "TrackingGraph":
+    def _graph_for(self, field, inputs) -> TrackingGraph:
         """The captured graph for these input shapes (captured now if new); all graphs are
         dropped when the field's structure changes (growth, another submap size)."""
         key = tuple((tuple(x.shape), x.dtype) for x in inputs)
@@ -180,6 +180,22 @@ def graph_backend(backend: str) -> str:
     return backend
 
 
+def capture(fn, stream: torch.cuda.Stream):
+    """``fn()`` captured on ``stream`` as a CUDA graph: (graph, the outputs of fn).
+
+    Like ``torch.cuda.graph`` without its device sync, ``gc.collect`` and ``empty_cache`` (the
+    mapping thread keeps running); "thread_local" lets other threads work during the capture."""
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.stream(stream):
+        graph.capture_begin(capture_error_mode="thread_local")
+        try:
+            out = fn()
+        finally:
+            graph.capture_end()
+    torch.cuda.current_stream().wait_stream(stream)
+    return graph, out
+
+
 class TrackingGraph:
     """:meth:`Tracker.optimise` captured as one CUDA graph over static copies of the field and
     the inputs; each call copies the field's tensors and the frame's inputs in, then replays.
@@ -203,9 +219,7 @@ class TrackingGraph:
                 for _ in range(warmup):
                     tracker.optimise(self.field, *self.inputs)
             torch.cuda.current_stream().wait_stream(stream)
-            self.graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
-                self.outputs = tracker.optimise(self.field, *self.inputs)
+            self.graph, self.outputs = capture(lambda: tracker.optimise(self.field, *self.inputs), stream)
         tracker.captures += 1
 
     @staticmethod

@@ -6,6 +6,9 @@ Cases (each run once, in this process, one after the other):
                     accuracy <= 2 cm, completion ratio >= 90 %
     teddy_320       TUM fr3/teddy (95 frames) resized to 320x240: ATE (no GT mesh)
     teddy_640       the same at the native 640x480
+    room_ceiling    no SLAM: the mesh metrics of a perfect reconstruction of what the room case's
+                    camera saw (every ground-truth depth pixel back-projected with the true pose),
+                    under the same frustum culling: the best any method can score there
 Each case records the wall time per frame of the frame loop (reading, tracking and mapping
 every frame, the mapping backlog of threaded mode included; mesh extraction and evaluation
 apart), the SLAM module times per frame, and the peak GPU memory.
@@ -33,7 +36,7 @@ from benchmarks.slam_runs import MemoryMeter, evaluate_run, paper_table, write_j
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TEDDY = [ROOT.parent / "shared/data/tum_fr3_teddy", ROOT / "shared/data/tum_fr3_teddy"]
-CASES = ("synthetic_room", "teddy_320", "teddy_640")
+CASES = ("synthetic_room", "teddy_320", "teddy_640", "room_ceiling")
 #: issue #6's targets: metrics section, key, bound, whether the value must stay below it
 TARGETS = {"synthetic_room": [("ate", "rmse_cm", 1.0, True), ("mesh", "accuracy_cm", 2.0, True),
                               ("mesh", "completion_ratio_pct", 90.0, False)]}
@@ -75,9 +78,35 @@ def check_targets(case: str, metrics: dict) -> dict:
     return out
 
 
+def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> dict:
+    """Mesh metrics (plgslam.eval.point_metrics) of ``n_points`` of the back-projected
+    ground-truth depth of every frame against the GT mesh, both frustum-culled as in a run."""
+    import numpy as np
+
+    from plgslam import eval as ev
+    K, gt = dataset.intrinsics, dataset.gt_poses()
+    rng = np.random.default_rng(seed)
+    per_frame = max(1, n_points // len(dataset))
+    pts = []
+    for i in range(len(dataset)):
+        depth = dataset[i].depth
+        v, u = np.nonzero(depth > 0)
+        pick = rng.choice(len(v), min(per_frame, len(v)), replace=False)
+        v, u, z = v[pick], u[pick], depth[v[pick], u[pick]]
+        cam = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], -1)
+        pts.append(cam @ gt[i][:3, :3].T + gt[i][:3, 3])
+    p_gt = ev.mesh.sample_points(dataset.gt_mesh(), n_points, seed + 1)
+    p_gt = p_gt[ev.frustum_mask(p_gt, gt, K)]
+    m = ev.point_metrics(np.concatenate(pts), p_gt)
+    return {"frames": len(dataset), "mesh": {k: m[k] for k in ("accuracy_cm", "completion_cm", "completion_ratio_pct")},
+            "size": f"{K.width}x{K.height}"}
+
+
 def run_case(case: str, args) -> dict:
     """One SLAM run on ``case``: metrics (plgslam.runner.evaluate), times, peak memory, targets."""
     from plgslam.slam import SLAM
+    if case == "room_ceiling":
+        return observed_surface_metrics(make_dataset("synthetic_room", args))
     dataset = make_dataset(case, args)
     n = len(dataset) if args.frames is None else min(args.frames, len(dataset))
     slam = SLAM(overrides=[f"device={args.device}", *args.set], intrinsics=dataset.intrinsics)
@@ -111,7 +140,8 @@ def table(results: dict) -> str:
         v = m.get("memory", {}).get("gpu_peak_mb")
         return "-" if v is None else f"{v:.0f}"
     extra = [("size", lambda m: m.get("size", "-")), ("frames", lambda m: str(m.get("frames", "-"))),
-             ("wall s/frame", lambda m: f"{m['wall_s_per_frame']:.3f}"), ("GPU peak [MiB]", gpu),
+             ("wall s/frame", lambda m: f"{m['wall_s_per_frame']:.3f}" if "wall_s_per_frame" in m else "-"),
+             ("GPU peak [MiB]", gpu),
              ("targets", targets)]
     return paper_table(results, extra)
 

@@ -50,11 +50,16 @@ def mesh_metrics(est_mesh, gt_mesh, poses=None, intrinsics=None, n_points=200000
     Note: even identical meshes score about ``0.5 / sqrt(n_points / area)`` (2D Poisson
     nearest-neighbour distance; ~1.6 cm for 200 m^2 at 200k points), as in the published protocol.
     """
-    from scipy.spatial import cKDTree
     p_est, p_gt = sample_points(est_mesh, n_points, seed), sample_points(gt_mesh, n_points, seed + 1)
     if cull and poses is not None and intrinsics is not None:
         p_est = p_est[frustum_mask(p_est, poses, intrinsics, depth_range)]
         p_gt = p_gt[frustum_mask(p_gt, poses, intrinsics, depth_range)]
+    return point_metrics(p_est, p_gt, threshold)
+
+
+def point_metrics(p_est, p_gt, threshold=0.05) -> dict:
+    """:func:`mesh_metrics` of point sets: estimated (M, 3) and ground-truth (G, 3) points."""
+    from scipy.spatial import cKDTree
     if len(p_est) == 0 or len(p_gt) == 0:
         raise ValueError("no mesh point left after culling")
     d_acc = cKDTree(p_gt).query(p_est, workers=-1)[0]

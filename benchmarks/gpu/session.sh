@@ -3,8 +3,9 @@
 #   tests     the whole test suite on the GPU machine (CUDA parameters included)
 #   slam      bench_slam at the paper's schedule, 640x480 demo and teddy, with a profile
 #   kernels   the kernel microbenchmarks, full (torch-compile rows) and direct
-#   graphs    the tracker's CUDA-graph tests, then bench_slam (paper schedule, 640x480): the demo
-#             with the Warp/Taichi kernels and with the torch backend, and teddy (staged in
+#   graphs    the tracker's CUDA-graph tests
+#   bench N.. bench_slam (paper schedule) runs by name: demo640-graph, demo640-torch (torch
+#             backend), demo640-eager (no CUDA graph), teddy-graph (teddy staged in
 #             /root/stage/slam by `remote.sh stage p3 slam`)
 #   long      the 1500-frame tour, all four rows side by side, resumable: repeat while warm
 set -uo pipefail
@@ -18,16 +19,20 @@ case "${1:-}" in
   kernels) python -m benchmarks --device cuda --out "$OUT/cuda.json" "${@:2}" > "$OUT/kernels.log" 2>&1
            tail -40 "$OUT/kernels.log" ;;
   graphs)  python -m pytest -q -p no:cacheprovider -rs tests/test_tracker.py > "$OUT/graphs-tests.log" 2>&1
-           tail -4 "$OUT/graphs-tests.log"
-           bench() {  # name, then bench_slam arguments
-             python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$1.json" \
-               "${@:2}" > "$OUT/slam-$1.log" 2>&1; tail -3 "$OUT/slam-$1.log"; }
-           bench demo640-graph --data demo --resize 640x480 --profile 3
-           bench demo640-torch --data demo --resize 640x480 --backend torch
-           bench demo640-eager --data demo --resize 640x480 --set tracking.cuda_graph=false
-           bench teddy-graph --data /root/stage/slam/tum_fr3_teddy ;;
+           tail -4 "$OUT/graphs-tests.log" ;;
+  bench)   for name in "${@:2}"; do   # bench_slam at the paper's schedule; FRAMES frames (default 30)
+             case "$name" in
+               demo640-graph) args=(--data demo --resize 640x480 --profile 3) ;;
+               demo640-torch) args=(--data demo --resize 640x480 --backend torch) ;;
+               demo640-eager) args=(--data demo --resize 640x480 --set tracking.cuda_graph=false) ;;
+               teddy-graph)   args=(--data /root/stage/slam/tum_fr3_teddy) ;;
+               *) echo "unknown bench $name" >&2; continue ;;
+             esac
+             python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$name.json" \
+               "${args[@]}" > "$OUT/slam-$name.log" 2>&1; tail -3 "$OUT/slam-$name.log"
+           done ;;
   long)    python -m benchmarks.long_sequence --device cuda --frames 1500 --size 160x120 --parallel --resume \
              --stop-after "${2:-540}" --out runs/long_sequence/results.json >> "$OUT/long.log" 2>&1
            cp runs/long_sequence/results.json "$OUT/"; tail -8 "$OUT/long.log" ;;
-  *) echo "usage: session.sh tests|slam|kernels|graphs|long [args]" >&2; exit 2 ;;
+  *) echo "usage: session.sh tests|slam|kernels|graphs|bench NAME..|long [args]" >&2; exit 2 ;;
 esac

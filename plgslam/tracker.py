@@ -61,6 +61,7 @@ class Tracker:
         self.graphs: dict = {}                   #: input shapes -> TrackingGraph (CUDA only)
         self.graph_error: str | None = None      #: why graphs were turned off (None: not tried or working)
         self.captures = 0                        #: CUDA graphs captured so far
+        self.graph_checked = False               #: a replay has matched eager execution
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
@@ -107,12 +108,27 @@ class Tracker:
             return self.optimise(field, *inputs)
         try:
             graph = self._graph_for(field, inputs)
+            out = graph(field, *inputs)
+            if not self.graph_checked:                 # once per tracker: the replay must match eager
+                self._check_replay(graph, inputs, out)
+            return out
         except Exception as e:  # noqa: BLE001 - any capture failure: stay correct, run eagerly
             self.graph_error = f"{type(e).__name__}: {e}"
             self.graphs.clear()
-            log.warning("tracking runs without CUDA graphs: the capture failed (%s)", self.graph_error)
+            log.warning("tracking runs without CUDA graphs: %s", self.graph_error)
             return self.optimise(field, *inputs)
-        return graph(field, *inputs)
+
+    def _check_replay(self, graph: TrackingGraph, inputs, out) -> None:
+        """Raise if the first replay's result differs from an eager run on the same static field
+        and inputs (beyond the reordering of the kernels' atomic sums)."""
+        want = self.optimise(graph.field, *inputs)
+        if not bool(torch.isfinite(want[0])):
+            return                                     # nothing to compare on this frame
+        if not (torch.allclose(out[0], want[0], rtol=1e-3, atol=1e-6)
+                and torch.allclose(out[1], want[1], rtol=1e-2, atol=1e-5)):
+            raise RuntimeError(f"the CUDA-graph replay disagrees with eager execution (loss {float(out[0]):.6g} "
+                               f"vs {float(want[0]):.6g}, update {out[1].tolist()} vs {want[1].tolist()})")
+        self.graph_checked = True
 
     def _graph_for(self, field, inputs) -> TrackingGraph:
         """The captured graph for these input shapes (captured now if new); all graphs are

@@ -121,3 +121,15 @@ def test_tracker_uses_the_graph_and_falls_back_when_capture_fails(monkeypatch, c
         out = tracker2._run(field, *inputs)
     assert "capture not permitted" in tracker2.graph_error and "without CUDA graphs" in caplog.text
     assert math.isfinite(float(out[0]))
+
+
+@needs_cuda
+def test_a_replay_that_disagrees_with_eager_turns_graphs_off(monkeypatch):
+    tracker, field, inputs = _problem("cuda", 6)
+    field.requires_grad_(False)
+    replay = T.TrackingGraph.__call__
+    monkeypatch.setattr(T.TrackingGraph, "__call__", lambda self, *a: (replay(self, *a)[0] + 1.0, replay(self, *a)[1]))
+    loss, _ = tracker._run(field, *inputs)
+    assert "disagrees with eager" in tracker.graph_error and not tracker.graphs
+    want, _ = tracker.optimise(field, *inputs)
+    assert torch.allclose(loss, want, rtol=1e-4)               # the eager result was returned

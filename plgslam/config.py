@@ -61,7 +61,8 @@ class TrackingConfig:
     max_step_trans: float = 0.15          #: a larger correction of the prediction (m) is a failure
     max_step_rot: float = 0.3             #: likewise for rotation (rad)
     const_velocity: bool = True
-    cuda_graph: bool = True               #: on CUDA, replay the optimisation as one captured CUDA graph
+    cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
+                                          #: (experimental: not yet run on a GPU, see tracker.py)
 
 
 @dataclass(frozen=True)

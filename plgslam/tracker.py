@@ -2,9 +2,12 @@
 
 The pose is the constant-velocity prediction updated by a minimal 6-vector (rotation about
 the camera centre, translation); outlier pixels (depth error > k x median) are masked out.
-On CUDA the whole optimisation (every iteration's render, loss, gradient and Adam step) is
-captured once as a CUDA graph and replayed for each frame (:class:`TrackingGraph`): one launch
-instead of ~500 kernel launches per iteration.
+With ``tracking.cuda_graph`` on CUDA, the whole optimisation (every iteration's render, loss,
+gradient and Adam step) is captured once as a CUDA graph and replayed for each frame
+(:class:`TrackingGraph`): one launch instead of ~450 torch ops per iteration. The first replay
+is checked against eager execution; a failed capture or a mismatch turns graphs off with a
+warning. Experimental and off by default: its CUDA tests (tests/test_tracker.py) have not yet
+run on a GPU.
 """
 from __future__ import annotations
 

@@ -44,7 +44,7 @@ def _problem(device, seed, pixels=256, iters=4, backend="auto"):
     g = torch.Generator().manual_seed(seed)
     cfg = FieldConfig(channels=8, geo_voxels=(0.24, 0.12), app_voxels=(0.24, 0.12))
     field = TriplaneField([-1.0, -1.0, 0.0], [1.0, 1.0, 2.0], cfg, backend=backend, generator=g).to(device)
-    tcfg = TrackingConfig(iters=iters, pixels=pixels)
+    tcfg = TrackingConfig(iters=iters, pixels=pixels, cuda_graph=True)
     rcfg = RenderConfig(n_stratified=16, n_surface=4)
     tracker = T.Tracker(tcfg, LossConfig(), rcfg, 0.06, torch.eye(3), seed=seed)
     dirs = torch.cat([torch.rand(pixels, 2, generator=g) - 0.5, torch.ones(pixels, 1)], -1).to(device)

@@ -22,10 +22,10 @@ case "${1:-}" in
            tail -4 "$OUT/graphs-tests.log" ;;
   bench)   for name in "${@:2}"; do   # bench_slam at the paper's schedule; FRAMES frames (default 30)
              case "$name" in
-               demo640-graph) args=(--data demo --resize 640x480 --profile 3) ;;
-               demo640-torch) args=(--data demo --resize 640x480 --backend torch) ;;
+               demo640-graph) args=(--data demo --resize 640x480 --profile 3 --set tracking.cuda_graph=true) ;;
+               demo640-torch) args=(--data demo --resize 640x480 --backend torch --set tracking.cuda_graph=true) ;;
                demo640-eager) args=(--data demo --resize 640x480 --set tracking.cuda_graph=false) ;;
-               teddy-graph)   args=(--data /root/stage/slam/tum_fr3_teddy) ;;
+               teddy-graph)   args=(--data /root/stage/slam/tum_fr3_teddy --set tracking.cuda_graph=true) ;;
                *) echo "unknown bench $name" >&2; continue ;;
              esac
              python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$name.json" \

@@ -259,7 +259,7 @@ class TrackingGraph:
             dst.copy_(src)
 
     def __call__(self, field, *inputs):
-        """Run the captured optimisation on ``field`` and ``inputs`` (both must :meth:`fit`)."""
+        """Run the captured optimisation on ``field`` and ``inputs`` (both must pass :meth:`fits`)."""
         self._copy_in(field, inputs)
         self.graph.replay()
         return tuple(x.clone() for x in self.outputs)

@@ -86,8 +86,8 @@ class Tracker:
         keep = known[torch.arange(cfg.pixels, device=known.device) % n_known]   # always cfg.pixels rays
         dirs, ys, xs = dirs[keep], ys[keep], xs[keep]
         obs_c, obs_d = rgb[ys, xs], depth[ys, xs]
-        z = sample_depths(obs_d.repeat(cfg.iters), self.render_cfg, seed=self.step, max_depth=max_depth,
-                          backend=field.backend).view(cfg.iters, cfg.pixels, -1)   # every iteration's samples
+        z = torch.stack([sample_depths(obs_d, self.render_cfg, seed=self.step + i, max_depth=max_depth,
+                                       backend=field.backend) for i in range(cfg.iters)])   # every iteration's samples
         self.step += cfg.iters
         field.requires_grad_(False)
         try:
@@ -153,8 +153,7 @@ class Tracker:
         not the last, as a late step may overshoot. No host-device sync (CUDA-graph safe)."""
         cfg, dev = self.cfg, obs_d.device
         delta = torch.zeros(6, device=dev, requires_grad=True)
-        adam = _Adam(torch.cat([torch.full((3,), cfg.lr_rot, device=dev),
-                                torch.full((3,), cfg.lr_trans, device=dev)]))
+        adam = _Adam(delta, ((slice(0, 3), cfg.lr_rot), (slice(3, 6), cfg.lr_trans)))
         best_loss = torch.full((), float("inf"), device=dev)
         best_delta = torch.zeros(6, device=dev)
         for i in range(cfg.iters):
@@ -172,20 +171,24 @@ class Tracker:
 
 
 class _Adam:
-    """Adam (Kingma & Ba) on one tensor with per-element learning rates ``lr``, in tensor ops only."""
+    """torch.optim.Adam's update (its single-tensor CPU path, step for step) on one tensor whose
+    slices have their own learning rates, in tensor ops only (CUDA-graph safe).
 
-    def __init__(self, lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.lr, self.betas, self.eps, self.t = lr, betas, eps, 0
-        self.m, self.v = torch.zeros_like(lr), torch.zeros_like(lr)
+    Args: groups: ((slice, lr), ...) covering the tensor."""
+
+    def __init__(self, like: torch.Tensor, groups, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.groups, self.betas, self.eps, self.t = groups, betas, eps, 0
+        self.m, self.v = torch.zeros_like(like), torch.zeros_like(like)
 
     @torch.no_grad()
     def step(self, p: torch.Tensor, grad: torch.Tensor) -> None:
         b1, b2 = self.betas
         self.t += 1
-        self.m.mul_(b1).add_(grad, alpha=1 - b1)
+        self.m.lerp_(grad, 1 - b1)
         self.v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
-        denom = (self.v / (1 - b2 ** self.t)).sqrt_().add_(self.eps)
-        p.sub_(self.lr * (self.m / (1 - b1 ** self.t)) / denom)
+        denom = (self.v.sqrt() / (1 - b2 ** self.t) ** 0.5).add_(self.eps)
+        for sl, lr in self.groups:
+            p[sl].addcdiv_(self.m[sl], denom[sl], value=-lr / (1 - b1 ** self.t))
 
 
 def graph_backend(backend: str) -> str:

@@ -14,11 +14,11 @@ from plgslam.render import sample_depths
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 
 
-def test_adam_matches_torch_adam():
+def test_adam_matches_torch_adam_bit_for_bit():
     g = torch.Generator().manual_seed(0)
-    target, lr = torch.randn(6, generator=g), torch.tensor([1e-2] * 3 + [3e-2] * 3)
+    target = torch.randn(6, generator=g)
     p = torch.zeros(6, requires_grad=True)
-    ours = T._Adam(lr)
+    ours = T._Adam(p, ((slice(0, 3), 1e-2), (slice(3, 6), 3e-2)))
     ref_rot, ref_trans = torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)
     opt = torch.optim.Adam([{"params": [ref_rot], "lr": 1e-2}, {"params": [ref_trans], "lr": 3e-2}])
     for _ in range(20):
@@ -27,7 +27,8 @@ def test_adam_matches_torch_adam():
         opt.zero_grad()
         ((torch.cat([ref_rot, ref_trans]) - target) ** 4).sum().backward()
         opt.step()
-    assert torch.allclose(p, torch.cat([ref_rot, ref_trans]), atol=1e-6)
+    # the same float operations in the same order as torch's CPU Adam: the trajectories are identical
+    assert torch.equal(p.detach(), torch.cat([ref_rot, ref_trans]).detach())
     assert not torch.allclose(p, torch.zeros(6))
 
 
@@ -52,7 +53,7 @@ def _problem(device, seed, pixels=256, iters=4, backend="auto"):
     obs_d = (0.8 + torch.rand(pixels, generator=g)).to(device)
     T_init = torch.eye(4, device=device)
     T_init[:3, 3] = 0.01 * torch.randn(3, generator=g).to(device)
-    z = sample_depths(obs_d.repeat(iters), rcfg, seed=seed, backend=backend).view(iters, pixels, -1)
+    z = torch.stack([sample_depths(obs_d, rcfg, seed=seed + i, backend=backend) for i in range(iters)])
     return tracker, field, (T_init, dirs, obs_c, obs_d, z)
 
 

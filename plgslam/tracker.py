@@ -86,12 +86,12 @@ class Tracker:
         keep = known[torch.arange(cfg.pixels, device=known.device) % n_known]   # always cfg.pixels rays
         dirs, ys, xs = dirs[keep], ys[keep], xs[keep]
         obs_c, obs_d = rgb[ys, xs], depth[ys, xs]
-        z = torch.stack([sample_depths(obs_d, self.render_cfg, seed=self.step + i, max_depth=max_depth,
-                                       backend=field.backend) for i in range(cfg.iters)])   # every iteration's samples
-        self.step += cfg.iters
         field.requires_grad_(False)
         try:
             with ops.trusted_inputs():           # no host-device syncs in the loop; the loss is checked after
+                z = torch.stack([sample_depths(obs_d, self.render_cfg, seed=self.step + i, max_depth=max_depth,
+                                               backend=field.backend) for i in range(cfg.iters)])   # (iters, R, K)
+                self.step += cfg.iters
                 best_loss, best_delta = self._run(field, T_init, dirs, obs_c, obs_d, z)
         finally:
             field.requires_grad_(True)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import pathlib
 import subprocess
 import sys
@@ -172,7 +173,6 @@ def table(results: dict) -> str:
 
 def _start_worker(name: str, argv: list, args, start: float, side_by_side: int) -> subprocess.Popen:
     """Start setting ``name``'s worker process (its share of the CPU threads when side by side)."""
-    import os
     cmd = [sys.executable, "-m", "benchmarks.long_sequence", *argv, "--worker", name]
     if args.stop_after:
         cmd += ["--stop-after", str(max(args.stop_after - (time.perf_counter() - start), 1.0))]

@@ -82,19 +82,16 @@ def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> 
     """Mesh metrics (plgslam.eval.point_metrics) of ``n_points`` of the back-projected
     ground-truth depth of every frame against the GT mesh, both frustum-culled as in a run."""
     import numpy as np
+    import torch
 
     from plgslam import eval as ev
+    from plgslam.keyframes import backproject
     K, gt = dataset.intrinsics, dataset.gt_poses()
-    rng = np.random.default_rng(seed)
+    Kt, gen = torch.as_tensor(K.K, dtype=torch.float32), torch.Generator().manual_seed(seed)
     per_frame = max(1, n_points // len(dataset))
-    pts = []
-    for i in range(len(dataset)):
-        depth = dataset[i].depth
-        v, u = np.nonzero(depth > 0)
-        pick = rng.choice(len(v), min(per_frame, len(v)), replace=False)
-        v, u, z = v[pick], u[pick], depth[v[pick], u[pick]]
-        cam = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], -1)
-        pts.append(cam @ gt[i][:3, :3].T + gt[i][:3, 3])
+    pts = [backproject(torch.as_tensor(dataset[i].depth, dtype=torch.float32), Kt,
+                       torch.as_tensor(gt[i], dtype=torch.float32), per_frame, gen).numpy()
+           for i in range(len(dataset))]
     p_gt = ev.mesh.sample_points(dataset.gt_mesh(), n_points, seed + 1)
     p_gt = p_gt[ev.frustum_mask(p_gt, gt, K)]
     m = ev.point_metrics(np.concatenate(pts), p_gt)

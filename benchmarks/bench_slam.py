@@ -224,7 +224,7 @@ def main(argv=None) -> int:
     graphs = {"enabled": cfg.tracking.cuda_graph, "captures_in_run": slam.tracker.captures,
               "error": slam.tracker.graph_error}
     steps = step_times(slam, data)
-    syncs = count_syncs(slam, data, n)
+    syncs = count_syncs(slam, data, n) if n < len(data) else None   # needs a frame after the run
     result = {
         "schema": "plgslam-bench-slam/1", "machine": H.machine(slam.device), "data": args.data, "resolution": f"{data.intrinsics.width}x{data.intrinsics.height}",
         "schedule": args.schedule, "overrides": overrides, "backend": args.backend, "device": str(slam.device),
@@ -233,15 +233,18 @@ def main(argv=None) -> int:
         "tracking_failures": len(slam.failures), "submaps": len(slam.submaps), "tracking_graphs": graphs,
         "per_frame_s": seq["per_frame_s"],
     }
-    print(table(result))
-    if syncs is not None:
-        print(f"host-device synchronisations in one frame: {syncs}; tracking graphs: {graphs}")
-    if args.profile:
-        print(profile(slam, data, n + 1, args.profile))
     if args.out:
         out = pathlib.Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2))
+    print(table(result))
+    print(f"host-device synchronisations in one frame: {syncs if syncs is not None else 'not counted'}; "
+          f"tracking graphs: {graphs}")
+    if args.profile:
+        if n + 1 < len(data):
+            print(profile(slam, data, n + 1, args.profile))
+        else:
+            print(f"profile: not run, the run used all {len(data)} frames")
     return 0
 
 

@@ -155,6 +155,13 @@ class TriplaneField(nn.Module):
         return f
 
     @torch.no_grad()
+    def _fresh_features(self, cells) -> torch.Tensor:
+        """(num_texels, C) initial features for the box ``cells``, drawn on the CPU from a
+        generator seeded by the box. The default generators stay untouched: another thread's
+        CUDA-graph capture owns the default CUDA generator, and runs stay reproducible."""
+        seed = hash(tuple(tuple(c) for c in cells)) & 0x7FFF_FFFF
+        return self.layout.init_features(self.cfg.feature_std, generator=torch.Generator().manual_seed(seed))
+
     def grow(self, lo, hi) -> bool:
         """Enlarge the box to cover [lo, hi]; old features are copied texel for texel (the
         lattices align), new texels are initialised like fresh ones. Returns True if it grew."""
@@ -167,7 +174,7 @@ class TriplaneField(nn.Module):
         old_layout, old = self.layout, self.features.data
         shift = [[round((a - b) * self.step / v) for a, b in zip(old_lo, new_lo)] for v in self.voxels]
         self._set_box((new_lo, new_hi))
-        new = self.layout.init_features(self.cfg.feature_std, dtype=old.dtype, device=old.device)
+        new = self._fresh_features((new_lo, new_hi)).to(device=old.device, dtype=old.dtype)
         for level, sh in enumerate(shift):
             for p, (a, b) in enumerate(ops.PLANE_AXES):
                 src = old_layout.plane(old, level, p)

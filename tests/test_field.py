@@ -90,6 +90,19 @@ def test_grow_keeps_the_map_at_the_same_world_points(joint):
     assert f.contains(y).all() and f.sdf(y).item() != 1.0
 
 
+def test_grow_leaves_the_default_generator_alone_and_is_reproducible():
+    # A CUDA-graph capture in the tracking thread owns the default CUDA generator; a draw from
+    # it in the mapping thread's grow() failed the run ("Offset increment outside graph capture").
+    lo, hi = torch.tensor([-1.3, -0.3, 0.1]), torch.tensor([0.7, 1.4, 2.1])
+    a, b = _field(), _field()
+    b.features.data.copy_(a.features.data)
+    state = torch.get_rng_state()
+    assert a.grow(lo, hi) is True
+    assert torch.equal(torch.get_rng_state(), state)
+    torch.rand(7)                                          # the default generator moves on; grow does not follow
+    assert b.grow(lo, hi) is True and torch.equal(a.features, b.features)
+
+
 def test_grow_inside_the_box_is_a_no_op():
     f = _field()
     feats = f.features

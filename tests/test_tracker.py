@@ -9,7 +9,7 @@ import torch
 from plgslam import tracker as T
 from plgslam.config import FieldConfig, LossConfig, RenderConfig, TrackingConfig
 from plgslam.field import TriplaneField
-from plgslam.render import sample_depths
+from plgslam.render import rays_world, render_samples, sample_depths
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 
@@ -44,7 +44,9 @@ def _problem(device, seed, pixels=256, iters=4, backend="auto"):
     """A random field and one frame's tracking inputs: rays from a camera at the origin."""
     g = torch.Generator().manual_seed(seed)
     cfg = FieldConfig(channels=8, geo_voxels=(0.24, 0.12), app_voxels=(0.24, 0.12))
-    field = TriplaneField([-1.0, -1.0, 0.0], [1.0, 1.0, 2.0], cfg, backend=backend, generator=g).to(device)
+    with torch.random.fork_rng(devices=[]):                 # the decoders' init draws from the global RNG
+        torch.manual_seed(seed)
+        field = TriplaneField([-1.0, -1.0, 0.0], [1.0, 1.0, 2.0], cfg, backend=backend, generator=g).to(device)
     tcfg = TrackingConfig(iters=iters, pixels=pixels, cuda_graph=True)
     rcfg = RenderConfig(n_stratified=16, n_surface=4)
     tracker = T.Tracker(tcfg, LossConfig(), rcfg, 0.06, torch.eye(3), seed=seed)
@@ -57,13 +59,20 @@ def _problem(device, seed, pixels=256, iters=4, backend="auto"):
     return tracker, field, (T_init, dirs, obs_c, obs_d, z)
 
 
-def test_optimise_lowers_the_loss():
-    tracker, field, inputs = _problem("cpu", 0)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_optimise_lowers_the_loss(seed):
+    tracker, field, (T_init, dirs, _, _, z) = _problem("cpu", seed)
     field.requires_grad_(False)
+    with torch.no_grad():                                    # a varied map, observed from the identity pose
+        field.features.normal_(0, 0.5, generator=torch.Generator().manual_seed(seed))
+        seen = render_samples(field, *rays_world(torch.eye(4), dirs), z[0])
+    inputs = (T_init, dirs, seen["color"], seen["depth"], z[:1].expand(8, -1, -1))
+    tracker.cfg = TrackingConfig(iters=8, pixels=tracker.cfg.pixels)
     best_loss, best_delta = tracker.optimise(field, *inputs)
     tracker.cfg = TrackingConfig(iters=1, pixels=tracker.cfg.pixels)
     start_loss, zero = tracker.optimise(field, *inputs)       # one iteration: the loss at the prediction
-    assert float(zero.abs().max()) == 0.0 and best_delta.shape == (6,)
+    assert float(zero.abs().max()) == 0.0 and bool(best_delta.abs().max() > 0)
+    # measured over 12 (global seed, seed) pairs: best / start between 0.964 and 0.997
     assert float(best_loss) < float(start_loss)
 
 

@@ -92,12 +92,24 @@ class TriplaneField(nn.Module):
         idx = idx[ok]
         self.seen[idx[:, 0], idx[:, 1], idx[:, 2]] = True
 
+    def _seen_dilated(self) -> torch.Tensor:
+        """(nx, ny, nz) float: 1 in cells that hold an observed surface or touch one."""
+        return torch.nn.functional.max_pool3d(self.seen[None, None].float(), 3, 1, 1)[0, 0]
+
     @torch.no_grad()
     def is_seen(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) bool: points in a cell (or a neighbour of a cell) that holds an observed surface."""
-        grid = torch.nn.functional.max_pool3d(self.seen[None, None].float(), 3, 1, 1)[0, 0] > 0
         idx, ok = self._seen_index(x)
-        return ok & grid[idx[:, 0], idx[:, 1], idx[:, 2]]
+        return ok & (self._seen_dilated()[idx[:, 0], idx[:, 1], idx[:, 2]] > 0)
+
+    @torch.no_grad()
+    def seen_weight(self, x: torch.Tensor) -> torch.Tensor:
+        """(M,) in [0, 1]: :meth:`is_seen`'s cells interpolated trilinearly between cell centres
+        (continuous in x; 0 outside the box)."""
+        u = (2 * (x - self.lo.to(x.dtype)) / (self.hi - self.lo).to(x.dtype) - 1).flip(-1)  # grid_sample's (z, y, x)
+        grid = self._seen_dilated().to(x.dtype)[None, None]
+        return torch.nn.functional.grid_sample(grid, u.view(1, -1, 1, 1, 3), mode="bilinear",
+                                               padding_mode="zeros", align_corners=False).view(-1)
 
     def _set_box(self, cells):
         self.cells = (list(cells[0]), list(cells[1]))

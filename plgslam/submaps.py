@@ -29,12 +29,15 @@ class Submap:
 class FusedField(torch.nn.Module):
     """Several submaps seen as one field: at each point the SDF and colour of every submap
     whose box contains it, blended with weights 1 / |x - centre|^p (PLGSLAM's IDW fusion).
-    Exposes the interface of :class:`TriplaneField` that rendering and meshing use."""
+    A submap that has not observed the surface near a point (its seen grid, interpolated) gets
+    ``unseen`` times its weight there: its features are untrained, so where another submap has
+    seen the point the blend is that submap's. Exposes the interface of :class:`TriplaneField`
+    that rendering and meshing use."""
 
     def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0,
-                 taper: float = 0.25):
+                 taper: float = 0.25, unseen: float = 1e-3):
         super().__init__()
-        self.taper = taper
+        self.taper, self.unseen = taper, unseen
         self.fields = torch.nn.ModuleList(fields)
         self.register_buffer("centres", torch.stack([c.float() for c in centres]))
         self.power = power
@@ -50,11 +53,13 @@ class FusedField(torch.nn.Module):
 
     def _weights(self, x):
         """(N, S) normalised weights: 1/d^p, tapered linearly to 0 over the last ``taper`` metres
-        inside each box so that the blend has no seam at a box face."""
+        inside each box so that the blend has no seam at a box face, times ``unseen`` + (seen
+        weight) so that submaps which observed the point dominate. Continuous in x."""
         d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
         to_face = torch.stack([torch.minimum(x - f.lo, f.hi - x).min(-1).values for f in self.fields], -1)
         taper = (to_face / self.taper).clamp(0, 1)
-        w = torch.where(to_face >= 0, d.pow(-self.power) * taper, torch.zeros_like(d))
+        seen = torch.stack([f.seen_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
+        w = torch.where(to_face >= 0, d.pow(-self.power) * taper * (self.unseen + seen), torch.zeros_like(d))
         total = w.sum(-1, keepdim=True)
         return w / total.clamp_min(1e-12), total[:, 0] > 0
 

@@ -157,6 +157,42 @@ def test_idw_weights_normalised():
     torch.testing.assert_close(s, wo[:, 0] * sa + wo[:, 1] * sb)
 
 
+def test_fusion_follows_the_submap_that_saw_the_point():
+    a, b, f = _two_fields()
+    ov = _line(0.65, 0.85, 5)                                 # inside both boxes, half a seen cell from the faces
+    da, db = ov.norm(dim=-1), (ov - torch.tensor([1.5, 0.0, 0.0])).norm(dim=-1)
+    ta = (torch.minimum(ov - a.lo, a.hi - ov).min(-1).values / f.taper).clamp(0, 1)
+    tb = (torch.minimum(ov - b.lo, b.hi - ov).min(-1).values / f.taper).clamp(0, 1)
+    ua, ub = ta / da ** 2, tb / db ** 2                       # the plain IDW weights
+    a.mark_seen(ov)                                           # only a observed this surface
+    w, _ = f._weights(ov)
+    torch.testing.assert_close(w.sum(-1), torch.ones(5))
+    unseen = f.unseen * ub                                    # b keeps 1e-3 of its IDW weight
+    torch.testing.assert_close(w[:, 1], unseen / ((1 + f.unseen) * ua + unseen))
+    assert (w[:, 1] < 1e-2).all()
+    with torch.no_grad():
+        s, sa, sb = f.sdf(ov), a.sdf(ov), b.sdf(ov)
+    assert ((s - sa).abs() <= 1e-2 * (sb - sa).abs() + 1e-7).all()
+    b.mark_seen(ov)                                           # both saw it: plain IDW again
+    wo, _ = f._weights(ov)
+    torch.testing.assert_close(wo[:, 0], ua / (ua + ub))
+
+
+def test_seen_weight_is_one_near_seen_surface_zero_far_and_continuous():
+    a, _, _ = _two_fields()
+    p = torch.tensor([[0.05, 0.05, 0.05]])
+    a.mark_seen(p)
+    cell = a.seen_cell
+    centre = a.lo + (torch.floor((p - a.lo) / cell) + 0.5) * cell
+    assert float(a.seen_weight(centre)) == pytest.approx(1.0)
+    assert float(a.seen_weight(centre + torch.tensor([3 * cell, 0, 0]))) == 0.0
+    assert float(a.seen_weight(torch.tensor([[5.0, 0.0, 0.0]]))) == 0.0      # outside the box
+    x = centre + torch.linspace(0, 3 * cell, 301)[:, None] * torch.tensor([1.0, 0, 0])
+    sw = a.seen_weight(x)
+    assert (sw[1:] - sw[:-1]).abs().max() < 0.02 and bool((sw[1:] <= sw[:-1] + 1e-6).all())
+    assert torch.equal(a.is_seen(centre + torch.tensor([[cell, 0, 0]])), torch.tensor([True]))
+
+
 def test_fused_is_continuous_inside_the_overlap():
     _, _, f = _two_fields()
     x = _line(0.55, 0.95, 401)                                # strictly inside both boxes

@@ -3,9 +3,10 @@
     python -m benchmarks.bench_slam --data demo --frames 200 --resize 640x480 --schedule paper \
         --device cuda --out benchmarks/results/slam-cuda.json
 
-Runs the whole SLAM frame by frame (the device synchronised after each frame) and reports
-FPT mean/median with tracking, mapping and global BA apart, iterations per second, peak GPU
-memory and process memory at 25/50/100 % of the run, and ATE. Then it times single
+Loads the frames first, then runs the whole SLAM frame by frame (the device synchronised
+after each frame) and reports FPT mean/median with tracking, mapping and global BA apart,
+iterations per second, peak GPU memory and process memory (the loaded frames included,
+``preloaded_frames_mb``) at 25/50/100 % of the run, and ATE. Then it times single
 optimisation steps on the final map: one tracking step (rays x samples as the schedule) and
 one mapping step, each as the difference of a long and a short call of the real code path
 divided by the extra iterations (CUDA events on a GPU). ``--schedule`` picks the paper's
@@ -55,16 +56,19 @@ def open_data(name: str, frames: int, resize: tuple[int, int] | None):
 
 
 def run_sequence(slam, data, frames: int) -> dict:
-    """Run ``frames`` frames; per-frame seconds (total, track, map, global BA) and memory marks."""
+    """Run ``frames`` frames; per-frame seconds (total, track, map, global BA) and memory marks.
+    The frames are loaded (or rendered) before the clock starts: in threaded mode the mapping
+    thread would otherwise work while the next frame loads, outside the timed window."""
     dev = slam.device
     n = min(frames, len(data))
+    loaded = [data[i] for i in range(n)]
+    preloaded_mb = sum(f.rgb.nbytes + f.depth.nbytes for f in loaded) / 2**20
     marks = {round(n * q) - 1: q for q in (0.25, 0.5, 1.0)}
     per_frame = {k: [] for k in ("total", "track", "map", "global_ba")}
     memory = []
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
-    for i in range(n):
-        fr = data[i]
+    for i, fr in enumerate(loaded):
         before = dict(slam.timings)
         H._sync(dev)
         t0 = time.perf_counter()
@@ -81,7 +85,8 @@ def run_sequence(slam, data, frames: int) -> dict:
     t0 = time.perf_counter()
     slam.flush()                          # threaded mode: the frames still queued for mapping
     H._sync(dev)
-    return {"frames": n, "per_frame_s": per_frame, "memory": memory, "flush_s": time.perf_counter() - t0}
+    return {"frames": n, "per_frame_s": per_frame, "memory": memory, "flush_s": time.perf_counter() - t0,
+            "preloaded_mb": preloaded_mb}
 
 
 def summarise(seq: dict, skip: int) -> dict:
@@ -229,7 +234,7 @@ def main(argv=None) -> int:
         "schema": "plgslam-bench-slam/1", "machine": H.machine(slam.device), "data": args.data, "resolution": f"{data.intrinsics.width}x{data.intrinsics.height}",
         "schedule": args.schedule, "overrides": overrides, "backend": args.backend, "device": str(slam.device),
         "mode": slam.mode, "frames": n, "wall_s": wall, "fpt": summarise(seq, args.skip), "iterations": iters, "steps": steps,
-        "memory": seq["memory"], "syncs_per_frame": syncs, "ate_rmse_cm": err,
+        "memory": seq["memory"], "preloaded_frames_mb": seq["preloaded_mb"], "syncs_per_frame": syncs, "ate_rmse_cm": err,
         "tracking_failures": len(slam.failures), "submaps": len(slam.submaps), "tracking_graphs": graphs,
         "per_frame_s": seq["per_frame_s"],
     }

@@ -161,6 +161,7 @@ def profile(slam, data, start: int, frames: int, rows: int = 40) -> str:
         for i in range(start, min(start + frames, len(data))):
             fr = data[i]
             slam.track(fr.rgb, fr.depth, fr.timestamp)
+        slam.flush()                      # threaded mode: their mapping too, and no job left at exit
         H._sync(slam.device)
     key = "self_cuda_time_total" if slam.device.type == "cuda" else "self_cpu_time_total"
     return p.key_averages().table(sort_by=key, row_limit=rows)

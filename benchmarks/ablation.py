@@ -1,7 +1,9 @@
 """The paper's ablation (joint encoding, progressive submaps, local-to-global BA) on the
-synthetic multi-room scene: one SLAM run per setting, side by side, then a table.
+synthetic multi-room scene or a dataset folder: one SLAM run per setting, then a table.
 
     python -m benchmarks.ablation --frames 150 --out benchmarks/results/ablation.json [--parallel]
+    python -m benchmarks.ablation --data ../shared/data/tum_fr3_teddy --resize 0.5 \
+        --out benchmarks/results/ablation-cpu-teddy320.json
 """
 from __future__ import annotations
 
@@ -21,9 +23,12 @@ SETTINGS = {
 }
 
 
-def command(name: str, frames: int, out: pathlib.Path, extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", "plgslam.cli", "run", "demo", "--out", str(out / name), "--quiet",
-            "--demo-frames", str(frames), "--set", *SETTINGS[name], *extra]
+def command(name: str, frames: int, out: pathlib.Path, extra: list[str], data: str = "demo",
+            resize: float | None = None) -> list[str]:
+    length = ["--demo-frames", str(frames)] if data == "demo" else ["--frames", str(frames)]
+    scale = [] if resize is None else ["--resize", str(resize)]
+    return [sys.executable, "-m", "plgslam.cli", "run", data, "--out", str(out / name), "--quiet",
+            *length, *scale, "--set", *SETTINGS[name], *extra]
 
 
 def table(results: dict) -> str:
@@ -42,7 +47,9 @@ def table(results: dict) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=150)
+    p.add_argument("--data", default="demo", help="'demo' (the synthetic scene) or a dataset folder")
+    p.add_argument("--frames", type=int, default=150, help="frames to run (the demo is rendered this long)")
+    p.add_argument("--resize", type=float, help="scale the images (and intrinsics), e.g. 0.5")
     p.add_argument("--out", default="benchmarks/results/ablation.json")
     p.add_argument("--runs", default="runs/ablation", help="folder for the run folders")
     p.add_argument("--parallel", action="store_true", help="start all settings at once (one GPU is enough)")
@@ -53,7 +60,8 @@ def main(argv=None) -> int:
     t0 = time.time()
     procs = {}
     for name in args.only:
-        procs[name] = subprocess.Popen(command(name, args.frames, runs, args.set), stderr=subprocess.PIPE, text=True)
+        cmd = command(name, args.frames, runs, args.set, args.data, args.resize)
+        procs[name] = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
         if not args.parallel:
             procs[name].wait()
     results = {}
@@ -64,7 +72,8 @@ def main(argv=None) -> int:
             else {"error": (err or "").strip().splitlines()[-1:] and err.strip().splitlines()[-1] or "failed"}
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"frames": args.frames, "wall_s": time.time() - t0, "results": results}, indent=2))
+    out.write_text(json.dumps({"data": args.data, "frames": args.frames, "resize": args.resize, "overrides": args.set,
+                               "wall_s": time.time() - t0, "results": results}, indent=2))
     print(table(results))
     return 0
 

@@ -4,9 +4,10 @@
 #   slam      bench_slam at the paper's schedule, 640x480 demo and teddy, with a profile
 #   kernels   the kernel microbenchmarks, full (torch-compile rows) and direct
 #   graphs    the tracker's CUDA-graph tests
-#   bench N.. bench_slam (paper schedule) runs by name: demo640-graph, demo640-torch (torch
-#             backend), demo640-eager (no CUDA graph), teddy-graph (teddy staged in
-#             /root/stage/slam by `remote.sh stage p3 slam`)
+#   bench N.. bench_slam (paper schedule) runs by name, NAME@SEED for another seed: demo640-graph,
+#             demo640-torch (torch backend), demo640-eager (no CUDA graph), teddy-graph,
+#             teddy-eager, teddy-torch, teddy-queue2 (graph, mapping_queue=2); teddy is staged
+#             in /root/stage/slam by `remote.sh stage p3 slam`
 #   long      the 1500-frame tour, all four rows side by side, resumable: repeat while warm
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
@@ -20,16 +21,20 @@ case "${1:-}" in
            tail -40 "$OUT/kernels.log" ;;
   graphs)  python -m pytest -q -p no:cacheprovider -rs tests/test_tracker.py > "$OUT/graphs-tests.log" 2>&1
            tail -4 "$OUT/graphs-tests.log" ;;
-  bench)   for name in "${@:2}"; do   # bench_slam at the paper's schedule; FRAMES frames (default 30)
+  bench)   for spec in "${@:2}"; do   # bench_slam at the paper's schedule; FRAMES frames (default 30)
+             name=${spec%@*}; seed=0; [[ "$spec" == *@* ]] && seed=${spec#*@}   # NAME@SEED: another seed
              case "$name" in
                demo640-graph) args=(--data demo --resize 640x480 --profile 3 --set tracking.cuda_graph=true) ;;
                demo640-torch) args=(--data demo --resize 640x480 --backend torch --set tracking.cuda_graph=true) ;;
                demo640-eager) args=(--data demo --resize 640x480 --set tracking.cuda_graph=false) ;;
                teddy-graph)   args=(--data /root/stage/slam/tum_fr3_teddy --set tracking.cuda_graph=true) ;;
+               teddy-eager)   args=(--data /root/stage/slam/tum_fr3_teddy --set tracking.cuda_graph=false) ;;
+               teddy-torch)   args=(--data /root/stage/slam/tum_fr3_teddy --backend torch --set tracking.cuda_graph=false) ;;
+               teddy-queue2)  args=(--data /root/stage/slam/tum_fr3_teddy --set tracking.cuda_graph=true mapping_queue=2) ;;
                *) echo "unknown bench $name" >&2; continue ;;
              esac
-             python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$name.json" \
-               "${args[@]}" > "$OUT/slam-$name.log" 2>&1; tail -3 "$OUT/slam-$name.log"
+             python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$name-s$seed.json" \
+               "${args[@]}" "seed=$seed" > "$OUT/slam-$name-s$seed.log" 2>&1; tail -3 "$OUT/slam-$name-s$seed.log"
            done ;;
   long)    python -m benchmarks.long_sequence --device cuda --frames 1500 --size 160x120 --parallel --resume \
              --stop-after "${2:-540}" --out runs/long_sequence/results.json >> "$OUT/long.log" 2>&1

@@ -92,6 +92,11 @@ class SubmapConfig:
     init_iters: int = 60                  #: iterations that train a new submap on overlapping frames
     init_frames: int = 4                  #: keyframes (most recent, inside the new box) it trains on
     idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
+    unseen_weight: float = 1e-3           #: fusion weight factor where a submap saw no surface (1: plain IDW)
+
+    def __post_init__(self):
+        if not 0 < self.unseen_weight <= 1:
+            raise ConfigError(f"submaps.unseen_weight must be in (0, 1], got {self.unseen_weight}")
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,8 @@ class FusedField(torch.nn.Module):
     whose box contains it, blended with weights 1 / |x - centre|^p (PLGSLAM's IDW fusion).
     A submap that has not observed the surface near a point (its seen grid, interpolated) gets
     ``unseen`` times its weight there: its features are untrained, so where another submap has
-    seen the point the blend is that submap's. Exposes the interface of :class:`TriplaneField`
-    that rendering and meshing use."""
+    seen the point the blend is that submap's (``unseen=1``: plain IDW). Exposes the interface
+    of :class:`TriplaneField` that rendering and meshing use."""
 
     def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0,
                  taper: float = 0.25, unseen: float = 1e-3):
@@ -53,13 +53,14 @@ class FusedField(torch.nn.Module):
 
     def _weights(self, x):
         """(N, S) normalised weights: 1/d^p, tapered linearly to 0 over the last ``taper`` metres
-        inside each box so that the blend has no seam at a box face, times ``unseen`` + (seen
-        weight) so that submaps which observed the point dominate. Continuous in x."""
+        inside each box so that the blend has no seam at a box face, times a factor from
+        ``unseen`` (no surface seen near x) to 1 (seen). Continuous in x."""
         d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
         to_face = torch.stack([torch.minimum(x - f.lo, f.hi - x).min(-1).values for f in self.fields], -1)
         taper = (to_face / self.taper).clamp(0, 1)
         seen = torch.stack([f.seen_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
-        w = torch.where(to_face >= 0, d.pow(-self.power) * taper * (self.unseen + seen), torch.zeros_like(d))
+        trust = self.unseen + (1 - self.unseen) * seen
+        w = torch.where(to_face >= 0, d.pow(-self.power) * taper * trust, torch.zeros_like(d))
         total = w.sum(-1, keepdim=True)
         return w / total.clamp_min(1e-12), total[:, 0] > 0
 
@@ -139,7 +140,7 @@ class SubmapManager:
         for i in ids:
             self.submaps[i].field.to(self.device)
         return FusedField([self.submaps[i].field for i in ids], [self.submaps[i].centre for i in ids],
-                          self.cfg.idw_power)
+                          self.cfg.idw_power, unseen=self.cfg.unseen_weight)
 
     def release(self, keep: list[int] | None = None):
         """Move every submap except the active one (and ``keep``) back to host memory."""

@@ -150,3 +150,8 @@ def test_to_dict_is_plain():
     d = to_dict(SLAMConfig())
     assert isinstance(d["field"], dict) and isinstance(d["field"]["geo_voxels"], list)
     assert set(d) == {f.name for f in dataclasses.fields(SLAMConfig)}
+
+
+def test_unseen_weight_out_of_range_is_refused():
+    with pytest.raises(ConfigError, match="submaps.unseen_weight must be in"):
+        load_config(None, ["submaps.unseen_weight=0"])

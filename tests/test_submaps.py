@@ -168,11 +168,13 @@ def test_fusion_follows_the_submap_that_saw_the_point():
     w, _ = f._weights(ov)
     torch.testing.assert_close(w.sum(-1), torch.ones(5))
     unseen = f.unseen * ub                                    # b keeps 1e-3 of its IDW weight
-    torch.testing.assert_close(w[:, 1], unseen / ((1 + f.unseen) * ua + unseen))
+    torch.testing.assert_close(w[:, 1], unseen / (ua + unseen))
     assert (w[:, 1] < 1e-2).all()
     with torch.no_grad():
         s, sa, sb = f.sdf(ov), a.sdf(ov), b.sdf(ov)
     assert ((s - sa).abs() <= 1e-2 * (sb - sa).abs() + 1e-7).all()
+    plain = FusedField(f.fields, list(f.centres), power=2.0, unseen=1.0)
+    torch.testing.assert_close(plain._weights(ov)[0][:, 0], ua / (ua + ub))   # unseen=1: plain IDW
     b.mark_seen(ov)                                           # both saw it: plain IDW again
     wo, _ = f._weights(ov)
     torch.testing.assert_close(wo[:, 0], ua / (ua + ub))

@@ -148,6 +148,9 @@ def main(argv=None) -> int:
     import torch
 
     from benchmarks.harness import machine
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("quality: --device cuda (the default) needs a CUDA GPU; pass --device cpu", file=sys.stderr)
+        return 2
     record = {"frames": args.frames, "overrides": args.set, "machine": machine(torch.device(args.device))}
     results = {}
     for case in args.only:

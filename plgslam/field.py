@@ -174,6 +174,7 @@ class TriplaneField(nn.Module):
         seed = hash(tuple(tuple(c) for c in cells)) & 0x7FFF_FFFF
         return self.layout.init_features(self.cfg.feature_std, generator=torch.Generator().manual_seed(seed))
 
+    @torch.no_grad()
     def grow(self, lo, hi) -> bool:
         """Enlarge the box to cover [lo, hi]; old features are copied texel for texel (the
         lattices align), new texels are initialised like fresh ones. Returns True if it grew."""

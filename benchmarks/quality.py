@@ -120,7 +120,8 @@ def run_case(case: str, args) -> dict:
     metrics = evaluate_run(result, dataset, slam)
     K = dataset.intrinsics
     metrics.update(size=f"{K.width}x{K.height}", wall_s_per_frame=(t1 - t0) / n, loop_s=t1 - t0,
-                   mesh_s=t2 - t1, eval_s=time.perf_counter() - t2, mode=slam.mode, memory=meter.peaks(),
+                   mesh_s=t2 - t1, eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),
+                   memory=meter.peaks(),
                    overrides=[f"device={args.device}", *args.set], targets=check_targets(case, metrics))
     metrics.pop("events", None)
     slam.close()

@@ -68,6 +68,7 @@ def run_sequence(slam, data, frames: int) -> dict:
     memory = []
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
+    start = time.perf_counter()
     for i, fr in enumerate(loaded):
         before = dict(slam.timings)
         H._sync(dev)
@@ -86,7 +87,7 @@ def run_sequence(slam, data, frames: int) -> dict:
     slam.flush()                          # threaded mode: the frames still queued for mapping
     H._sync(dev)
     return {"frames": n, "per_frame_s": per_frame, "memory": memory, "flush_s": time.perf_counter() - t0,
-            "preloaded_mb": preloaded_mb}
+            "wall_s": time.perf_counter() - start, "preloaded_mb": preloaded_mb}
 
 
 def summarise(seq: dict, skip: int) -> dict:
@@ -219,9 +220,8 @@ def main(argv=None) -> int:
     data = open_data(args.data, args.frames + max(args.profile, 1) + 1, resize)
     overrides = SCHEDULES[args.schedule] + [f"backend={args.backend}", f"device={args.device}", *args.set]
     slam = SLAM(None, data.intrinsics, overrides=overrides)
-    t0 = time.perf_counter()
     seq = run_sequence(slam, data, args.frames)
-    wall = time.perf_counter() - t0
+    wall = seq["wall_s"]                  # the frames' loading left out
     n = seq["frames"]
     gt = np.asarray(data.gt_poses())[:n] if getattr(data, "has_gt", False) else None
     err = ate(slam.trajectory(), gt)["rmse_cm"] if gt is not None and np.isfinite(gt).all() else float("nan")

@@ -21,12 +21,12 @@ import time
 def score(slam, dataset, mesh) -> dict:
     import numpy as np
 
-    from plgslam.runner import evaluate
+    from benchmarks.slam_runs import evaluate_run
     from plgslam.slam import SLAMResult
     gt = np.asarray(dataset.gt_poses())[:len(slam.refs)]
     r = SLAMResult(np.array(slam.timestamps), slam.trajectory(), mesh, {}, list(slam.failures), gt)
-    m = evaluate(r, dataset, slam)
-    return {"ate_rmse_cm": m["ate"]["rmse_cm"], **m.get("mesh", {}), "mesh_faces": len(mesh.faces)}
+    m = evaluate_run(r, dataset, slam)
+    return {"ate_rmse_cm": m["ate"]["rmse_cm"], **m.get("mesh", {}), "mesh_faces": m["mesh_faces"]}
 
 
 def run_or_load(path: pathlib.Path, dataset, overrides: list[str]):

@@ -6,8 +6,8 @@ With ``tracking.cuda_graph`` on CUDA, the whole optimisation (every iteration's 
 gradient and Adam step) is captured once as a CUDA graph and replayed for each frame
 (:class:`TrackingGraph`): one launch instead of ~450 torch ops per iteration. The first replay
 is checked against eager execution; a failed capture or a mismatch turns graphs off with a
-warning. Experimental and off by default: its CUDA tests (tests/test_tracker.py) have not yet
-run on a GPU.
+warning. Off by default: its tests pass on an H100, but its accuracy on teddy is not yet settled
+(benchmarks/README.md).
 """
 from __future__ import annotations
 

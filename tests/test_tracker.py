@@ -93,8 +93,8 @@ def test_graph_replay_equals_eager(backend):
         eager.backend = graph.field.backend                  # the kernels the graph captured
         want = tracker.optimise(eager, *inputs)
         got = graph(field, *inputs)
-        # not yet measured on a GPU: room for the reordered sums of the backward's atomics,
-        # ten times tighter than the tracker's own first-replay check (rtol 1e-3 / 1e-2)
+        # passed on an H100 (worst case not recorded): room for the reordered sums of the backward's
+        # atomics, ten times tighter than the tracker's own first-replay check (rtol 1e-3 / 1e-2)
         assert torch.allclose(got[0], want[0], rtol=1e-4, atol=1e-6), (got[0], want[0])
         assert torch.allclose(got[1], want[1], rtol=1e-3, atol=1e-6), (got[1], want[1])
 

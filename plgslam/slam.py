@@ -129,6 +129,7 @@ class SLAM:
         self.failures: list[int] = []
         self.max_depth = 1.0
         self.timings = {"track": 0.0, "map": 0.0, "global_ba": 0.0}
+        self.phases: dict[str, list] = {}                   # mapping-side phase -> [seconds, calls]
         self.sift: dict[int, object] = {}                   # keyframe id -> SIFT features
         self.matches: dict[tuple[int, int], object] = {}   # (kf a, kf b) -> consistent matches
         self.events: list[tuple[int, str, int]] = []       # (frame, what happened, submap)
@@ -287,7 +288,8 @@ class SLAM:
             before = self._map_version()
             self._map_frame(frame)
             if frame.index % self.cfg.mapping.every == 0 or self._map_version() != before:
-                self._refresh_track_field()
+                with self._phase("refresh"):
+                    self._refresh_track_field()
 
     def _map_version(self) -> tuple:
         """Changes whenever the active field may have: training steps, submap events, growth."""
@@ -345,6 +347,21 @@ class SLAM:
             self.submaps.active = 0
         self.events.append((i, "allocated", self.submaps.active))
 
+    @contextlib.contextmanager
+    def _phase(self, name: str):
+        """Add the wall time of the block to ``self.phases[name]`` (seconds, calls). On a GPU the
+        time of queued kernels lands in the phase that waits for them (e.g. local BA's final check)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._add_phase(name, time.perf_counter() - t0)
+
+    def _add_phase(self, name: str, seconds: float) -> None:
+        acc = self.phases.setdefault(name, [0.0, 0])
+        acc[0] += seconds
+        acc[1] += 1
+
     def _update_submaps(self, depth, T, i):
         """Switch/allocate submaps (progressive mode), then grow the active map to the points
         the frame observes (a submap up to ``submaps.max_margin`` beyond its core)."""
@@ -367,8 +384,11 @@ class SLAM:
         if self.cfg.submaps.enabled:
             reach = s.half + self.cfg.submaps.max_margin
             lo, hi = torch.maximum(lo, s.centre - reach), torch.minimum(hi, s.centre + reach)
-        if s.field.grow(lo, hi):
+        t0 = time.perf_counter()
+        grew = s.field.grow(lo, hi)
+        if grew:
             s.field.to(self.device)
+        self._add_phase("grow" if grew else "grow_check", time.perf_counter() - t0)
 
     def _add_keyframe(self, i, rgb_u8, depth, T) -> int:
         kf = self.keyframes.add(i, rgb_u8, depth, T, submap=self.submaps.active)
@@ -386,23 +406,28 @@ class SLAM:
         mc, c = self.cfg.mapping, self.cfg
         kf_id = -1
         if i % mc.keyframe_every == 0 or event is not None:
-            kf_id = self._add_keyframe(i, rgb_u8, depth, T)
+            with self._phase("keyframe"):
+                kf_id = self._add_keyframe(i, rgb_u8, depth, T)
         active = self.submaps.active
         candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
         if event == "allocated":                 # train the new submap on overlapping frames first
             near = [k for k, f in enumerate(self.keyframes.frames) if k != kf_id
                     and self.submaps.submaps[active].core_contains(self.keyframes.poses[k][:3, 3], c.submaps.margin)]
-            self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
-                            max_depth, optimize_poses=False)
+            with self._phase("submap_init"):
+                self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
+                                max_depth, optimize_poses=False)
         if i % mc.every == 0 or event is not None:
-            window = self.mapper.select_window(depth, T, candidates)
+            with self._phase("window"):
+                window = self.mapper.select_window(depth, T, candidates)
             iters = mc.first_iters if i == 0 else mc.iters
-            T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, max_depth,
-                                optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches)
+            with self._phase("local_ba"):
+                T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, max_depth,
+                                    optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches)
         if kf_id >= 0:
             self.keyframes.poses[kf_id] = orthonormalize(T)
         if i % mc.every == 0 or event is not None:
-            self.field.mark_seen(backproject(depth, self.K, T, 20000, self.gen))
+            with self._phase("mark_seen"):
+                self.field.mark_seen(backproject(depth, self.K, T, 20000, self.gen))
         t2 = time.perf_counter()
         self.timings["map"] += t2 - t1
         g = c.global_ba

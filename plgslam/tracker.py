@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import time
 from dataclasses import dataclass
 
 import torch
@@ -64,6 +65,7 @@ class Tracker:
         self.graphs: dict = {}                   #: input shapes -> TrackingGraph (CUDA only)
         self.graph_error: str | None = None      #: why graphs were turned off (None: not tried or working)
         self.captures = 0                        #: CUDA graphs captured so far
+        self.capture_s = 0.0                     #: seconds spent capturing them (warm-up included)
         self.graph_checked = False               #: a replay has matched eager execution
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
@@ -143,7 +145,9 @@ class Tracker:
             static = next(iter(self.graphs.values())).field if self.graphs else None
             if len(self.graphs) >= 4:                            # a few shapes (benchmarks vary iters)
                 self.graphs.pop(next(iter(self.graphs)))
+            t0 = time.perf_counter()
             self.graphs[key] = TrackingGraph(self, field, *inputs, static_field=static)
+            self.capture_s += time.perf_counter() - t0
         return self.graphs[key]
 
     def optimise(self, field, T_init, dirs, obs_c, obs_d, z):

@@ -4,6 +4,7 @@
 #   slam      bench_slam at the paper's schedule, 640x480 demo and teddy, with a profile
 #   kernels   the kernel microbenchmarks, full (torch-compile rows) and direct
 #   graphs    the tracker's CUDA-graph tests
+#   lanes     the Warp tri-plane kernel's threads-per-point sweep (benchmarks/warp_lanes.py)
 #   bench N.. bench_slam (paper schedule) runs by name, NAME@SEED for another seed: demo640-graph,
 #             demo640-torch (torch backend), demo640-eager (no CUDA graph), teddy-graph,
 #             teddy-eager, teddy-torch, teddy-queue2 (graph, mapping_queue=2); teddy is staged
@@ -19,6 +20,8 @@ case "${1:-}" in
              --profile 3 --out "$OUT/slam-paper-demo640.json" > "$OUT/slam.log" 2>&1; head -8 "$OUT/slam.log" ;;
   kernels) python -m benchmarks --device cuda --out "$OUT/cuda.json" "${@:2}" > "$OUT/kernels.log" 2>&1
            tail -40 "$OUT/kernels.log" ;;
+  lanes)   python -m benchmarks.warp_lanes --out "$OUT/cuda-warp-lanes.json" "${@:2}" > "$OUT/lanes.log" 2>&1
+           tail -20 "$OUT/lanes.log" ;;
   graphs)  python -m pytest -q -p no:cacheprovider -rs tests/test_tracker.py > "$OUT/graphs-tests.log" 2>&1
            tail -4 "$OUT/graphs-tests.log" ;;
   bench)   for spec in "${@:2}"; do   # bench_slam at the paper's schedule; FRAMES frames (default 30)
@@ -39,5 +42,5 @@ case "${1:-}" in
   long)    python -m benchmarks.long_sequence --device cuda --frames 1500 --size 160x120 --parallel --resume \
              --stop-after "${2:-540}" --out runs/long_sequence/results.json >> "$OUT/long.log" 2>&1
            cp runs/long_sequence/results.json "$OUT/"; tail -8 "$OUT/long.log" ;;
-  *) echo "usage: session.sh tests|slam|kernels|graphs|bench NAME..|long [args]" >&2; exit 2 ;;
+  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|long [args]" >&2; exit 2 ;;
 esac

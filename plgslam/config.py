@@ -136,6 +136,7 @@ class SLAMConfig:
     device: str = "auto"                  #: auto (cuda if present) | cpu | cuda
     mode: str = "auto"                    #: auto (threaded on CUDA, else sequential) | sequential | threaded
     mapping_queue: int = 8                #: threaded mode: frames tracking may run ahead of mapping
+    tracking_stream: bool = False         #: threaded mode on CUDA: tracking on its own stream (plgslam/streams.py)
     seed: int = 0
 
     def __post_init__(self):

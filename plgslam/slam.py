@@ -29,9 +29,10 @@ from .geometry import invert, orthonormalize
 from .keyframes import KeyframeDatabase, backproject
 from .mapper import Mapper
 from .mesh import extract_mesh, seen_mask
+from .streams import Handoff, field_tensors
 from .submaps import Submap, SubmapManager
 from .threads import MappingThread
-from .tracker import Tracker, predict_pose
+from .tracker import Tracker, graph_backend, predict_pose
 
 
 @dataclass
@@ -86,6 +87,7 @@ class _Frame:
     pose: torch.Tensor | None = None       #: (4, 4) tracked T_wc
     failure: str | None = None             #: why tracking failed (the pose is then the prediction)
     starts_map: bool = False               #: the first frame: it allocated the map
+    ready: object = None                   #: threaded, tracking stream: CUDA event after its tensors
 
     def __str__(self) -> str:
         return f"frame {self.index}"
@@ -141,6 +143,9 @@ class SLAM:
         self._tail: dict[int, torch.Tensor] = {}        # threaded: poses of the two newest mapped frames
         self._kf_view: torch.Tensor | None = None       # threaded: keyframe poses (K, 4, 4) as last mapped
         self._track_field: TriplaneField | None = None  # threaded: frozen copy of the active field
+        self._handoff = Handoff(self.device, self.mode == "threaded" and config.tracking_stream)
+        self._view_ready = self._field_ready = None     # threaded: events after _kf_view/_tail, _track_field
+        self._adopted: TriplaneField | None = None      # the _track_field the tracking stream has adopted
         self.intrinsics = None
         if intrinsics is not None:
             self._setup(intrinsics)
@@ -196,27 +201,33 @@ class SLAM:
             raise RuntimeError("SLAM.track needs intrinsics: SLAM(config, intrinsics)")
         if self._mapping is not None:
             self._mapping.check()
+        if self.mode == "threaded" and len(self.submaps):
+            try:
+                with self._handoff.tracking():
+                    return self._track_threaded(self._new_frame(rgb, depth, timestamp))
+            except KeyboardInterrupt:
+                self._stop_mapping()
+                raise
+        frame = self._new_frame(rgb, depth, timestamp)
+        i = frame.index
+        t0 = time.perf_counter()
+        if len(self.submaps) == 0:
+            frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
+            self._start_map(frame.depth, frame.pose, i)
+        else:
+            self._track_pose(frame, self.field, self.trajectory_tensors(last=2))
+        self.timings["track"] += time.perf_counter() - t0
+        return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
+
+    def _new_frame(self, rgb, depth, timestamp) -> _Frame:
+        """The next frame on the device (checked); updates the running maximum depth."""
         rgb_u8, depth_t = self._check_frame(rgb, depth)
         i = self._frames_in()
         valid = depth_t[depth_t > 0]
         if valid.numel():
             self.max_depth = max(self.max_depth, float(valid.max()) * 1.1)
-        frame = _Frame(i, rgb_u8, rgb_u8.float() / 255.0, depth_t, float(i if timestamp is None else timestamp),
-                       self.max_depth)
-        if self.mode == "threaded" and len(self.submaps):
-            try:
-                return self._track_threaded(frame)
-            except KeyboardInterrupt:
-                self._stop_mapping()
-                raise
-        t0 = time.perf_counter()
-        if len(self.submaps) == 0:
-            frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
-            self._start_map(depth_t, frame.pose, i)
-        else:
-            self._track_pose(frame, self.field, self.trajectory_tensors(last=2))
-        self.timings["track"] += time.perf_counter() - t0
-        return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
+        return _Frame(i, rgb_u8, rgb_u8.float() / 255.0, depth_t, float(i if timestamp is None else timestamp),
+                      self.max_depth)
 
     def _track_pose(self, frame: _Frame, field, poses: list[torch.Tensor]) -> None:
         """Set ``frame.pose`` by tracking against ``field`` from the prediction of ``poses``
@@ -266,9 +277,16 @@ class SLAM:
         t0 = time.perf_counter()
         with self._view_lock:
             field, known = self._track_field, {**self._tail, **self._pending}
-        self._track_pose(frame, field, [known[j] for j in range(max(0, frame.index - 2), frame.index)])
+            view_ready, field_ready = self._view_ready, self._field_ready
+        poses = [known[j] for j in range(max(0, frame.index - 2), frame.index)]
+        self._handoff.adopt(poses, view_ready)
+        if field is not self._adopted:
+            self._handoff.adopt(field_tensors(field), field_ready)
+            self._adopted = field
+        self._track_pose(frame, field, poses)
         self.timings["track"] += time.perf_counter() - t0
         T = orthonormalize(frame.pose)
+        frame.ready = self._handoff.mark()
         with self._view_lock:
             self._pending[frame.index] = T
         self._mapping.put(frame)
@@ -276,6 +294,7 @@ class SLAM:
 
     def _start_mapping(self) -> None:
         """Threaded mode (mapping idle): the tracker's view of the map, then the mapping thread."""
+        self._handoff.after_default()            # what was mapped on the default stream so far
         self._refresh_track_field()
         with self._view_lock:
             self._publish_poses()
@@ -285,6 +304,7 @@ class SLAM:
     def _map_queued(self, frame: _Frame) -> None:
         """Mapping thread: map one queued frame, then refresh the tracker's field if the map changed."""
         with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+            self._handoff.adopt([frame.rgb_u8, frame.rgb, frame.depth, frame.pose], frame.ready)
             before = self._map_version()
             self._map_frame(frame)
             if frame.index % self.cfg.mapping.every == 0 or self._map_version() != before:
@@ -297,8 +317,11 @@ class SLAM:
 
     def _refresh_track_field(self) -> None:
         snap = frozen_copy(self.field)
+        if self._handoff.on and snap.backend == "auto":
+            snap.backend = graph_backend("auto")     # Taichi would sync: it launches on the legacy stream
+        ready = self._handoff.mark()
         with self._view_lock:
-            self._track_field = snap
+            self._track_field, self._field_ready = snap, ready
 
     def _publish_poses(self, mapped: int | None = None) -> None:
         """(Holding the view lock.) Frame ``mapped`` leaves the queue; the caller's thread gets
@@ -307,6 +330,7 @@ class SLAM:
         self._kf_view = self.keyframes.poses.clone()
         n = len(self.refs)
         self._tail = {j: self._kf_view[k] @ rel for j, (k, rel) in enumerate(self.refs[-2:], start=max(0, n - 2))}
+        self._view_ready = self._handoff.mark()
 
     def _stop_mapping(self) -> None:
         """End the mapping thread after the frame in hand; frames still queued are dropped, so

@@ -79,3 +79,33 @@ def test_teddy_folder(tmp_path):
     assert teddy_folder(str(tmp_path)) == tmp_path
     with pytest.raises(FileNotFoundError, match="--teddy"):
         teddy_folder(str(tmp_path / "missing"))
+
+
+def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monkeypatch):
+    """A run stopped during the evaluation (after its last frame) resumes from a checkpoint of
+    every frame: the resume evaluates and tracks no frame again."""
+    import benchmarks.long_sequence as L
+    from _common import FAST_SLAM
+    from plgslam.slam import SLAM
+
+    argv = ["--device", "cpu", "--frames", "6", "--size", "40x30", "--runs", str(tmp_path), "--resume",
+            "--set", *[o for o in FAST_SLAM if not o.startswith("device=")]]
+    args = L.build_parser().parse_args(argv)
+    calls = {"evaluate": 0, "tracked": 0}
+
+    def killed(*a, **k):
+        calls["evaluate"] += 1
+        raise KeyboardInterrupt("killed during the evaluation")
+    monkeypatch.setattr(L, "evaluate_run", killed)
+    with pytest.raises(KeyboardInterrupt):
+        L.run_setting("full", args)
+    assert (tmp_path / "full" / "checkpoint.pt").is_file()
+    assert len(SLAM.load(tmp_path / "full" / "checkpoint.pt").refs) == 6
+
+    track = SLAM.track
+    monkeypatch.setattr(SLAM, "track", lambda self, *a, **k: calls.__setitem__("tracked", calls["tracked"] + 1)
+                        or track(self, *a, **k))
+    monkeypatch.setattr(L, "evaluate_run", lambda result, dataset, slam: {"ate_rmse_cm": 0.0, "frames": len(slam.refs)})
+    row = L.run_setting("full", args)
+    assert calls == {"evaluate": 1, "tracked": 0} and row["frames"] == 6 and row["resumed_at"] == [6]
+    assert not (tmp_path / "full" / "checkpoint.pt").exists()

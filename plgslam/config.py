@@ -79,6 +79,11 @@ class MappingConfig:
     lr_pose: float = 1e-3                 #: keyframe pose updates (rotation and translation)
     optimize_poses: bool = True           #: local BA (poses with the map)
     bounds_margin: float = 1.0            #: metres added around observed points
+    grow_slack: float = 0.5               #: a growing side of the box goes this much further (m)
+
+    def __post_init__(self):
+        if self.grow_slack < 0:
+            raise ConfigError(f"mapping.grow_slack must be >= 0 metres, got {self.grow_slack}")
 
 
 @dataclass(frozen=True)

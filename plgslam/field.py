@@ -115,8 +115,7 @@ class TriplaneField(nn.Module):
         self.cells = (list(cells[0]), list(cells[1]))
         self.lo.copy_(torch.tensor(cells[0], dtype=torch.float64) * self.step)
         self.hi.copy_(torch.tensor(cells[1], dtype=torch.float64) * self.step)
-        extent = [(b - a) * self.step for a, b in zip(*cells)]
-        self.layout = ops.PlaneLayout.from_box(extent, self.voxels, self.cfg.channels)
+        self.layout = self._layout_of(cells)
 
     @property
     def beta(self) -> torch.Tensor:
@@ -174,6 +173,28 @@ class TriplaneField(nn.Module):
         seed = hash(tuple(tuple(c) for c in cells)) & 0x7FFF_FFFF
         return self.layout.init_features(self.cfg.feature_std, generator=torch.Generator().manual_seed(seed))
 
+    def _layout_of(self, cells) -> ops.PlaneLayout:
+        return ops.PlaneLayout.from_box([(b - a) * self.step for a, b in zip(*cells)], self.voxels, self.cfg.channels)
+
+    @torch.no_grad()
+    def _place(self, src: torch.Tensor, src_cells, dst: torch.Tensor) -> None:
+        """Copy per-texel rows ``src`` (T_src, C) of the box ``src_cells`` (inside the current box)
+        texel for texel into ``dst`` (T, C) of the current layout (the lattices align)."""
+        src_layout = self._layout_of(src_cells)
+        for level, v in enumerate(self.voxels):
+            sh = [round((a - b) * self.step / v) for a, b in zip(src_cells[0], self.cells[0])]
+            for p, (a, b) in enumerate(ops.PLANE_AXES):
+                part = src_layout.plane(src, level, p)
+                self.layout.plane(dst, level, p)[sh[b]: sh[b] + part.shape[0], sh[a]: sh[a] + part.shape[1]] = part
+
+    @torch.no_grad()
+    def regrid(self, old: torch.Tensor, old_cells) -> torch.Tensor:
+        """A per-texel tensor (T_old, C) of the box ``old_cells`` (before growth) in the current
+        layout (T, C): old texels where they moved, zeros on the new ones. For optimiser state."""
+        new = old.new_zeros(self.layout.num_texels, old.shape[1])
+        self._place(old, old_cells, new)
+        return new
+
     @torch.no_grad()
     def grow(self, lo, hi) -> bool:
         """Enlarge the box to cover [lo, hi]; old features are copied texel for texel (the
@@ -184,15 +205,10 @@ class TriplaneField(nn.Module):
         new_hi = [max(a, b) for a, b in zip(old_hi, want_hi)]
         if new_lo == old_lo and new_hi == old_hi:
             return False
-        old_layout, old = self.layout, self.features.data
-        shift = [[round((a - b) * self.step / v) for a, b in zip(old_lo, new_lo)] for v in self.voxels]
+        old_cells, old = self.cells, self.features.data
         self._set_box((new_lo, new_hi))
         new = self._fresh_features((new_lo, new_hi)).to(device=old.device, dtype=old.dtype)
-        for level, sh in enumerate(shift):
-            for p, (a, b) in enumerate(ops.PLANE_AXES):
-                src = old_layout.plane(old, level, p)
-                dst = self.layout.plane(new, level, p)
-                dst[sh[b]: sh[b] + src.shape[0], sh[a]: sh[a] + src.shape[1]] = src
+        self._place(old, old_cells, new)
         self.features = nn.Parameter(new)
         seen, sh = self._empty_seen(), [round((a - b) * self.step / self.seen_cell) for a, b in zip(old_lo, new_lo)]
         o = self.seen

@@ -44,15 +44,25 @@ class Mapper:
         self.recoveries = 0                  #: optimisation calls undone for a non-finite loss
 
     def _optimizer_for(self, field, scale: float = 1.0):
+        """The Adam of ``field`` at learning-rate ``scale``; after the field grew, its state
+        carries over (the features' moments regridded, zero on new texels)."""
         key = (id(field), id(field.features), scale)
-        if key not in self.optimizers:          # new field, new scale or grown planes: fresh state
-            self.optimizers = {k: v for k, v in self.optimizers.items()
-                               if k[0] != id(field) or k[1] == id(field.features)}
+        if key not in self.optimizers:          # new field, new scale or grown planes
+            grown = [k for k in self.optimizers if k[0] == id(field) and k[2] == scale]
             opt = map_optimizer(field, self.cfg)
             for g in opt.param_groups:
                 g["lr"] *= scale
-            self.optimizers[key] = opt
-        return self.optimizers[key]
+            for k in grown:
+                _carry_state(self.optimizers[k][0], self.optimizers[k][1], opt, field)
+            self.optimizers = {k: v for k, v in self.optimizers.items()
+                               if k[0] != id(field) or k[1] == id(field.features)}
+            self.optimizers[key] = (opt, field.cells)
+        return self.optimizers[key][0]
+
+    def carry_over(self, field) -> None:
+        """After ``field`` grew: its optimisers rebuilt over the new planes, their state carried."""
+        for scale in {k[2] for k in self.optimizers if k[0] == id(field) and k[1] != id(field.features)}:
+            self._optimizer_for(field, scale)
 
     def forget(self, field):
         """Drop the optimiser state of a field that is frozen."""
@@ -190,6 +200,22 @@ class Mapper:
             with torch.no_grad():
                 self.kfs.poses[ids] = apply_delta(base, delta * free)
         return ids
+
+
+@torch.no_grad()
+def _carry_state(old: torch.optim.Optimizer, old_cells, new: torch.optim.Optimizer, field) -> None:
+    """Adam state of ``old`` (the field's box was ``old_cells``) into ``new`` over the grown
+    ``field``: the same parameters keep theirs, the replaced features get it regridded."""
+    for g_old, g_new in zip(old.param_groups, new.param_groups):
+        for p_old, p_new in zip(g_old["params"], g_new["params"]):
+            st = old.state.get(p_old)
+            if not st:
+                continue
+            if p_old is p_new:
+                new.state[p_new] = st
+            elif p_new is field.features:
+                new.state[p_new] = {k: field.regrid(v, old_cells) if k.startswith("exp_avg") else v
+                                    for k, v in st.items()}
 
 
 def _ends_inside(field, o, d, depth) -> torch.Tensor:

@@ -405,14 +405,26 @@ class SLAM:
             return
         lo, hi = (b.cpu().double() for b in bounds)
         s = self.submaps.submaps[self.submaps.active]
-        if self.cfg.submaps.enabled:
-            reach = s.half + self.cfg.submaps.max_margin
-            lo, hi = torch.maximum(lo, s.centre - reach), torch.minimum(hi, s.centre + reach)
+        reach = s.half + self.cfg.submaps.max_margin
         t0 = time.perf_counter()
-        grew = s.field.grow(lo, hi)
+        grew = s.field.grow(*self._with_slack(s.field, lo, hi, reach if self.cfg.submaps.enabled else None, s.centre))
         if grew:
             s.field.to(self.device)
+            self.mapper.carry_over(s.field)
         self._add_phase("grow" if grew else "grow_check", time.perf_counter() - t0)
+
+    def _with_slack(self, field, lo, hi, reach, centre):
+        """The box to grow ``field`` to for observed bounds [lo, hi] (CPU float64): each side that
+        leaves the box goes ``mapping.grow_slack`` further, so that the box grows in few, larger
+        steps (each growth re-creates the planes and the tracker's CUDA graph); within ``reach``
+        of ``centre`` when given."""
+        step, slack = field.step, self.cfg.mapping.grow_slack
+        cur_lo = torch.tensor(field.cells[0], dtype=torch.float64) * step
+        cur_hi = torch.tensor(field.cells[1], dtype=torch.float64) * step
+        lo, hi = torch.where(lo < cur_lo, lo - slack, lo), torch.where(hi > cur_hi, hi + slack, hi)
+        if reach is not None:
+            lo, hi = torch.maximum(lo, centre - reach), torch.minimum(hi, centre + reach)
+        return lo, hi
 
     def _add_keyframe(self, i, rgb_u8, depth, T) -> int:
         kf = self.keyframes.add(i, rgb_u8, depth, T, submap=self.submaps.active)
@@ -530,7 +542,7 @@ class SLAM:
         active = self.field
         optim = []
         if active is not None:
-            optim = [(k[2], opt.state_dict()) for k, opt in self.mapper.optimizers.items()
+            optim = [(k[2], opt.state_dict()) for k, (opt, _) in self.mapper.optimizers.items()
                      if k[:2] == (id(active), id(active.features))]    # not those of planes since grown
         return {
             "version": 1, "config": to_dict(self.cfg), "intrinsics": self.intrinsics,

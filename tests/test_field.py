@@ -103,6 +103,20 @@ def test_grow_leaves_the_default_generator_alone_and_is_reproducible():
     assert b.grow(lo, hi) is True and torch.equal(a.features, b.features)
 
 
+def test_regrid_moves_per_texel_state_with_the_growth():
+    f = _field()
+    with torch.no_grad():
+        f.features.normal_(0, 0.5, generator=seeded(5))
+    old, old_cells = f.features.detach().clone(), f.cells
+    assert f.grow(torch.tensor([-1.3, -0.3, 0.1]), torch.tensor([0.7, 1.4, 2.1])) is True
+    moved = f.regrid(old, old_cells)
+    assert moved.shape == f.features.shape
+    kept = moved.abs().sum(-1) > 0                          # the rows that came from the old box
+    assert int(kept.sum()) == int((old.abs().sum(-1) > 0).sum()) and not kept.all()
+    torch.testing.assert_close(moved[kept], f.features.detach()[kept], rtol=0, atol=0)   # where grow put them
+    assert moved[~kept].abs().max() == 0                    # new texels start with zero state
+
+
 def test_grow_inside_the_box_is_a_no_op():
     f = _field()
     feats = f.features

@@ -107,6 +107,30 @@ def test_non_finite_mapping_loss_restores_the_map_and_poses(setup, monkeypatch):
     assert all(torch.isfinite(p).all() for p in field.parameters())
 
 
+def test_adam_state_carries_over_a_growth(setup):
+    field0, mapper, kfs, max_depth = setup
+    field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
+    rgb, depth = kfs.image(1)
+    mapper.run(field, rgb, depth, kfs.poses[1].clone(), 3, [0], max_depth)
+    opt = mapper._optimizer_for(field)
+    st = {k: {n: (v.clone() if torch.is_tensor(v) else v) for n, v in opt.state[p].items()}
+          for k, p in (("features", field.features), ("decoder", next(field.geo_decoder.parameters())))}
+    old_cells = field.cells
+    assert field.grow(field.lo.double() - 0.5, field.hi.double())
+    mapper.carry_over(field)
+    new = mapper._optimizer_for(field)
+    assert new is not opt and [k[1] for k in mapper.optimizers if k[0] == id(field)] == [id(field.features)]
+    got = new.state[field.features]
+    torch.testing.assert_close(got["exp_avg"], field.regrid(st["features"]["exp_avg"], old_cells), rtol=0, atol=0)
+    torch.testing.assert_close(got["exp_avg_sq"], field.regrid(st["features"]["exp_avg_sq"], old_cells), rtol=0, atol=0)
+    assert float(got["step"]) == float(st["features"]["step"]) == 3
+    dec = new.state[next(field.geo_decoder.parameters())]
+    torch.testing.assert_close(dec["exp_avg"], st["decoder"]["exp_avg"], rtol=0, atol=0)
+    mapper.run(field, rgb, depth, kfs.poses[1].clone(), 2, [0], max_depth)        # and it steps on
+    assert float(new.state[field.features]["step"]) == 5
+    assert all(torch.isfinite(p).all() for p in field.parameters())
+
+
 def test_global_keyframes_touch_at_most_max_submaps():
     cfg = load_config(None, CFG + ["global_ba.keyframes=6"])
     K = torch.tensor([[20.0, 0, 16], [0, 20, 12], [0, 0, 1]])

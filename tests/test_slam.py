@@ -4,8 +4,9 @@ import pytest
 import torch
 
 from plgslam import eval as ev
-from plgslam.config import load_config
+from plgslam.config import ConfigError, load_config
 from plgslam.datasets import SyntheticScene
+from plgslam.field import TriplaneField
 from plgslam.slam import SLAM
 
 from _common import FAST_SLAM
@@ -211,3 +212,15 @@ def test_config_sources(tmp_path, scene):
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="no CUDA"):
             SLAM(_cfg("device=cuda"))
+
+
+def test_growth_slack_extends_only_the_sides_that_grow():
+    slam = SLAM(None, overrides=["device=cpu", "mapping.grow_slack=0.5"])
+    f = TriplaneField(torch.zeros(3), torch.full((3,), 2.4), slam.cfg.field, "torch")
+    lo, hi = slam._with_slack(f, torch.tensor([0.5, -0.1, 0.2], dtype=torch.float64),
+                              torch.tensor([2.0, 2.0, 2.6], dtype=torch.float64), None, None)
+    assert lo.tolist() == [0.5, -0.6, 0.2] and hi.tolist() == [2.0, 2.0, 3.1]
+    lo, hi = slam._with_slack(f, lo, hi, 2.0, torch.full((3,), 1.2, dtype=torch.float64))   # within reach
+    assert lo.tolist() == pytest.approx([0.5, -0.8, 0.2]) and hi.tolist() == pytest.approx([2.0, 2.0, 3.2])
+    with pytest.raises(ConfigError, match="grow_slack"):
+        load_config(None, ["mapping.grow_slack=-1"])

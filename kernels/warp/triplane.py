@@ -22,9 +22,10 @@ from . import _runtime as R
 
 
 #: threads per (point, level) on CUDA, capped at C; tunable (env PLGSLAM_WARP_LANES[_BACKWARD]).
-#: Fewer backward lanes mean fewer atomics into grad_points (3 per thread). 4 was the fastest in
-#: every column of benchmarks/warp_lanes.py on an H200 (results/cuda-h200-warp-lanes.json): at
-#: 2000 x 40 the backward to the points took 0.26 ms against 1.89 ms with 32 lanes.
+#: Fewer backward lanes mean fewer atomics into grad_points (3 per thread). 4 was the fastest, or
+#: within 6 % of 8, in every column of benchmarks/warp_lanes.py on an H200
+#: (results/cuda-h200-warp-lanes.json): at 2000 x 40 the backward to the points took 0.26 ms
+#: against 1.89 ms with 32 lanes.
 CUDA_LANES = {"forward": int(os.environ.get("PLGSLAM_WARP_LANES", "4")),
               "backward": int(os.environ.get("PLGSLAM_WARP_LANES_BACKWARD", os.environ.get("PLGSLAM_WARP_LANES", "4")))}
 

@@ -59,6 +59,14 @@ def test_run_ate_bound(run12):
     assert a["max_cm"] < 8.0
 
 
+def test_mapping_phases_are_timed(run12):
+    slam, _ = run12
+    calls = {k: c for k, (_, c) in slam.phases.items()}
+    assert calls["local_ba"] == 3 and calls["keyframe"] == 3 and calls["window"] == 3   # frames 0, 4, 8
+    assert calls.get("grow", 0) + calls["grow_check"] == 11                            # every frame after the first
+    assert sum(t for t, _ in slam.phases.values()) <= slam.timings["map"]
+
+
 def test_run_mesh_not_empty(run12):
     slam, res = run12
     mesh = res.mesh

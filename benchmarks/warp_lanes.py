@@ -2,8 +2,8 @@
 
 Times the forward, the backward to the points only (tracking: the map is frozen) and the
 backward to points and features (mapping), at the tracking and mapping sizes, for each
-``lanes`` value; the Taichi kernel's times are the reference row. CUDA events, median of
-``--reps`` calls after a warm-up. Writes JSON and prints a table.
+``lanes`` value; the Taichi kernel's times are the reference row. Median of ``--reps`` calls
+after a warm-up (CUDA events, benchmarks.harness.measure). Writes JSON and prints a table.
 
     python -m benchmarks.warp_lanes --out benchmarks/results/cuda-warp-lanes.json
 """
@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import statistics
 import sys
 
 import torch
@@ -22,19 +21,9 @@ from . import harness as H
 CASES = (("tracking 2000x40", 2000, 40), ("mapping 4000x40", 4000, 40))
 
 
-def _time(fn, reps: int) -> float:
-    """Median milliseconds of ``fn()`` over ``reps`` calls (CUDA events)."""
-    fn()
-    torch.cuda.synchronize()
-    out = []
-    for _ in range(reps):
-        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        fn()
-        b.record()
-        torch.cuda.synchronize()
-        out.append(a.elapsed_time(b))
-    return statistics.median(out)
+def _time(fn, settings: H.Settings) -> float:
+    """Median milliseconds of ``fn()`` (:func:`benchmarks.harness.measure`)."""
+    return H.measure(lambda _: fn(), [None], settings)["median_ms"]
 
 
 def _calls(backend: str, pts, feats, meta, grad):
@@ -68,6 +57,7 @@ def main(argv=None) -> int:
     dev = torch.device("cuda")
     layout = H.default_layout()
     meta = layout.meta(dev)
+    settings = H.Settings(device=dev, min_reps=args.reps, max_reps=args.reps, warmup=1)
     rows = []
     for case, rays, samples in CASES:
         g = torch.Generator().manual_seed(0)
@@ -77,10 +67,10 @@ def main(argv=None) -> int:
         for lanes in [int(v) for v in args.lanes.split(",")]:
             K.CUDA_LANES.update(forward=lanes, backward=lanes)
             row = {"case": case, "impl": f"warp lanes={lanes}", "lanes": lanes}
-            row.update({k: _time(fn, args.reps) for k, fn in _calls("warp", pts, feats, meta, grad).items()})
+            row.update({k: _time(fn, settings) for k, fn in _calls("warp", pts, feats, meta, grad).items()})
             rows.append(row)
         ref = {"case": case, "impl": "taichi (autograd op)", "lanes": None}
-        ref.update({k: _time(fn, args.reps) for k, fn in _calls("taichi", pts, feats, meta, grad).items()})
+        ref.update({k: _time(fn, settings) for k, fn in _calls("taichi", pts, feats, meta, grad).items()})
         rows.append(ref)
     result = {"schema": "plgslam-warp-lanes/1", "machine": H.machine(dev), "rows": rows}
     if args.out:

@@ -9,6 +9,7 @@
 #             demo640-torch (torch backend), demo640-eager (no CUDA graph), teddy-graph,
 #             teddy-eager, teddy-torch, teddy-queue2 (graph, mapping_queue=2); teddy is staged
 #             in /root/stage/slam by `remote.sh stage p3 slam`
+#   sweep ARGS  benchmarks.budget_sweep on teddy (staged as for bench), JOBS runs side by side (default 4)
 #   long [S [T]]  the 1500-frame tour, all four rows side by side, stops cleanly after S s (default 480),
 #             killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
 #             frame takes minutes)
@@ -41,10 +42,12 @@ case "${1:-}" in
              python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$name-s$seed.json" \
                "${args[@]}" "seed=$seed" > "$OUT/slam-$name-s$seed.log" 2>&1; tail -3 "$OUT/slam-$name-s$seed.log"
            done ;;
+  sweep)   python -m benchmarks.budget_sweep --device cuda --teddy /root/stage/slam/tum_fr3_teddy --jobs "${JOBS:-4}" \
+             --out "$OUT/budget-sweep.json" "${@:2}" > "$OUT/sweep.log" 2>&1; tail -12 "$OUT/sweep.log" ;;
   long)    R=/root/runs/long_sequence   # outside the repo: kept between calls while the machine is warm
            timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames 1500 --size 160x120 --parallel \
              --resume --stop-after "${2:-480}" --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"; cp $R/*/row.json $R/*/state.json "$OUT/rows/" 2>/dev/null
            tail -8 "$OUT/long.log" ;;
-  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|long [args]" >&2; exit 2 ;;
+  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]" >&2; exit 2 ;;
 esac

@@ -17,7 +17,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 
 from benchmarks.slam_runs import write_json
 
@@ -71,7 +71,7 @@ def summary(rows: dict) -> dict:
         ok = {s: r for s, r in by_seed.items() if "ate" in r}
         rmse = [r["ate"]["rmse_cm"] for r in ok.values()]
         out[budget] = {
-            "overrides": BUDGETS[budget], "rmse_cm": {s: r["ate"]["rmse_cm"] for s, r in ok.items()},
+            "overrides": BUDGETS[budget], "rmse_cm": {s: r["ate"]["rmse_cm"] for s, r in sorted(ok.items())},
             "mean_rmse_cm": statistics.fmean(rmse) if rmse else None,
             "sd_rmse_cm": statistics.stdev(rmse) if len(rmse) > 1 else None,
             "median_cm": max((r["ate"]["median_cm"] for r in ok.values()), default=None),
@@ -100,14 +100,15 @@ def main(argv=None) -> int:
 
     from benchmarks.harness import machine
     jobs = [(b, s) for b in args.budgets for s in args.seeds]
+    record = {"case": args.case, "overrides": args.set, "jobs": args.jobs, "machine": machine(torch.device(args.device))}
+    rows: dict = {b: {} for b in args.budgets}
     with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(max(1, args.jobs)) as pool:
-        done = pool.map(lambda j: run_one(*j, args, pathlib.Path(tmp)), jobs)
-        rows: dict = {}
-        for (b, s), row in zip(jobs, done):
-            rows.setdefault(b, {})[s] = row
-    summ = summary(rows)
-    write_json(args.out, {"case": args.case, "overrides": args.set, "jobs": args.jobs,
-                          "machine": machine(torch.device(args.device)), "summary": summ, "runs": rows})
+        futures = {pool.submit(run_one, b, s, args, pathlib.Path(tmp)): (b, s) for b, s in jobs}
+        for fut in as_completed(futures):            # the JSON after every run: a killed sweep keeps its runs
+            b, s = futures[fut]
+            rows[b][s] = fut.result()
+            summ = summary(rows)
+            write_json(args.out, {**record, "summary": summ, "runs": rows})
     print(table(summ))
     return 0
 

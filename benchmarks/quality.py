@@ -101,6 +101,7 @@ def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> 
 
 def run_case(case: str, args) -> dict:
     """One SLAM run on ``case``: metrics (plgslam.runner.evaluate), times, peak memory, targets."""
+    from plgslam.runner import trajectory_error
     from plgslam.slam import SLAM
     if case == "room_ceiling":
         return observed_surface_metrics(make_dataset("synthetic_room", args))
@@ -118,6 +119,9 @@ def run_case(case: str, args) -> dict:
     result = slam.run(dataset, max_frames=n)             # every frame is done: the mesh and the result
     t2 = time.perf_counter()
     metrics = evaluate_run(result, dataset, slam)
+    a = trajectory_error(result)
+    if a is not None:                                    # per frame: where the error comes from
+        metrics["ate"]["errors_cm"] = [round(float(e), 3) for e in a["errors_cm"]]
     K = dataset.intrinsics
     metrics.update(size=f"{K.width}x{K.height}", wall_s_per_frame=(t1 - t0) / n, loop_s=t1 - t0,
                    mesh_s=t2 - t1, eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),

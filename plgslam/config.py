@@ -62,7 +62,7 @@ class TrackingConfig:
     max_step_rot: float = 0.3             #: likewise for rotation (rad)
     const_velocity: bool = True
     cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
-                                          #: (experimental: not yet run on a GPU, see tracker.py)
+                                          #: (off: threaded teddy runs with it vary, see tracker.py)
 
 
 @dataclass(frozen=True)

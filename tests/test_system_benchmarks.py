@@ -109,3 +109,16 @@ def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monk
     row = L.run_setting("full", args)
     assert calls == {"evaluate": 1, "tracked": 0} and row["frames"] == 6 and row["resumed_at"] == [6]
     assert not (tmp_path / "full" / "checkpoint.pt").exists()
+
+
+def test_budget_sweep_summary_over_seeds():
+    from benchmarks.budget_sweep import BUDGETS, summary, table as sweep_table
+    run = lambda rmse, med, mx: {"ate": {"rmse_cm": rmse, "median_cm": med, "max_cm": mx},
+                                 "wall_s_per_frame": 2.0, "tracking_failures": 1}
+    s = summary({"default": {1: run(6.0, 3.0, 18.0), 0: run(4.0, 3.5, 12.0), 2: {"error": "exit code 1"}}})
+    d = s["default"]
+    assert list(d["rmse_cm"]) == [0, 1] and d["mean_rmse_cm"] == 5.0 and abs(d["sd_rmse_cm"] - 2 ** 0.5) < 1e-12
+    assert (d["median_cm"], d["max_cm"], d["tracking_failures"]) == (3.5, 18.0, 2)
+    assert d["errors"] == {2: "exit code 1"} and d["overrides"] == BUDGETS["default"]
+    assert "| default | 4.00 / 6.00 | 5.00 (1.41) | 3.50 | 18.00 | 2.00 |" in sweep_table(s)
+    assert summary({"map2": {0: {"error": "boom"}}})["map2"]["mean_rmse_cm"] is None

@@ -10,8 +10,8 @@
 #             teddy-eager, teddy-torch, teddy-queue2 (graph, mapping_queue=2); teddy is staged
 #             in /root/stage/slam by `remote.sh stage p3 slam`
 #   sweep ARGS  benchmarks.budget_sweep on teddy (staged as for bench), JOBS runs side by side (default 4)
-#   long [S [T]]  the 1500-frame tour, all four rows side by side, stops cleanly after S s (default 480),
-#             killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
+#   long [S [T [ROW..]]]  the 1500-frame tour, the rows (default all four) side by side, stops cleanly
+#             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
 #             frame takes minutes)
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
@@ -46,7 +46,7 @@ case "${1:-}" in
              --out "$OUT/budget-sweep.json" "${@:2}" > "$OUT/sweep.log" 2>&1; tail -12 "$OUT/sweep.log" ;;
   long)    R=/root/runs/long_sequence   # outside the repo: kept between calls while the machine is warm
            timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames 1500 --size 160x120 --parallel \
-             --resume --stop-after "${2:-480}" --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
+             --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"; cp $R/*/row.json $R/*/state.json "$OUT/rows/" 2>/dev/null
            tail -8 "$OUT/long.log" ;;
   *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]" >&2; exit 2 ;;

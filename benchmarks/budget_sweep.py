@@ -25,6 +25,8 @@ from benchmarks.slam_runs import write_json
 BUDGETS = {
     "default": [],
     "track25": ["tracking.iters=25", "tracking.pixels=2000"],
+    "track40": ["tracking.iters=40"],
+    "map1": ["mapping.every=1"],
     "map2": ["mapping.every=2", "mapping.keyframe_every=2"],
     "both": ["tracking.iters=25", "tracking.pixels=2000", "mapping.every=2", "mapping.keyframe_every=2"],
     "heavy": ["tracking.iters=50", "tracking.pixels=3000", "mapping.every=1", "mapping.keyframe_every=2",

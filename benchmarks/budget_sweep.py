@@ -24,6 +24,7 @@ from benchmarks.slam_runs import write_json
 #: budget name -> config overrides (the default: tracking 10 x 1000 rays, mapping 15 x 2000 every 4th frame)
 BUDGETS = {
     "default": [],
+    "adaptive": ["tracking.max_iters=40"],
     "track25": ["tracking.iters=25", "tracking.pixels=2000"],
     "track40": ["tracking.iters=40"],
     "map1": ["mapping.every=1"],

@@ -50,6 +50,8 @@ class LossConfig:
 @dataclass(frozen=True)
 class TrackingConfig:
     iters: int = 10
+    max_iters: int = 0                    #: > iters: while a block of iters still moves the pose, go on up to
+                                          #: this many (0: off; see benchmarks/README.md, budget sweep)
     pixels: int = 1000
     lr_rot: float = 2e-3
     lr_trans: float = 2e-3
@@ -63,6 +65,11 @@ class TrackingConfig:
     const_velocity: bool = True
     cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
                                           #: (off: threaded teddy runs with it vary, see tracker.py)
+
+    def __post_init__(self):
+        if self.iters < 1 or self.max_iters < 0:
+            raise ConfigError(f"tracking.iters must be >= 1 and tracking.max_iters >= 0, "
+                              f"got {self.iters} and {self.max_iters}")
 
 
 @dataclass(frozen=True)

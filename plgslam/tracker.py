@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -67,6 +68,7 @@ class Tracker:
         self.captures = 0                        #: CUDA graphs captured so far
         self.capture_s = 0.0                     #: seconds spent capturing them (warm-up included)
         self.graph_checked = False               #: a replay has matched eager execution
+        self.blocks = 0                          #: blocks of ``iters`` iterations run so far (see max_iters)
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
@@ -94,18 +96,31 @@ class Tracker:
                 z = torch.stack([sample_depths(obs_d, self.render_cfg, seed=self.step + i, max_depth=max_depth,
                                                backend=field.backend) for i in range(cfg.iters)])   # (iters, R, K)
                 self.step += cfg.iters
-                best_loss, best_delta = self._run(field, T_init, dirs, obs_c, obs_d, z)
+                T, loss_val = T_init, float("nan")
+                for _ in range(max(1, -(-cfg.max_iters // cfg.iters))):   # blocks of cfg.iters
+                    best_loss, best_delta = self._run(field, T, dirs, obs_c, obs_d, z)
+                    self.blocks += 1
+                    loss_val, *step = torch.cat([best_loss[None], best_delta]).tolist()   # one sync a block
+                    if not math.isfinite(loss_val):
+                        return TrackResult(T_init, loss_val, True, "non-finite tracking loss")
+                    T = apply_delta(T, best_delta)
+                    if not self._still_moving(step):
+                        break
         finally:
             field.requires_grad_(True)
-        loss_val = float(best_loss)
-        if not torch.isfinite(best_loss):
-            return TrackResult(T_init, loss_val, True, "non-finite tracking loss")
-        step_t = float(best_delta[3:].norm())
-        step_r = float(best_delta[:3].norm())
+        step_r, step_t = _rotation_angle(T_init[:3, :3].T @ T[:3, :3]), float((T[:3, 3] - T_init[:3, 3]).norm())
         if step_t > cfg.max_step_trans or step_r > cfg.max_step_rot:
             return TrackResult(T_init, loss_val, True,
                                f"pose jumped {step_t:.2f} m / {step_r:.2f} rad from the prediction")
-        return TrackResult(apply_delta(T_init, best_delta), loss_val)
+        return TrackResult(T, loss_val)
+
+    def _still_moving(self, step) -> bool:
+        """Whether a block's update (6 floats: rotation, translation) went at least half as far
+        on some axis as Adam can in ``iters`` steps (about ``lr`` a step): the pose was still
+        travelling, limited by the step size, not settled at an optimum."""
+        cfg = self.cfg
+        reach = [cfg.lr_rot * cfg.iters] * 3 + [cfg.lr_trans * cfg.iters] * 3
+        return any(abs(v) >= 0.5 * r for v, r in zip(step, reach))
 
     def _run(self, field, *inputs):
         """:meth:`optimise`, replayed from a CUDA graph where possible."""
@@ -172,6 +187,11 @@ class Tracker:
             (grad,) = torch.autograd.grad(loss, delta)
             adam.step(delta, grad)
         return best_loss, best_delta
+
+
+def _rotation_angle(R: torch.Tensor) -> float:
+    """Angle (rad) of the rotation matrix ``R`` (3, 3)."""
+    return math.acos(max(-1.0, min(1.0, (float(torch.diagonal(R).sum()) - 1.0) / 2.0)))
 
 
 class _Adam:

@@ -144,3 +144,32 @@ def test_a_replay_that_disagrees_with_eager_turns_graphs_off(monkeypatch):
     assert "disagrees with eager" in tracker.graph_error and not tracker.graphs
     want, _ = tracker.optimise(field, *inputs)
     assert torch.allclose(loss, want, rtol=1e-4)               # the eager result was returned
+
+
+def test_tracking_goes_on_while_the_pose_still_moves():
+    """A frame 7.7 cm from its prediction: one block of 5 steps of at most ~4 mm cannot get there
+    (max_iters 0, the default); with max_iters the tracker runs blocks until the pose settles,
+    and ends near the true pose."""
+    import numpy as np
+    from dataclasses import replace
+
+    from plgslam import SLAM
+    from plgslam.datasets import SyntheticScene
+    scene = SyntheticScene(width=80, height=60, n_frames=4)
+    slam = SLAM(None, scene.intrinsics, overrides=["device=cpu", "mode=sequential", "mapping.first_iters=60",
+                                                   "tracking.iters=5", "tracking.lr_trans=4e-3"])
+    slam.track(scene[0].rgb, scene[0].depth)                 # maps frame 0 (the world frame)
+    gt = scene.gt_poses()
+    want = (np.linalg.inv(gt[0]) @ gt[3])[:3, 3]
+    rgb, depth = slam._check_frame(scene[3].rgb, scene[3].depth)
+    tracker, errors, blocks = slam.tracker, {}, {}
+    for max_iters in (0, 60):
+        tracker.cfg = replace(tracker.cfg, max_iters=max_iters)
+        before = tracker.blocks
+        res = tracker.track(slam.field, rgb.float() / 255, depth, torch.eye(4), slam.max_depth)
+        assert not res.failed, res.reason
+        errors[max_iters] = float(np.linalg.norm(res.pose[:3, 3].numpy() - want))
+        blocks[max_iters] = tracker.blocks - before
+    assert blocks[0] == 1 and 1 < blocks[60] < 12
+    # measured: 6.1 cm after one block, 1.4 cm after five
+    assert errors[60] < 0.4 * errors[0], errors

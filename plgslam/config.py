@@ -53,6 +53,8 @@ class TrackingConfig:
     max_iters: int = 0                    #: > iters: while a block of iters still moves the pose, go on up to
                                           #: this many (0: off; see benchmarks/README.md, budget sweep)
     pixels: int = 1000
+    warmup_frames: int = 0                #: the first N frames (a young map): warmup_iters iterations, no SDF terms
+    warmup_iters: int = 40
     lr_rot: float = 2e-3
     lr_trans: float = 2e-3
     border: int = 8                       #: pixels ignored at the image border

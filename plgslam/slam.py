@@ -17,7 +17,7 @@ import threading
 import time
 import warnings
 import weakref
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass, field as dc_field, replace
 
 import numpy as np
 import torch
@@ -232,8 +232,14 @@ class SLAM:
     def _track_pose(self, frame: _Frame, field, poses: list[torch.Tensor]) -> None:
         """Set ``frame.pose`` by tracking against ``field`` from the prediction of ``poses``
         (the newest last); a failure keeps the prediction and records why."""
-        T_init = predict_pose(poses, self.cfg.tracking.const_velocity)
-        res = self.tracker.track(field, frame.rgb, frame.depth, T_init, frame.max_depth)
+        cfg = self.cfg.tracking
+        T_init = predict_pose(poses, cfg.const_velocity)
+        if frame.index < cfg.warmup_frames:       # young map: converge further, without the SDF terms' bias
+            self.tracker.cfg = replace(cfg, iters=cfg.warmup_iters, use_sdf_losses=False)
+        try:
+            res = self.tracker.track(field, frame.rgb, frame.depth, T_init, frame.max_depth)
+        finally:
+            self.tracker.cfg = cfg
         frame.pose = res.pose
         if res.failed:
             frame.failure = res.reason

@@ -153,7 +153,7 @@ class Tracker:
     def _graph_for(self, field, inputs) -> TrackingGraph:
         """The captured graph for these input shapes (captured now if new); all graphs are
         dropped when the field's structure changes (growth, another submap size)."""
-        key = tuple((tuple(x.shape), x.dtype) for x in inputs)
+        key = (self.cfg, *((tuple(x.shape), x.dtype) for x in inputs))
         if self.graphs and not next(iter(self.graphs.values())).fits(field):
             self.graphs.clear()
         if key not in self.graphs:

@@ -232,3 +232,17 @@ def test_growth_slack_extends_only_the_sides_that_grow():
     assert lo.tolist() == pytest.approx([0.5, -0.8, 0.2]) and hi.tolist() == pytest.approx([2.0, 2.0, 3.2])
     with pytest.raises(ConfigError, match="grow_slack"):
         load_config(None, ["mapping.grow_slack=-1"])
+
+
+def test_warmup_frames_track_longer_without_the_sdf_terms(scene, monkeypatch):
+    from plgslam.tracker import Tracker
+    seen, track = [], Tracker.track
+
+    def spy(self, *args, **kwargs):
+        seen.append((self.cfg.iters, self.cfg.use_sdf_losses))
+        return track(self, *args, **kwargs)
+    monkeypatch.setattr(Tracker, "track", spy)
+    slam = SLAM(_cfg("tracking.warmup_frames=3", "tracking.warmup_iters=7"))
+    slam.run(scene, max_frames=5)
+    assert seen == [(7, False), (7, False), (5, True), (5, True)]     # frame 0 starts the map
+    assert slam.tracker.cfg == slam.cfg.tracking

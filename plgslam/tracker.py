@@ -2,6 +2,8 @@
 
 The pose is the constant-velocity prediction updated by a minimal 6-vector (rotation about
 the camera centre, translation); outlier pixels (depth error > k x median) are masked out.
+With ``tracking.max_iters`` above ``iters``, further blocks of ``iters`` iterations follow, each
+from the best pose of the last, while a block still moves the pose (:meth:`Tracker._still_moving`).
 With ``tracking.cuda_graph`` on CUDA, the whole optimisation (every iteration's render, loss,
 gradient and Adam step) is captured once as a CUDA graph and replayed for each frame
 (:class:`TrackingGraph`): one launch instead of ~450 torch ops per iteration. The first replay

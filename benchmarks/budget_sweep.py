@@ -27,6 +27,8 @@ BUDGETS = {
     "adaptive": ["tracking.max_iters=40"],
     "track25": ["tracking.iters=25", "tracking.pixels=2000"],
     "track40": ["tracking.iters=40"],
+    "track40_nosdf": ["tracking.iters=40", "tracking.use_sdf_losses=false"],
+    "track20_nosdf": ["tracking.iters=20", "tracking.use_sdf_losses=false"],
     "map1": ["mapping.every=1"],
     "map2": ["mapping.every=2", "mapping.keyframe_every=2"],
     "both": ["tracking.iters=25", "tracking.pixels=2000", "mapping.every=2", "mapping.keyframe_every=2"],

@@ -9,10 +9,10 @@ cm, rotation in degrees) and the ATE over those frames.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 import numpy as np
+import torch
 
 from benchmarks.quality import teddy_folder
 from benchmarks.slam_runs import write_json
@@ -20,9 +20,11 @@ from benchmarks.slam_runs import write_json
 
 def steps(poses: np.ndarray) -> tuple[list[float], list[float]]:
     """Per consecutive pair of T_wc (N, 4, 4): translation (cm) and rotation angle (degrees)."""
-    trans = [float(np.linalg.norm(b[:3, 3] - a[:3, 3])) * 100 for a, b in zip(poses, poses[1:])]
-    cos = [(np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2 for a, b in zip(poses, poses[1:])]
-    return trans, [math.degrees(math.acos(min(1.0, max(-1.0, c)))) for c in cos]
+    from plgslam.geometry import rotation_angle
+    P = torch.as_tensor(poses, dtype=torch.float64)
+    trans = (P[1:, :3, 3] - P[:-1, :3, 3]).norm(dim=-1) * 100
+    rot = torch.rad2deg(rotation_angle(P[:-1, :3, :3].transpose(-1, -2) @ P[1:, :3, :3]))
+    return trans.tolist(), rot.tolist()
 
 
 def main(argv=None) -> int:

@@ -118,8 +118,8 @@ def run_case(case: str, args) -> dict:
     t1 = time.perf_counter()
     result = slam.run(dataset, max_frames=n)             # every frame is done: the mesh and the result
     t2 = time.perf_counter()
-    metrics = evaluate_run(result, dataset, slam)
     a = trajectory_error(result)
+    metrics = evaluate_run(result, dataset, slam, ate=a)
     if a is not None:                                    # per frame: where the error comes from
         metrics["ate"]["errors_cm"] = [round(float(e), 3) for e in a["errors_cm"]]
     K = dataset.intrinsics

@@ -49,18 +49,19 @@ class MemoryMeter:
         return out
 
 
-def evaluate_run(result, dataset, slam) -> dict:
+def evaluate_run(result, dataset, slam, ate: dict | None = None) -> dict:
     """plgslam.runner.evaluate plus ``mesh_faces``; where the mesh metrics fail (e.g. no mesh
-    point inside the GT cameras' view) the other metrics, with the reason as ``mesh_error``."""
+    point inside the GT cameras' view) the other metrics, with the reason as ``mesh_error``.
+    ``ate``: the run's :func:`plgslam.runner.trajectory_error`, when already computed."""
     import trimesh
 
     from plgslam.runner import evaluate
     faces = len(result.mesh.faces)
     try:
-        return {**evaluate(result, dataset, slam), "mesh_faces": faces}
+        return {**evaluate(result, dataset, slam, ate=ate), "mesh_faces": faces}
     except ValueError as e:
         result.mesh = trimesh.Trimesh()
-        return {**evaluate(result, dataset, slam), "mesh_faces": faces, "mesh_error": str(e)}
+        return {**evaluate(result, dataset, slam, ate=ate), "mesh_faces": faces, "mesh_error": str(e)}
 
 
 def _cell(metrics: dict, section: str, key: str) -> str:

@@ -23,6 +23,12 @@ def so3_exp(w: torch.Tensor) -> torch.Tensor:
     return eye + a * k + b * (k @ k)
 
 
+def rotation_angle(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation -> (...) its angle (rad)."""
+    cos = (torch.diagonal(R, dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.acos(cos.clamp(-1.0, 1.0))
+
+
 def apply_delta(T: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """Pose (..., 4, 4) updated by a 6-vector [rotation (3), translation (3)]:
     R' = R exp(w), t' = t + v (rotation about the camera centre)."""

@@ -23,7 +23,7 @@ import torch
 
 from . import ops
 from .config import LossConfig, RenderConfig, TrackingConfig
-from .geometry import apply_delta, invert, orthonormalize
+from .geometry import apply_delta, invert, orthonormalize, rotation_angle
 from .losses import rendering_loss
 from .render import pixel_dirs, rays_world, render_samples, sample_depths
 
@@ -110,7 +110,8 @@ class Tracker:
                         break
         finally:
             field.requires_grad_(True)
-        step_r, step_t = _rotation_angle(T_init[:3, :3].T @ T[:3, :3]), float((T[:3, 3] - T_init[:3, 3]).norm())
+        step_r, step_t = torch.stack([rotation_angle(T_init[:3, :3].T @ T[:3, :3]),
+                                      (T[:3, 3] - T_init[:3, 3]).norm()]).tolist()
         if step_t > cfg.max_step_trans or step_r > cfg.max_step_rot:
             return TrackResult(T_init, loss_val, True,
                                f"pose jumped {step_t:.2f} m / {step_r:.2f} rad from the prediction")
@@ -189,11 +190,6 @@ class Tracker:
             (grad,) = torch.autograd.grad(loss, delta)
             adam.step(delta, grad)
         return best_loss, best_delta
-
-
-def _rotation_angle(R: torch.Tensor) -> float:
-    """Angle (rad) of the rotation matrix ``R`` (3, 3)."""
-    return math.acos(max(-1.0, min(1.0, (float(torch.diagonal(R).sum()) - 1.0) / 2.0)))
 
 
 class _Adam:

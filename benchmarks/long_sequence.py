@@ -181,6 +181,16 @@ def _start_worker(name: str, argv: list, args, start: float, side_by_side: int) 
     return subprocess.Popen(cmd, env=env)
 
 
+def _finished(row: dict) -> bool:
+    return bool(row) and not row.get("incomplete") and "error" not in row
+
+
+def _finished_rows(args) -> dict:
+    """Rows whose worker finished but whose parent was stopped before it recorded them in --out."""
+    rows = {name: read_json(pathlib.Path(args.runs) / name / "row.json") for name in args.only}
+    return {name: row for name, row in rows.items() if _finished(row)}
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
@@ -196,11 +206,11 @@ def main(argv=None) -> int:
     from benchmarks.harness import machine
     out = read_json(args.out) if args.resume else {}
     results = out.get("results", {})
+    if args.resume:
+        results.update(_finished_rows(args))
     record = {"frames": args.frames, "size": args.size, "resize": args.resize, "seed": args.seed,
               "overrides": args.set, "machine": machine(torch.device(args.device))}
-    todo = [name for name in args.only
-            if not (args.resume and results.get(name) and not results[name].get("incomplete")
-                    and "error" not in results[name])]
+    todo = [name for name in args.only if not (args.resume and _finished(results.get(name, {})))]
     start = time.perf_counter()
     for batch in ([todo] if args.parallel else [[name] for name in todo]):
         procs = {name: _start_worker(name, argv, args, start, len(batch)) for name in batch}

@@ -122,3 +122,28 @@ def test_budget_sweep_summary_over_seeds():
     assert d["errors"] == {2: "exit code 1"} and d["overrides"] == BUDGETS["default"]
     assert "| default | 4.00 / 6.00 | 5.00 (1.41) | 3.50 | 18.00 | 2.00 |" in sweep_table(s)
     assert summary({"map2": {0: {"error": "boom"}}})["map2"]["mean_rmse_cm"] is None
+
+
+def test_long_sequence_resume_keeps_a_row_finished_after_its_parent_stopped(tmp_path, monkeypatch):
+    """A worker that wrote its row after the parent was killed is not run again on --resume."""
+    import json
+
+    import benchmarks.long_sequence as L
+    for name, row in {"no_submaps": {"ate": {"rmse_cm": 0.8}}, "full": {"incomplete": True}}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "row.json").write_text(json.dumps(row))
+    started = []
+
+    class Finished:                        # a worker that finishes at once
+        def __init__(self, name):
+            started.append(name)
+            (tmp_path / name / "row.json").write_text(json.dumps({"ate": {"rmse_cm": 1.2}}))
+
+        def wait(self):
+            return 0
+    monkeypatch.setattr(L, "_start_worker", lambda name, *a: Finished(name))
+    out = tmp_path / "results.json"
+    L.main(["--device", "cpu", "--runs", str(tmp_path), "--out", str(out), "--resume", "--only", "full", "no_submaps"])
+    results = json.loads(out.read_text())["results"]
+    assert started == ["full"]
+    assert results["no_submaps"]["ate"]["rmse_cm"] == 0.8 and results["full"]["ate"]["rmse_cm"] == 1.2

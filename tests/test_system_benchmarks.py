@@ -147,3 +147,21 @@ def test_long_sequence_resume_keeps_a_row_finished_after_its_parent_stopped(tmp_
     results = json.loads(out.read_text())["results"]
     assert started == ["full"]
     assert results["no_submaps"]["ate"]["rmse_cm"] == 0.8 and results["full"]["ate"]["rmse_cm"] == 1.2
+
+
+def test_submap_drift_separates_drift_between_submaps_from_error_within_one():
+    import numpy as np
+
+    from benchmarks.submap_drift import analyse, stretches
+    events = [(0, "allocated", 0), (5, "allocated", 1), (9, "tracking failed: x", 1), (12, "reactivated", 0)]
+    assert stretches(events, 15) == [(0, 5, 0), (5, 12, 1), (12, 15, 0)]
+    gt = np.tile(np.eye(4), (15, 1, 1))
+    gt[:, 0, 3] = np.arange(15) * 0.1
+    gt[:, 1, 3] = np.sin(np.arange(15))
+    est = gt.copy()
+    est[5:12, 2, 3] += 0.05                       # submap 1's stretch shifted 5 cm as a whole
+    r = analyse(est, gt, events)
+    s = r["stretches"]
+    assert s[1]["rmse_own_alignment_cm"] < 1e-6 < 1.0 < s[1]["rmse_whole_alignment_cm"]
+    assert {m["frame"] for m in r["worst_motions"][:2]} == {5, 12}     # the jumps into and out of it
+    assert next(m for m in r["worst_motions"] if m["frame"] == 12)["frames_after_event"] == 0

@@ -1,0 +1,84 @@
+"""Issue #8: where the progressive system's trajectory error comes from, on a finished run.
+
+Splits a run's trajectory into stretches at its submap events (allocation, re-activation) and
+reports, per stretch, the ATE RMSE under the whole run's alignment and under the stretch's own
+alignment, and the largest frame-to-frame motion errors with the nearest event. If every
+stretch is good alone but poor under the whole run's alignment, the submaps disagree with each
+other (drift between submaps), not the tracker within one.
+
+    python -m benchmarks.submap_drift runs/fusion_rule/full-450-80x60.pt \\
+        runs/fusion_rule/single-450-80x60.pt --frames 450 --size 80x60 \\
+        --out benchmarks/results/submap-drift-cpu-450.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+
+def stretches(events: list, n: int) -> list[tuple[int, int, int]]:
+    """(start, end, submap) of the runs of frames between submap events, ``end`` exclusive."""
+    starts = [(f, s) for f, e, s in events if e in ("allocated", "reactivated")]
+    starts = sorted(dict(starts).items()) or [(0, 0)]
+    ends = [f for f, _ in starts[1:]] + [n]
+    return [(f, e, s) for (f, s), e in zip(starts, ends) if e > f]
+
+
+def frame_motion_errors_cm(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(N-1,) translation error of each frame-to-frame motion T_i^-1 T_i+1 (cm)."""
+    rel = lambda T: np.linalg.inv(T[:-1]) @ T[1:]
+    return np.linalg.norm(rel(est)[:, :3, 3] - rel(gt)[:, :3, 3], axis=1) * 100.0
+
+
+def analyse(est: np.ndarray, gt: np.ndarray, events: list, top: int = 8) -> dict:
+    from plgslam.eval.ate import ate
+    whole = ate(est, gt)
+    err = whole["errors_cm"]
+    rows = []
+    for a, b, s in stretches(events, len(est)):
+        own = ate(est[a:b], gt[a:b])["rmse_cm"] if b - a > 2 else float("nan")
+        rows.append({"frames": [a, b], "submap": s, "rmse_whole_alignment_cm": float(np.sqrt(np.mean(err[a:b] ** 2))),
+                     "rmse_own_alignment_cm": own})
+    motion = frame_motion_errors_cm(est, gt)
+    event_frames = np.array([f for f, _, _ in events])
+    worst = np.argsort(motion)[::-1][:top] + 1                 # the frame that ends the motion
+    return {"ate_rmse_cm": whole["rmse_cm"], "stretches": rows, "motion_error_mean_cm": float(motion.mean()),
+            "worst_motions": [{"frame": int(f), "error_cm": float(motion[f - 1]),
+                               "frames_after_event": int(f - event_frames[event_frames <= f].max())} for f in worst]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+", help="SLAM checkpoints of runs on the synthetic tour")
+    p.add_argument("--frames", type=int, default=450)
+    p.add_argument("--size", default="80x60", help="the runs' image size WxH")
+    p.add_argument("--out", help="JSON with the figures")
+    args = p.parse_args(argv)
+    from plgslam.datasets import SyntheticScene
+    from plgslam.slam import SLAM
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    gt = np.asarray(SyntheticScene(seed=0, width=w, height=h, n_frames=args.frames).gt_poses())
+    out = {}
+    for path in args.checkpoints:
+        slam = SLAM.load(path, ["device=cpu"])
+        est = slam.trajectory()
+        r = out[pathlib.Path(path).stem] = analyse(est, gt[:len(est)], slam.events)
+        print(f"{pathlib.Path(path).stem}: ATE RMSE {r['ate_rmse_cm']:.2f} cm, frame-to-frame motion error "
+              f"{r['motion_error_mean_cm']:.2f} cm on average")
+        print("| frames | submap | RMSE, whole run's alignment [cm] | RMSE, own alignment [cm] |\n| --- | ---: | ---: | ---: |")
+        for s in r["stretches"]:
+            print(f"| {s['frames'][0]}-{s['frames'][1] - 1} | {s['submap']} | {s['rmse_whole_alignment_cm']:.2f} "
+                  f"| {s['rmse_own_alignment_cm']:.2f} |")
+        print("worst motions (frame: cm, frames after the last event): "
+              + ", ".join(f"{m['frame']}: {m['error_cm']:.2f} ({m['frames_after_event']})" for m in r["worst_motions"]))
+    if args.out:
+        pathlib.Path(args.out).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

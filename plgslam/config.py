@@ -128,6 +128,7 @@ class GlobalBAConfig:
     warp_depth: float = 0.5               #: neural warping depth loss weight
     reprojection: float = 0.01            #: SIFT reprojection loss weight (pixels^2)
     sift_features: int = 500              #: SIFT keypoints per keyframe
+    fused: bool = False                   #: rays render in the IDW blend of the sampled submaps, not each in its own
 
 
 @dataclass(frozen=True)

@@ -158,10 +158,12 @@ class Mapper:
         return ids
 
     def global_ba(self, fields: dict, max_depth: float, matches: dict | None = None,
-                  ids: list[int] | None = None) -> list[int]:
+                  ids: list[int] | None = None, fused=None) -> list[int]:
         """Global BA: keyframes ``ids`` (default :meth:`global_keyframes`); their poses and the
         submaps they were mapped into (``fields``: submap index -> field) optimised jointly;
-        keyframe 0 fixed. Returns the keyframe ids it refined."""
+        keyframe 0 fixed. Each keyframe's rays render in its own submap, or, with ``fused`` (a
+        :class:`~plgslam.submaps.FusedField` of ``fields``), in the blend of every submap that
+        holds the point, which ties the submaps' frames together. Returns the refined keyframe ids."""
         if len(self.kfs) < 2:
             return []
         ids = self.global_keyframes() if ids is None else ids
@@ -177,19 +179,21 @@ class Mapper:
         spans = {s: (starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)}
         slot_of = {i: j for j, i in enumerate(ids)}
         packed = pack_matches(matches, slot_of, dev) if self.ba.reprojection > 0 else None
-        opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in spans]
-        with _guarded(self, [fields[s] for s in spans], opts + [pose_opt]) as finite:
+        trained = list(fields) if fused is not None else list(spans)     # the maps the rays see
+        opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
+        with _guarded(self, [fields[s] for s in trained], opts + [pose_opt]) as finite:
             for _ in range(self.ba.iters):
                 poses = apply_delta(base, delta * free)
                 which, uv, col, dep = batch.sample(self.ba.pixels, self.dgen)
                 o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
                 loss, renders = 0, []
-                for s, (a, b) in spans.items():
+                for s, (a, b) in ({None: (0, len(dep))} if fused is not None else spans).items():
                     if b == a:
                         continue
-                    r = render_rays(fields[s], o[a:b], d[a:b], dep[a:b], self.render_cfg,
+                    f = fused if s is None else fields[s]
+                    r = render_rays(f, o[a:b], d[a:b], dep[a:b], self.render_cfg,
                                     seed=20_000_033 + self.step, max_depth=max_depth)
-                    l, _ = rendering_loss(r, col[a:b], dep[a:b], _ends_inside(fields[s], o[a:b], d[a:b], dep[a:b]),
+                    l, _ = rendering_loss(r, col[a:b], dep[a:b], _ends_inside(f, o[a:b], d[a:b], dep[a:b]),
                                           self.loss_cfg, self.truncation)
                     loss = loss + l * ((b - a) / len(dep))
                     renders.append(r)

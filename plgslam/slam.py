@@ -477,7 +477,8 @@ class SLAM:
             ids = self.mapper.global_keyframes(g.max_submaps)
             subs = {self.keyframes.frames[k].submap for k in ids}      # only these come to the device
             fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
-            self.mapper.global_ba(fields, max_depth, self.matches, ids=ids)
+            fused = self.submaps.fused(sorted(fields)) if g.fused and len(fields) > 1 else None
+            self.mapper.global_ba(fields, max_depth, self.matches, ids=ids, fused=fused)
             for s in subs:
                 if s != active:
                     self.mapper.forget(fields[s])

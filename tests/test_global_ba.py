@@ -1,6 +1,8 @@
 """Global BA (issue #8): on a map trained at the exact poses of a few synthetic keyframes,
 Mapper.global_ba pulls perturbed keyframe poses back towards the ground truth and keeps
 keyframe 0 (the world anchor) fixed."""
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -88,3 +90,22 @@ def test_global_ba_lowers_perturbed_keyframe_pose_error(one_thread):
     # translation error fell to 0.29-0.50 of its start and the rotation error to 0.11-0.26
     assert t1 < 0.7 * t0, (t0, t1)
     assert r1 < 0.5 * r0, (r0, r1)
+
+
+def test_fused_global_ba_trains_every_submap_the_rays_see(one_thread):
+    """With ``fused``, keyframes of submap 0 also train submap 1 where its box overlaps (the tie
+    between the submaps' frames); without it, a submap with no sampled keyframe is untouched."""
+    import copy
+
+    from plgslam.submaps import FusedField
+    field, mapper, kfs, gt, max_depth, matches = trained_setup(train_rounds=4)
+    kfs.poses = apply_delta(gt, perturbations(N_KF, 1))
+    other = copy.deepcopy(field)                      # submap 1: the same box, no keyframe of its own
+    centres = [(field.lo + field.hi).double() / 2, field.hi.double()]
+    for fused in (None, FusedField([field, other], centres)):
+        before = other.features.detach().clone()
+        mapper.ba = dataclasses.replace(mapper.ba, iters=5)
+        mapper.global_ba({0: field, 1: other}, max_depth, matches, fused=fused)
+        moved = float((other.features.detach() - before).abs().max())
+        assert (moved > 0) == (fused is not None), moved
+        assert torch.isfinite(kfs.poses).all()

@@ -21,18 +21,23 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 
 from benchmarks.slam_runs import write_json
 
-#: budget name -> config overrides (the default: tracking 10 x 1000 rays, mapping 15 x 2000 every 4th frame)
+#: the tracking defaults before session 7 (10 iterations with the SDF terms), base of the older budgets
+SDF10 = ["tracking.iters=10", "tracking.use_sdf_losses=true"]
+
+#: budget name -> config overrides; every budget but "default" names its tracking in full, so a
+#: budget means the same whatever the defaults are
 BUDGETS = {
-    "default": [],
-    "adaptive": ["tracking.max_iters=40"],
-    "track25": ["tracking.iters=25", "tracking.pixels=2000"],
-    "track40": ["tracking.iters=40"],
+    "default": [],                        # since session 7: tracking 40 x 1000 rays without the SDF terms
+    "sdf10": SDF10,                       # the defaults before
+    "adaptive": [*SDF10, "tracking.max_iters=40"],
+    "track25": [*SDF10, "tracking.iters=25", "tracking.pixels=2000"],
+    "track40": [*SDF10, "tracking.iters=40"],
     "track40_nosdf": ["tracking.iters=40", "tracking.use_sdf_losses=false"],
     "track20_nosdf": ["tracking.iters=20", "tracking.use_sdf_losses=false"],
-    "map1": ["mapping.every=1"],
-    "map2": ["mapping.every=2", "mapping.keyframe_every=2"],
-    "both": ["tracking.iters=25", "tracking.pixels=2000", "mapping.every=2", "mapping.keyframe_every=2"],
-    "heavy": ["tracking.iters=50", "tracking.pixels=3000", "mapping.every=1", "mapping.keyframe_every=2",
+    "map1": [*SDF10, "mapping.every=1"],
+    "map2": [*SDF10, "mapping.every=2", "mapping.keyframe_every=2"],
+    "both": [*SDF10, "tracking.iters=25", "tracking.pixels=2000", "mapping.every=2", "mapping.keyframe_every=2"],
+    "heavy": [*SDF10, "tracking.iters=50", "tracking.pixels=3000", "mapping.every=1", "mapping.keyframe_every=2",
               "mapping.iters=30", "mapping.pixels=4000"],
 }
 

@@ -242,7 +242,7 @@ def test_warmup_frames_track_longer_without_the_sdf_terms(scene, monkeypatch):
         seen.append((self.cfg.iters, self.cfg.use_sdf_losses))
         return track(self, *args, **kwargs)
     monkeypatch.setattr(Tracker, "track", spy)
-    slam = SLAM(_cfg("tracking.warmup_frames=3", "tracking.warmup_iters=7"))
+    slam = SLAM(_cfg("tracking.warmup_frames=3", "tracking.warmup_iters=7", "tracking.use_sdf_losses=true"))
     slam.run(scene, max_frames=5)
     assert seen == [(7, False), (7, False), (5, True), (5, True)]     # frame 0 starts the map
     assert slam.tracker.cfg == slam.cfg.tracking

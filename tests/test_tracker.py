@@ -157,7 +157,8 @@ def test_tracking_goes_on_while_the_pose_still_moves():
     from plgslam.datasets import SyntheticScene
     scene = SyntheticScene(width=80, height=60, n_frames=4)
     slam = SLAM(None, scene.intrinsics, overrides=["device=cpu", "mode=sequential", "mapping.first_iters=60",
-                                                   "tracking.iters=5", "tracking.lr_trans=4e-3"])
+                                                   "tracking.iters=5", "tracking.lr_trans=4e-3",
+                                                   "tracking.use_sdf_losses=true"])   # as measured
     slam.track(scene[0].rgb, scene[0].depth)                 # maps frame 0 (the world frame)
     gt = scene.gt_poses()
     want = (np.linalg.inv(gt[0]) @ gt[3])[:3, 3]

@@ -21,14 +21,14 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 
 from benchmarks.slam_runs import write_json
 
-#: the tracking defaults before session 7 (10 iterations with the SDF terms), base of the older budgets
+#: the tracking defaults (10 iterations with the SDF terms), spelled out: the base of most budgets
 SDF10 = ["tracking.iters=10", "tracking.use_sdf_losses=true"]
 
 #: budget name -> config overrides; every budget but "default" names its tracking in full, so a
 #: budget means the same whatever the defaults are
 BUDGETS = {
-    "default": [],                        # since session 7: tracking 40 x 1000 rays without the SDF terms
-    "sdf10": SDF10,                       # the defaults before
+    "default": [],                        # the defaults (now the same as sdf10)
+    "sdf10": SDF10,
     "adaptive": [*SDF10, "tracking.max_iters=40"],
     "track25": [*SDF10, "tracking.iters=25", "tracking.pixels=2000"],
     "track40": [*SDF10, "tracking.iters=40"],

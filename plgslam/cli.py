@@ -6,7 +6,7 @@ import sys
 
 EXAMPLES = """examples:
   plgslam run demo --out runs/demo                      # the built-in synthetic scene
-  plgslam run data/tum_fr3_teddy --out runs/teddy --resize 0.5
+  plgslam run data/tum_fr3_teddy --out runs/teddy --set tracking.iters=40 tracking.use_sdf_losses=false
   plgslam run data/replica/room0 --out runs/room0 --config my.yaml --frames 200
   plgslam eval runs/teddy
   plgslam bench --device cpu --quick

@@ -49,7 +49,7 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    iters: int = 40                       #: with use_sdf_losses off (benchmarks/README.md, session 7)
+    iters: int = 10                       #: on real depth 40 without the SDF terms tracks better (README)
     max_iters: int = 0                    #: > iters: while a block of iters still moves the pose, go on up to
                                           #: this many (0: off; see benchmarks/README.md, budget sweep)
     pixels: int = 1000
@@ -59,8 +59,8 @@ class TrackingConfig:
     lr_trans: float = 2e-3
     border: int = 8                       #: pixels ignored at the image border
     robust_k: float = 10.0                #: drop pixels whose depth error > k * median
-    use_sdf_losses: bool = False          #: True: also the SDF centre/tail and free-space terms (they bias
-                                          #: the pose on real depth: teddy 5.80 against 3.88 cm)
+    use_sdf_losses: bool = True           #: also the SDF centre/tail and free-space terms (on teddy they bias
+                                          #: the pose: 5.80 cm with them against 3.88 at 40 iterations without)
     min_valid_fraction: float = 0.05      #: fewer valid depth pixels: tracking failure
     min_known_fraction: float = 0.05      #: fewer rays ending in mapped space: tracking failure
     max_step_trans: float = 0.15          #: a larger correction of the prediction (m) is a failure

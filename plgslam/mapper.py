@@ -187,10 +187,11 @@ class Mapper:
                 which, uv, col, dep = batch.sample(self.ba.pixels, self.dgen)
                 o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
                 loss, renders = 0, []
-                for s, (a, b) in ({None: (0, len(dep))} if fused is not None else spans).items():
+                parts = ([(fused, 0, len(dep))] if fused is not None
+                         else [(fields[s], a, b) for s, (a, b) in spans.items()])      # (field, ray slice)
+                for f, a, b in parts:
                     if b == a:
                         continue
-                    f = fused if s is None else fields[s]
                     r = render_rays(f, o[a:b], d[a:b], dep[a:b], self.render_cfg,
                                     seed=20_000_033 + self.step, max_depth=max_depth)
                     l, _ = rendering_loss(r, col[a:b], dep[a:b], _ends_inside(f, o[a:b], d[a:b], dep[a:b]),

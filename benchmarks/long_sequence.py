@@ -38,6 +38,11 @@ from benchmarks.slam_runs import (
 )
 
 ROWS = ["full", "no_submaps", "no_global_ba", "no_joint_encoding"]
+#: the ablation's settings and variants of the full system tried against them
+VARIANTS = {**SETTINGS,
+            "track_fused": ["submaps.track_neighbours=1"],
+            "track_fused_gba_fused": ["submaps.track_neighbours=1", "global_ba.fused=true"],
+            "long_submap_init": ["submaps.init_iters=200", "submaps.init_frames=8"]}
 FRACTIONS = (0.25, 0.5, 1.0)
 
 
@@ -52,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resize", type=float, help="scale the rendered images (and intrinsics) by this factor")
     p.add_argument("--seed", type=int, default=0, help="the scene's seed")
     p.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
-    p.add_argument("--only", nargs="+", default=ROWS, choices=list(SETTINGS))
+    p.add_argument("--only", nargs="+", default=ROWS, choices=list(VARIANTS))
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every setting")
     p.add_argument("--out", default="benchmarks/results/long-sequence.json")
     p.add_argument("--runs", default="runs/long_sequence", help="per-setting folders (checkpoints, row JSON)")
@@ -94,7 +99,7 @@ def run_setting(name: str, args) -> dict:
     ckpt, state_path = folder / "checkpoint.pt", folder / "state.json"
     dataset = make_dataset(args)
     n, gt = len(dataset), dataset.gt_poses()
-    overrides = [f"device={args.device}", *SETTINGS[name], *args.set]
+    overrides = [f"device={args.device}", *VARIANTS[name], *args.set]
     resumed = args.resume and ckpt.is_file() and state_path.is_file()
     slam = SLAM.load(ckpt, [f"device={args.device}"]) if resumed else SLAM(overrides=overrides)
     state = read_json(state_path) if resumed else {"segments": [], "partial": {}, "wall_s": 0.0, "resumed_at": []}
@@ -176,7 +181,7 @@ def _start_worker(name: str, argv: list, args, start: float, side_by_side: int) 
     env = dict(os.environ)
     if side_by_side > 1:
         env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // side_by_side))
-    print(f"[long_sequence] {name}: {' '.join(SETTINGS[name]) or 'defaults'}", file=sys.stderr, flush=True)
+    print(f"[long_sequence] {name}: {' '.join(VARIANTS[name]) or 'defaults'}", file=sys.stderr, flush=True)
     (pathlib.Path(args.runs) / name / "row.json").unlink(missing_ok=True)
     return subprocess.Popen(cmd, env=env)
 

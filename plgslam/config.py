@@ -108,10 +108,14 @@ class SubmapConfig:
     init_frames: int = 4                  #: keyframes (most recent, inside the new box) it trains on
     idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
     unseen_weight: float = 1e-3           #: fusion weight factor where a submap saw no surface (1: plain IDW)
+    track_neighbours: int = 0             #: track through the fusion of the active submap and up to this many
+                                          #: others whose box (core + margin) holds the camera (0: active alone)
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:
             raise ConfigError(f"submaps.unseen_weight must be in (0, 1], got {self.unseen_weight}")
+        if self.track_neighbours < 0:
+            raise ConfigError(f"submaps.track_neighbours must be >= 0, got {self.track_neighbours}")
 
 
 @dataclass(frozen=True)

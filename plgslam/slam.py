@@ -142,7 +142,7 @@ class SLAM:
         self._pending: dict[int, torch.Tensor] = {}     # threaded: tracked pose of every queued frame
         self._tail: dict[int, torch.Tensor] = {}        # threaded: poses of the two newest mapped frames
         self._kf_view: torch.Tensor | None = None       # threaded: keyframe poses (K, 4, 4) as last mapped
-        self._track_field: TriplaneField | None = None  # threaded: frozen copy of the active field
+        self._track_field = None                        # threaded: frozen copy of the active field (or its fusion)
         self._handoff = Handoff(self.device, self.mode == "threaded" and config.tracking_stream)
         self._view_ready = self._field_ready = None     # threaded: events after _kf_view/_tail, _track_field
         self._adopted: TriplaneField | None = None      # the _track_field the tracking stream has adopted
@@ -215,7 +215,8 @@ class SLAM:
             frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
             self._start_map(frame.depth, frame.pose, i)
         else:
-            self._track_pose(frame, self.field, self.trajectory_tensors(last=2))
+            poses = self.trajectory_tensors(last=2)
+            self._track_pose(frame, self._tracking_field(poses[-1]), poses)
         self.timings["track"] += time.perf_counter() - t0
         return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
 
@@ -243,6 +244,12 @@ class SLAM:
         frame.pose = res.pose
         if res.failed:
             frame.failure = res.reason
+
+    def _tracking_field(self, T_wc: torch.Tensor):
+        """What a frame near the camera pose ``T_wc`` (4, 4) is tracked against: the active field,
+        or its IDW fusion with up to ``submaps.track_neighbours`` neighbouring submaps."""
+        n = self.cfg.submaps.track_neighbours if self.cfg.submaps.enabled else 0
+        return self.submaps.tracking_field(T_wc[:3, 3], n) if n > 0 else self.field
 
     def _map_frame(self, frame: _Frame) -> torch.Tensor:
         """The mapping side of one tracked frame: failure record, submap update, keyframe and
@@ -322,9 +329,11 @@ class SLAM:
         return self.mapper.step, len(self.events), tuple(self.field.features.shape)
 
     def _refresh_track_field(self) -> None:
-        snap = frozen_copy(self.field)
-        if self._handoff.on and snap.backend == "auto":
-            snap.backend = graph_backend("auto")     # Taichi would sync: it launches on the legacy stream
+        snap = frozen_copy(self._tracking_field(self.trajectory_tensors(last=1)[-1]))
+        if self._handoff.on and snap.backend == "auto":      # Taichi would sync: it launches on the legacy stream
+            for m in snap.modules():
+                if hasattr(m, "backend"):
+                    m.backend = graph_backend("auto")
         ready = self._handoff.mark()
         with self._view_lock:
             self._track_field, self._field_ready = snap, ready

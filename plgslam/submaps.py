@@ -79,6 +79,11 @@ class FusedField(torch.nn.Module):
     def contains(self, x):
         return torch.stack([f.contains(x) for f in self.fields], -1).any(-1)
 
+    @torch.no_grad()
+    def is_seen(self, x):
+        """(M,) bool: points that some submap has seen (see :meth:`TriplaneField.is_seen`)."""
+        return torch.stack([f.is_seen(x) for f in self.fields], -1).any(-1)
+
 
 class SubmapManager:
     """The list of submaps, which one is active, and the switching rule."""
@@ -89,6 +94,7 @@ class SubmapManager:
         self.gen = generator
         self.submaps: list[Submap] = []
         self.active = -1
+        self.resident: set[int] = set()      #: frozen submaps kept on the device for tracking
 
     def __len__(self) -> int:
         return len(self.submaps)
@@ -142,9 +148,25 @@ class SubmapManager:
         return FusedField([self.submaps[i].field for i in ids], [self.submaps[i].centre for i in ids],
                           self.cfg.idw_power, unseen=self.cfg.unseen_weight)
 
+    def neighbours(self, position: torch.Tensor, n: int) -> list[int]:
+        """Up to ``n`` submaps other than the active one whose core, widened by the overlap
+        margin (the box they were created with), contains ``position`` (3,); nearest centre first."""
+        p = position.detach().cpu().double()
+        near = [i for i, s in enumerate(self.submaps) if i != self.active and s.core_contains(p, self.cfg.margin)]
+        return sorted(near, key=lambda i: float((self.submaps[i].centre - p).norm()))[:n]
+
+    def tracking_field(self, position: torch.Tensor, n: int):
+        """The field to track a camera at ``position`` (3,) against: the active submap's, or
+        with up to ``n`` :meth:`neighbours` the IDW fusion of the active submap (first) and
+        them. The neighbours stay on the device (:attr:`resident`) until they are out of reach."""
+        near = self.neighbours(position, n) if n > 0 else []
+        self.resident = set(near)
+        self.release()
+        return self.fused([self.active, *near]) if near else self.field
+
     def release(self, keep: list[int] | None = None):
-        """Move every submap except the active one (and ``keep``) back to host memory."""
-        keep = set(keep or ()) | {self.active}
+        """Move every submap except the active one, the resident ones (and ``keep``) back to host memory."""
+        keep = set(keep or ()) | {self.active} | self.resident
         for i, s in enumerate(self.submaps):
             if i not in keep:
                 s.field.to("cpu")

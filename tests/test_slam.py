@@ -181,6 +181,24 @@ def test_submap_switching_runs_global_ba(scene):
     assert len(res.mesh.vertices) == 0 or np.isfinite(res.mesh.vertices).all()
 
 
+@pytest.mark.parametrize("mode", ["sequential", "threaded"])
+def test_tracking_near_a_border_fuses_the_neighbouring_submap(scene, mode, monkeypatch):
+    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0",
+                     "submaps.track_neighbours=1", f"mode={mode}", "mapping_queue=1"), scene.intrinsics)
+    seen, track = [], slam.tracker.track
+
+    def recording(field, *a, **k):
+        seen.append(len(getattr(field, "fields", [field])))
+        return track(field, *a, **k)
+    monkeypatch.setattr(slam.tracker, "track", recording)
+    res = slam.run(scene, max_frames=7)
+    assert len(slam.submaps) >= 2 and np.isfinite(res.poses).all()
+    # one submap until the first switch, then the active one and one neighbour (the margin holds all)
+    assert seen[0] == 1 and 2 in seen and max(seen) == 2, seen
+    assert len(slam.submaps.resident) == 1 and slam.submaps.active not in slam.submaps.resident
+    assert ev.ate(res.poses, res.gt_poses)["rmse_cm"] < 4.0       # the bound of the single-map runs here
+
+
 def _short_run(seed, frames=5):
     slam = SLAM(_cfg(f"seed={seed}", "mapping.first_iters=10"))
     return slam.run(SyntheticScene(width=W, height=H, n_frames=frames)).poses

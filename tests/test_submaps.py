@@ -236,3 +236,48 @@ def test_manager_fused_covers_all_submaps():
     assert len(f.fields) == 2 and f.fields[0] is m.submaps[0].field
     torch.testing.assert_close(f.centres, torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))
     assert len(m.fused([1]).fields) == 1
+
+
+def test_neighbours_are_submaps_whose_widened_core_holds_the_camera_nearest_first():
+    m = _manager()                                       # cores of edge 2, margin 0.5
+    for c in ([0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]):
+        m.allocate(torch.tensor(c))
+    assert m.active == 2
+    assert m.neighbours(torch.tensor([0.0, 1.2, 0.0]), 2) == [0]          # 0.2 into submap 0's margin only
+    assert m.neighbours(torch.tensor([0.9, 1.1, 0.0]), 2) == [0, 1]       # both, 0 is nearer
+    assert m.neighbours(torch.tensor([1.1, 1.1, 0.0]), 2) == [1, 0]       # both, 1 is nearer
+    assert m.neighbours(torch.tensor([0.9, 1.1, 0.0]), 1) == [0]
+    assert m.neighbours(torch.tensor([0.0, 2.6, 0.0]), 2) == []           # beyond 0's core + margin
+
+
+def test_tracking_field_fuses_the_active_submap_first_with_its_neighbours():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    with torch.no_grad():
+        m.submaps[0].field.features.normal_(0, 0.3, generator=seeded(5))
+    m.submaps[0].field.mark_seen(torch.tensor([[0.9, 0.0, 0.0]]))
+    m.submaps[1].field.mark_seen(torch.tensor([[2.5, 0.0, 0.0]]))
+    assert m.tracking_field(torch.tensor([3.0, 0.0, 0.0]), 1) is m.field  # far from submap 0
+    assert m.resident == set()
+    f = m.tracking_field(torch.tensor([1.2, 0.0, 0.0]), 1)
+    assert isinstance(f, FusedField) and [id(x) for x in f.fields] == [id(m.field), id(m.submaps[0].field)]
+    assert m.resident == {0} and torch.equal(f.beta, m.field.beta)
+    pts = torch.tensor([[0.9, 0.0, 0.0], [2.5, 0.0, 0.0], [1.7, 0.9, 0.9]])
+    assert f.is_seen(pts).tolist() == [True, True, False]            # seen by one submap or the other
+    with torch.no_grad():                                            # where only submap 0 saw: submap 0
+        torch.testing.assert_close(f(pts[:1])[0], m.submaps[0].field(pts[:1])[0], atol=2e-3, rtol=0)
+
+
+def test_resident_neighbours_survive_release_until_out_of_reach():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    log = _record_moves(m, [])
+    m.tracking_field(torch.tensor([1.2, 0.0, 0.0]), 1)
+    log.clear()
+    m.release()
+    assert log == []                                     # neither the active nor the resident submap moves
+    log.clear()
+    m.tracking_field(torch.tensor([3.0, 0.0, 0.0]), 1)
+    assert m.resident == set() and (0, "cpu") in log

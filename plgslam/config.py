@@ -110,6 +110,8 @@ class SubmapConfig:
     unseen_weight: float = 1e-3           #: fusion weight factor where a submap saw no surface (1: plain IDW)
     track_neighbours: int = 0             #: track through the fusion of the active submap and up to this many
                                           #: others whose box (core + margin) holds the camera (0: active alone)
+    shared_window: bool = False           #: local BA may also draw other submaps' keyframes taken in the active
+                                          #: core + margin (poses fixed): the overlap frames that anchor a new submap
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:

@@ -100,17 +100,18 @@ class Mapper:
         return loss
 
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
-            optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None):
+            optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None,
+            fixed_kfs=()):
         """Local BA: optimise ``field`` and the poses of the window keyframes and of the current
-        frame (the oldest window keyframe and keyframe 0 fixed). Refined keyframe poses are
-        written back; returns the refined current pose (4, 4). A non-finite loss restores the
-        map and poses from before the call (counted in ``self.recoveries``)."""
+        frame (the oldest window keyframe, keyframe 0 and ``fixed_kfs`` fixed). Refined keyframe
+        poses are written back; returns the refined current pose (4, 4). A non-finite loss
+        restores the map and poses from before the call (counted in ``self.recoveries``)."""
         cfg = self.cfg
         optimize_poses = cfg.optimize_poses if optimize_poses is None else optimize_poses
         dev = depth.device
         opt = self._optimizer_for(field)
         n_w = len(window)
-        fixed = [j == 0 or k == 0 for j, k in enumerate(window)] + [n_w == 0]
+        fixed = [j == 0 or k == 0 or k in fixed_kfs for j, k in enumerate(window)] + [n_w == 0]
         free = ops.upload([[0.0 if f else 1.0] for f in fixed], torch.float32, dev)
         base = torch.cat([self.kfs.poses[window], T_wc.detach()[None]])
         optimize_poses = optimize_poses and not all(fixed)

@@ -461,19 +461,20 @@ class SLAM:
                 kf_id = self._add_keyframe(i, rgb_u8, depth, T)
         active = self.submaps.active
         candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
+        near = self._keyframes_in_active_box(kf_id) if event == "allocated" or c.submaps.shared_window else []
+        shared = [k for k in near if self.keyframes.frames[k].submap != active] if c.submaps.shared_window else []
         if event == "allocated":                 # train the new submap on overlapping frames first
-            near = [k for k, f in enumerate(self.keyframes.frames) if k != kf_id
-                    and self.submaps.submaps[active].core_contains(self.keyframes.poses[k][:3, 3], c.submaps.margin)]
             with self._phase("submap_init"):
                 self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
                                 max_depth, optimize_poses=False)
         if i % mc.every == 0 or event is not None:
             with self._phase("window"):
-                window = self.mapper.select_window(depth, T, candidates)
+                window = self.mapper.select_window(depth, T, sorted(candidates + shared))
             iters = mc.first_iters if i == 0 else mc.iters
             with self._phase("local_ba"):
                 T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, max_depth,
-                                    optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches)
+                                    optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches,
+                                    fixed_kfs=set(shared))
         if kf_id >= 0:
             self.keyframes.poses[kf_id] = orthonormalize(T)
         if i % mc.every == 0 or event is not None:
@@ -497,6 +498,16 @@ class SLAM:
                 T = self.keyframes.poses[kf_id].clone()
             self.timings["global_ba"] += time.perf_counter() - t2
         return T
+
+    def _keyframes_in_active_box(self, exclude: int) -> list[int]:
+        """Keyframes (of any submap, but ``exclude``) whose camera lies in the active submap's
+        core widened by ``submaps.margin``: the frames that overlap it."""
+        s = self.submaps.submaps[self.submaps.active]
+        if not len(self.keyframes) or not self.cfg.submaps.enabled:
+            return []
+        centres = self.keyframes.poses[:, :3, 3].detach().cpu().double()           # one copy, not one per keyframe
+        inside = ((centres - s.centre).abs() <= s.half + self.cfg.submaps.margin).all(-1).tolist()
+        return [k for k, ok in enumerate(inside) if ok and k != exclude]
 
     def trajectory_tensors(self, last: int | None = None) -> list[torch.Tensor]:
         """Current pose of every mapped frame (or of the ``last`` ones): its keyframe's

@@ -196,7 +196,30 @@ def test_tracking_near_a_border_fuses_the_neighbouring_submap(scene, mode, monke
     # one submap until the first switch, then the active one and one neighbour (the margin holds all)
     assert seen[0] == 1 and 2 in seen and max(seen) == 2, seen
     assert len(slam.submaps.resident) == 1 and slam.submaps.active not in slam.submaps.resident
-    assert ev.ate(res.poses, res.gt_poses)["rmse_cm"] < 4.0       # the bound of the single-map runs here
+    # measured, sequential: 1.28 cm (seeds 0 and 1: 1.28 / 1.17; without the fusion 4.06 / 1.42 cm,
+    # this config switches every two frames); the bound of the single-map runs here
+    assert ev.ate(res.poses, res.gt_poses)["rmse_cm"] < 4.0
+
+
+def test_shared_window_draws_overlap_keyframes_of_other_submaps_and_keeps_their_poses(scene, monkeypatch):
+    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0",
+                     "submaps.shared_window=true"), scene.intrinsics)
+    calls, run = [], slam.mapper.run
+
+    def recording(field, *a, fixed_kfs=(), **k):
+        window, before = a[4], slam.keyframes.poses.clone()
+        out = run(field, *a, fixed_kfs=fixed_kfs, **k)
+        calls.append((window, set(fixed_kfs), before, slam.keyframes.poses.clone(), slam.submaps.active))
+        return out
+    monkeypatch.setattr(slam.mapper, "run", recording)
+    res = slam.run(scene, max_frames=7)
+    assert len(slam.submaps) >= 2 and np.isfinite(res.poses).all()
+    mixed = [c for c in calls if set(c[0]) & c[1]]
+    assert mixed, "no local BA drew a keyframe of another submap"
+    for window, fixed, before, after, active in mixed:
+        assert all(slam.keyframes.frames[k].submap != active for k in fixed)
+        for k in fixed & set(window):
+            torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)      # held fixed
 
 
 def _short_run(seed, frames=5):

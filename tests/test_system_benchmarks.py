@@ -109,6 +109,7 @@ def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monk
     row = L.run_setting("full", args)
     assert calls == {"evaluate": 1, "tracked": 0} and row["frames"] == 6 and row["resumed_at"] == [6]
     assert not (tmp_path / "full" / "checkpoint.pt").exists()
+    assert len(SLAM.load(tmp_path / "full" / "final.pt").refs) == 6      # kept for benchmarks.submap_drift
 
 
 def test_budget_sweep_summary_over_seeds():

@@ -45,6 +45,7 @@ VARIANTS = {**SETTINGS,
             "track_fused_gba_fused": ["submaps.track_neighbours=1", "global_ba.fused=true"],
             "shared_window": ["submaps.shared_window=true"],
             "track_fused_shared_window": ["submaps.track_neighbours=1", "submaps.shared_window=true"],
+            "fused_all": ["submaps.track_neighbours=1", "global_ba.fused=true", "submaps.shared_window=true"],
             "long_submap_init": ["submaps.init_iters=200", "submaps.init_frames=8"]}
 FRACTIONS = (0.25, 0.5, 1.0)
 

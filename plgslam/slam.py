@@ -121,6 +121,9 @@ class SLAM:
         elif overrides:
             config = load_config(None, overrides, base=config)
         self.cfg: SLAMConfig = config
+        if config.submaps.track_neighbours and not config.global_ba.fused:
+            warnings.warn("submaps.track_neighbours without global_ba.fused: the fused submaps were never trained "
+                          "together, and in the one measured run tracking lost the track (benchmarks/README.md)")
         self.device = _resolve_device(config.device)
         torch.manual_seed(config.seed)
         self.gen = torch.Generator().manual_seed(config.seed)

@@ -184,7 +184,8 @@ def test_submap_switching_runs_global_ba(scene):
 @pytest.mark.parametrize("mode", ["sequential", "threaded"])
 def test_tracking_near_a_border_fuses_the_neighbouring_submap(scene, mode, monkeypatch):
     slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0",
-                     "submaps.track_neighbours=1", f"mode={mode}", "mapping_queue=1"), scene.intrinsics)
+                     "submaps.track_neighbours=1", "global_ba.fused=true", f"mode={mode}", "mapping_queue=1"),
+                scene.intrinsics)
     seen, track = [], slam.tracker.track
 
     def recording(field, *a, **k):
@@ -196,9 +197,18 @@ def test_tracking_near_a_border_fuses_the_neighbouring_submap(scene, mode, monke
     # one submap until the first switch, then the active one and one neighbour (the margin holds all)
     assert seen[0] == 1 and 2 in seen and max(seen) == 2, seen
     assert len(slam.submaps.resident) == 1 and slam.submaps.active not in slam.submaps.resident
-    # measured, sequential: 1.28 cm (seeds 0 and 1: 1.28 / 1.17; without the fusion 4.06 / 1.42 cm,
-    # this config switches every two frames); the bound of the single-map runs here
+    # measured, sequential: seeds 0 / 1 give 1.12 / 1.17 cm (fused tracking alone 1.28 / 1.17, neither
+    # fusion 4.06 / 1.42 cm; this config switches every two frames); the bound of the single-map runs here
     assert ev.ate(res.poses, res.gt_poses)["rmse_cm"] < 4.0
+
+
+def test_fused_tracking_without_fused_global_ba_warns():
+    with pytest.warns(UserWarning, match="global_ba.fused"):
+        SLAM(_cfg("submaps.track_neighbours=1"))
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        SLAM(_cfg("submaps.track_neighbours=1", "global_ba.fused=true"))
 
 
 def test_shared_window_draws_overlap_keyframes_of_other_submaps_and_keeps_their_poses(scene, monkeypatch):

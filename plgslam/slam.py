@@ -464,13 +464,14 @@ class SLAM:
                 kf_id = self._add_keyframe(i, rgb_u8, depth, T)
         active = self.submaps.active
         candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
-        near = self._keyframes_in_active_box(kf_id) if event == "allocated" or c.submaps.shared_window else []
-        shared = [k for k in near if self.keyframes.frames[k].submap != active] if c.submaps.shared_window else []
         if event == "allocated":                 # train the new submap on overlapping frames first
+            near = self._keyframes_in_active_box(kf_id)
             with self._phase("submap_init"):
                 self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
                                 max_depth, optimize_poses=False)
         if i % mc.every == 0 or event is not None:
+            shared = ([k for k in self._keyframes_in_active_box(kf_id) if self.keyframes.frames[k].submap != active]
+                      if c.submaps.shared_window else [])
             with self._phase("window"):
                 window = self.mapper.select_window(depth, T, sorted(candidates + shared))
             iters = mc.first_iters if i == 0 else mc.iters

@@ -159,9 +159,10 @@ class SubmapManager:
         """The field to track a camera at ``position`` (3,) against: the active submap's, or
         with up to ``n`` :meth:`neighbours` the IDW fusion of the active submap (first) and
         them. The neighbours stay on the device (:attr:`resident`) until they are out of reach."""
-        near = self.neighbours(position, n) if n > 0 else []
-        self.resident = set(near)
-        self.release()
+        near = self.neighbours(position, n)
+        if set(near) != self.resident:           # residency changed: send the others back
+            self.resident = set(near)
+            self.release()
         return self.fused([self.active, *near]) if near else self.field
 
     def release(self, keep: list[int] | None = None):

@@ -139,6 +139,7 @@ class SLAM:
         self.matches: dict[tuple[int, int], object] = {}   # (kf a, kf b) -> consistent matches
         self.events: list[tuple[int, str, int]] = []       # (frame, what happened, submap)
         self._kf_since_gba = 0
+        self._finished_at: int | None = None           # frame count at the last finish()
         self.mode = "threaded" if _resolve_threaded(config.mode, self.device) else "sequential"
         self._mapping: MappingThread | None = None       # threaded: the mapping thread, started on frame 1
         self._view_lock = threading.Lock()              # guards refs and what the caller's thread reads:
@@ -488,20 +489,26 @@ class SLAM:
         self.timings["map"] += t2 - t1
         g = c.global_ba
         if g.enabled and len(self.keyframes) > 2 and (self._kf_since_gba >= g.every_keyframes or event is not None):
-            ids = self.mapper.global_keyframes(g.max_submaps)
-            subs = {self.keyframes.frames[k].submap for k in ids}      # only these come to the device
-            fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
-            fused = self.submaps.fused(sorted(fields)) if g.fused and len(fields) > 1 else None
-            self.mapper.global_ba(fields, max_depth, self.matches, ids=ids, fused=fused)
-            for s in subs:
-                if s != active:
-                    self.mapper.forget(fields[s])
-            self.submaps.release()
-            self._kf_since_gba = 0
+            self._global_ba(max_depth)
             if kf_id >= 0:
                 T = self.keyframes.poses[kf_id].clone()
             self.timings["global_ba"] += time.perf_counter() - t2
         return T
+
+    def _global_ba(self, max_depth: float) -> None:
+        """One global BA call: keyframes drawn from the whole database, their poses and the
+        submaps they see (moved to the device for it, then back) optimised jointly."""
+        g, active = self.cfg.global_ba, self.submaps.active
+        ids = self.mapper.global_keyframes(g.max_submaps)
+        subs = {self.keyframes.frames[k].submap for k in ids}      # only these come to the device
+        fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
+        fused = self.submaps.fused(sorted(fields)) if g.fused and len(fields) > 1 else None
+        self.mapper.global_ba(fields, max_depth, self.matches, ids=ids, fused=fused)
+        for s in subs:
+            if s != active:
+                self.mapper.forget(fields[s])
+        self.submaps.release()
+        self._kf_since_gba = 0
 
     def _keyframes_in_active_box(self, exclude: int) -> list[int]:
         """Keyframes (of any submap, but ``exclude``) whose camera lies in the active submap's
@@ -540,10 +547,32 @@ class SLAM:
             self.track(frame.rgb, frame.depth, frame.timestamp)
             if progress is not None:
                 progress(i, n, self)
-        self.flush()
+        self.finish()
         gt = dataset.gt_poses() if getattr(dataset, "has_gt", False) else None
         return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(), {},
                           list(self.failures), None if gt is None else np.asarray(gt)[:n])
+
+    def finish(self) -> None:
+        """After the last frame (:meth:`run` calls it; a stream's caller may): every frame
+        mapped, then ``global_ba.final_rounds`` global BA calls over the whole keyframe database,
+        which train the maps further where mapping ran few iterations and refine the keyframe
+        poses. Once per frame count: called again without new frames, it does nothing."""
+        g = self.cfg.global_ba
+        self.flush()
+        n = self._frames_in()
+        if not g.enabled or g.final_rounds == 0 or self.keyframes is None or len(self.keyframes) <= 2 \
+                or self._finished_at == n:
+            return
+        t0 = time.perf_counter()
+        with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+            for _ in range(g.final_rounds):
+                self._global_ba(self.max_depth)
+            if self._mapping is not None:          # threaded: tracking goes on from the refined map
+                self._refresh_track_field()
+                with self._view_lock:
+                    self._publish_poses()
+        self._finished_at = n
+        self.timings["final_ba"] = self.timings.get("final_ba", 0.0) + time.perf_counter() - t0
 
     # ---- outputs -------------------------------------------------------------------------
     def mesh(self, voxel: float | None = None, submap: int | None = None):
@@ -586,7 +615,7 @@ class SLAM:
             "refs": [(k, cpu(rel)) for k, rel in self.refs], "timestamps": list(self.timestamps),
             "failures": list(self.failures), "max_depth": self.max_depth, "timings": dict(self.timings),
             "events": list(self.events), "sift": self.sift, "matches": self.matches,
-            "kf_since_gba": self._kf_since_gba,
+            "kf_since_gba": self._kf_since_gba, "finished_at": self._finished_at,
             "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state(),
                     "tracker": self.tracker.gen.get_state() if self.keyframes is not None else None,
                     "mapper": self.mapper.gen.get_state() if self.keyframes is not None else None,
@@ -632,6 +661,7 @@ class SLAM:
         slam.timestamps, slam.failures = st["timestamps"], st["failures"]
         slam.max_depth, slam.timings, slam.events = st["max_depth"], st["timings"], st["events"]
         slam.sift, slam.matches, slam._kf_since_gba = st["sift"], st["matches"], st["kf_since_gba"]
+        slam._finished_at = st.get("finished_at")
         slam.gen.set_state(st["rng"]["slam"])
         torch.set_rng_state(st["rng"]["torch"])
         slam.tracker.gen.set_state(st["rng"]["tracker"])

@@ -9,7 +9,7 @@ from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
 from plgslam.slam import SLAM
 
-from _common import FAST_SLAM
+from _common import DEVICES, FAST_SLAM
 
 W, H = 40, 30
 FAST = FAST_SLAM                          #: the small, fast configuration of _common
@@ -181,11 +181,13 @@ def test_submap_switching_runs_global_ba(scene):
     assert len(res.mesh.vertices) == 0 or np.isfinite(res.mesh.vertices).all()
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("mode", ["sequential", "threaded"])
-def test_tracking_near_a_border_fuses_the_neighbouring_submap(scene, mode, monkeypatch):
+def test_tracking_near_a_border_fuses_the_neighbouring_submap(scene, mode, device, monkeypatch):
+    on_gpu = [] if device == "cpu" else ["device=cuda", "backend=auto"]      # the kernels and the snapshot on CUDA
     slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0",
-                     "submaps.track_neighbours=1", "global_ba.fused=true", f"mode={mode}", "mapping_queue=1"),
-                scene.intrinsics)
+                     "submaps.track_neighbours=1", "global_ba.fused=true", f"mode={mode}", "mapping_queue=1",
+                     *on_gpu), scene.intrinsics)
     seen, track = [], slam.tracker.track
 
     def recording(field, *a, **k):
@@ -297,3 +299,53 @@ def test_warmup_frames_track_longer_without_the_sdf_terms(scene, monkeypatch):
     slam.run(scene, max_frames=5)
     assert seen == [(7, False), (7, False), (5, True), (5, True)]     # frame 0 starts the map
     assert slam.tracker.cfg == slam.cfg.tracking
+
+
+def _surface_sdf(slam) -> float:
+    """Mean |SDF| (truncation units) of the active map at the keyframes' observed surface points."""
+    from plgslam.keyframes import backproject
+    pts = torch.cat([backproject(slam.keyframes.image(k)[1], slam.K, slam.keyframes.poses[k], 2000,
+                                 torch.Generator().manual_seed(k)) for k in range(len(slam.keyframes))])
+    with torch.no_grad():
+        return float(slam.field.sdf(pts).abs().mean())
+
+
+@pytest.mark.parametrize("mode", ["sequential", "threaded"])
+def test_finish_runs_final_global_ba_once(scene, mode):
+    slam = SLAM(_cfg("submaps.enabled=false", "mapping.keyframe_every=2", f"mode={mode}",
+                     "global_ba.final_rounds=8", "global_ba.iters=10"), scene.intrinsics)
+    for i in range(8):                                                     # 4 keyframes: no global BA yet
+        slam.track(scene[i].rgb, scene[i].depth)
+    slam.flush()
+    before, kf0 = _surface_sdf(slam), slam.keyframes.poses[0].clone()
+    poses = slam.keyframes.poses.clone()
+    slam.finish()
+    after = _surface_sdf(slam)
+    # measured, seeds 0 / 1: 0.27 -> 0.15 / 0.18 sequential, 0.26 -> 0.17 / 0.18 threaded (8 rounds of 10
+    # iterations; a fresh Adam's first ~20 steps raise it to 0.35 before it falls)
+    assert after < 0.8 * before, (before, after)
+    torch.testing.assert_close(slam.keyframes.poses[0], kf0)              # the first keyframe stays fixed
+    assert not torch.equal(slam.keyframes.poses[1:], poses[1:])           # the others are refined
+    np.testing.assert_allclose(slam.trajectory()[-1], (slam.keyframes.poses[slam.refs[-1][0]] @ slam.refs[-1][1]).numpy(),
+                               atol=1e-6)                                  # the trajectory follows them
+    assert slam.timings["final_ba"] > 0
+    state = [p.clone() for p in slam.field.parameters()]
+    slam.finish()                                                          # no new frame: nothing to do
+    assert all(torch.equal(a, b) for a, b in zip(state, slam.field.parameters()))
+    slam.track(scene[8].rgb, scene[8].depth)                               # streaming goes on after it
+    slam.close()
+
+
+def test_finish_does_nothing_without_global_ba(scene):
+    slam = SLAM(_cfg("submaps.enabled=false", "global_ba.enabled=false", "global_ba.final_rounds=4"), scene.intrinsics)
+    for i in range(6):
+        slam.track(scene[i].rgb, scene[i].depth)
+    state = [p.clone() for p in slam.field.parameters()]
+    slam.finish()
+    assert all(torch.equal(a, b) for a, b in zip(state, slam.field.parameters()))
+    assert "final_ba" not in slam.timings
+
+
+def test_final_rounds_must_not_be_negative():
+    with pytest.raises(ConfigError, match="final_rounds"):
+        load_config(None, ["global_ba.final_rounds=-1"])

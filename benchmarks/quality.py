@@ -10,8 +10,8 @@ Cases (each run once, in this process, one after the other):
                     camera saw (every ground-truth depth pixel back-projected with the true pose),
                     under the same frustum culling: the best any method can score there
 Each case records the wall time per frame of the frame loop (reading, tracking and mapping
-every frame, the mapping backlog of threaded mode included; mesh extraction and evaluation
-apart), the SLAM module times per frame, and the peak GPU memory.
+every frame, the mapping backlog of threaded mode included; the final global BA, mesh extraction
+and evaluation apart), the SLAM module times per frame, and the peak GPU memory.
 
     python -m benchmarks.quality --device cuda --out benchmarks/results/quality.json
     python -m benchmarks.quality --device cpu --frames 6 --set mapping.iters=5   # smoke test
@@ -116,15 +116,16 @@ def run_case(case: str, args) -> dict:
         slam.track(f.rgb, f.depth, f.timestamp)
     slam.flush()                                         # threaded mode: the mapping backlog too
     t1 = time.perf_counter()
-    result = slam.run(dataset, max_frames=n)             # every frame is done: the mesh and the result
+    result = slam.run(dataset, max_frames=n)             # every frame is done: final global BA, mesh, result
     t2 = time.perf_counter()
     a = trajectory_error(result)
     metrics = evaluate_run(result, dataset, slam, ate=a)
     if a is not None:                                    # per frame: where the error comes from
         metrics["ate"]["errors_cm"] = [round(float(e), 3) for e in a["errors_cm"]]
     K = dataset.intrinsics
+    final_s = slam.timings.get("final_ba", 0.0)
     metrics.update(size=f"{K.width}x{K.height}", wall_s_per_frame=(t1 - t0) / n, loop_s=t1 - t0,
-                   mesh_s=t2 - t1, eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),
+                   final_ba_s=final_s, mesh_s=t2 - t1 - final_s, eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),
                    memory=meter.peaks(),
                    overrides=[f"device={args.device}", *args.set], targets=check_targets(case, metrics))
     metrics.pop("events", None)

@@ -101,6 +101,7 @@ def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> 
 
 def run_case(case: str, args) -> dict:
     """One SLAM run on ``case``: metrics (plgslam.runner.evaluate), times, peak memory, targets."""
+    from plgslam import eval as ev
     from plgslam.runner import trajectory_error
     from plgslam.slam import SLAM
     if case == "room_ceiling":
@@ -116,6 +117,8 @@ def run_case(case: str, args) -> dict:
         slam.track(f.rgb, f.depth, f.timestamp)
     slam.flush()                                         # threaded mode: the mapping backlog too
     t1 = time.perf_counter()
+    gt = dataset.gt_poses()[:n] if getattr(dataset, "has_gt", False) else None
+    before = None if gt is None else ev.ate(slam.trajectory(), gt)["rmse_cm"]     # before the final global BA
     result = slam.run(dataset, max_frames=n)             # every frame is done: final global BA, mesh, result
     t2 = time.perf_counter()
     a = trajectory_error(result)
@@ -125,7 +128,7 @@ def run_case(case: str, args) -> dict:
     K = dataset.intrinsics
     final_s = slam.timings.get("final_ba", 0.0)
     metrics.update(size=f"{K.width}x{K.height}", wall_s_per_frame=(t1 - t0) / n, loop_s=t1 - t0,
-                   final_ba_s=final_s, mesh_s=t2 - t1 - final_s, eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),
+                   final_ba_s=final_s, ate_rmse_before_final_cm=before, mesh_s=t2 - t1 - final_s, eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),
                    memory=meter.peaks(),
                    overrides=[f"device={args.device}", *args.set], targets=check_targets(case, metrics))
     metrics.pop("events", None)

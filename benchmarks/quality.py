@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                    f"{', '.join(str(t) for t in TEDDY)} that exists)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for every case")
     p.add_argument("--out", default="benchmarks/results/quality.json")
+    p.add_argument("--save-state", metavar="DIR", help="write each case's SLAM state after the last frame, before "
+                   "the final global BA, to DIR/<case>.pt (for benchmarks.final_rounds)")
     return p
 
 
@@ -119,6 +121,9 @@ def run_case(case: str, args) -> dict:
     t1 = time.perf_counter()
     gt = dataset.gt_poses()[:n] if getattr(dataset, "has_gt", False) else None
     before = None if gt is None else ev.ate(slam.trajectory(), gt)["rmse_cm"]     # before the final global BA
+    if args.save_state:
+        pathlib.Path(args.save_state).mkdir(parents=True, exist_ok=True)
+        slam.save(pathlib.Path(args.save_state) / f"{case}.pt")
     result = slam.run(dataset, max_frames=n)             # every frame is done: final global BA, mesh, result
     t2 = time.perf_counter()
     a = trajectory_error(result)

@@ -166,3 +166,37 @@ def test_submap_drift_separates_drift_between_submaps_from_error_within_one():
     assert s[1]["rmse_own_alignment_cm"] < 1e-6 < 1.0 < s[1]["rmse_whole_alignment_cm"]
     assert {m["frame"] for m in r["worst_motions"][:2]} == {5, 12}     # the jumps into and out of it
     assert next(m for m in r["worst_motions"] if m["frame"] == 12)["frames_after_event"] == 0
+
+
+def test_final_rounds_from_a_saved_room_state(tmp_path):
+    import json
+
+    from benchmarks import final_rounds, quality
+    sys.path.insert(0, str(ROOT / "tests"))
+    from _common import FAST_SLAM
+    fast = [s for s in FAST_SLAM if not s.startswith("device=")] + ["mesh.voxel=0.2"]
+    assert quality.main(["--device", "cpu", "--only", "synthetic_room", "--frames", "9", "--out",
+                         str(tmp_path / "q.json"), "--save-state", str(tmp_path), "--set", *fast]) == 0
+    rows = {}
+    for name, extra in (("plain", []), ("gt", ["--gt-keyframe-poses"])):
+        out = tmp_path / f"{name}.json"
+        assert final_rounds.main([str(tmp_path / "synthetic_room.pt"), "--rounds", "0", "2", "--out", str(out),
+                                  *extra]) == 0
+        rows[name] = json.loads(out.read_text())["rows"]
+    assert [r["rounds"] for r in rows["plain"]] == [0, 2]
+    q = json.loads((tmp_path / "q.json").read_text())["results"]["synthetic_room"]
+    assert rows["plain"][0]["ate_rmse_cm"] == pytest.approx(q["ate_rmse_before_final_cm"])   # the saved state
+    assert rows["gt"][1]["ate_rmse_cm"] == pytest.approx(rows["gt"][0]["ate_rmse_cm"], abs=1e-4)   # poses held
+    # the diagnostic's keyframes: the first where it was, the others at their GT poses relative to it
+    import numpy as np
+    import torch
+
+    from plgslam.slam import SLAM
+    slam = SLAM.load(tmp_path / "synthetic_room.pt", ["device=cpu"])
+    first, gt = slam.keyframes.poses[0].clone(), np.asarray(quality.make_dataset(
+        "synthetic_room", type("A", (), {"frames": 9})()).gt_poses())
+    final_rounds.put_keyframes_at_gt(slam, gt)
+    torch.testing.assert_close(slam.keyframes.poses[0], first)
+    for k, kf in enumerate(slam.keyframes.frames):
+        want = np.linalg.inv(gt[slam.keyframes.frames[0].frame]) @ gt[kf.frame]
+        np.testing.assert_allclose((torch.linalg.inv(first) @ slam.keyframes.poses[k]).numpy(), want, atol=1e-5)

@@ -1,0 +1,90 @@
+"""Issue #6: what the final global BA (``global_ba.final_rounds``) gives, and what limits the mesh.
+
+From a state saved after the last frame, before the final global BA (``python -m
+benchmarks.quality --only synthetic_room --save-state DIR``), run global BA rounds and score
+the trajectory and the mesh after each number of rounds. ``--gt-keyframe-poses`` first puts
+every keyframe at its ground-truth pose (in the estimate's frame) and holds the poses fixed: a
+diagnostic of the map alone, what the same training reaches when the poses are right. Ground
+truth enters only that diagnostic, never the SLAM loop.
+
+    python -m benchmarks.final_rounds runs/quality/synthetic_room.pt --rounds 0 5 20 50 \\
+        --out benchmarks/results/final-rounds-cpu-room.json
+    python -m benchmarks.final_rounds runs/quality/synthetic_room.pt --rounds 0 10 --gt-keyframe-poses ...
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("state", help="SLAM state saved by benchmarks.quality --save-state (synthetic_room)")
+    p.add_argument("--rounds", type=int, nargs="+", default=[0, 5, 10, 20], help="cumulative round counts to score")
+    p.add_argument("--gt-keyframe-poses", action="store_true", help="diagnostic: keyframes at their GT poses, fixed")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--out", default="benchmarks/results/final-rounds.json")
+    return p
+
+
+def put_keyframes_at_gt(slam, gt: np.ndarray) -> None:
+    """Every keyframe's pose := its GT pose T_wc (from ``gt`` (N, 4, 4)) in the estimate's frame,
+    anchored at the first keyframe (global BA holds it fixed; a position-only alignment of a
+    short, straight stretch would leave its roll free)."""
+    import torch
+    first = slam.keyframes.frames[0].frame
+    to_est = slam.keyframes.poses[0].double().cpu().numpy() @ np.linalg.inv(gt[first])
+    for k, kf in enumerate(slam.keyframes.frames):
+        slam.keyframes.poses[k] = torch.from_numpy(to_est @ gt[kf.frame]).to(slam.keyframes.poses)
+
+
+def score(slam, dataset) -> dict:
+    from benchmarks.slam_runs import evaluate_run
+    from plgslam.slam import SLAMResult
+    res = SLAMResult(np.array(slam.timestamps), slam.trajectory(), slam.mesh(), {}, list(slam.failures),
+                     np.asarray(dataset.gt_poses())[:len(slam.refs)])
+    m = evaluate_run(res, dataset, slam)
+    return {"ate_rmse_cm": m["ate"]["rmse_cm"], **m.get("mesh", {}), **({"mesh_error": m["mesh_error"]}
+                                                                         if "mesh_error" in m else {})}
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch
+
+    from benchmarks.harness import machine
+    from benchmarks.quality import make_dataset
+    from benchmarks.slam_runs import write_json
+    from plgslam.slam import SLAM
+    if sorted(args.rounds) != args.rounds or args.rounds[0] < 0:
+        print("final_rounds: --rounds must be ascending counts >= 0", file=sys.stderr)
+        return 2
+    extra = ["global_ba.lr_pose=0"] if args.gt_keyframe_poses else []
+    slam = SLAM.load(args.state, [f"device={args.device}", *extra])
+    dataset = make_dataset("synthetic_room", argparse.Namespace(frames=len(slam.refs)))   # the frames it ran
+    if args.gt_keyframe_poses:
+        put_keyframes_at_gt(slam, np.asarray(dataset.gt_poses()))
+    rows, done, spent = [], 0, 0.0
+    for n in args.rounds:
+        t0 = time.perf_counter()
+        for _ in range(n - done):
+            slam._global_ba(slam.max_depth)
+        spent += time.perf_counter() - t0
+        done = n
+        rows.append({"rounds": n, "seconds": spent, **score(slam, dataset)})
+        print(f"[final_rounds] {rows[-1]}", file=sys.stderr, flush=True)
+        write_json(args.out, {"state": args.state, "gt_keyframe_poses": args.gt_keyframe_poses,
+                              "iters_per_round": slam.cfg.global_ba.iters, "machine": machine(torch.device(args.device)),
+                              "rows": rows})
+    print("| rounds | ATE RMSE [cm] | acc. [cm] | comp. [cm] | comp. ratio [%] | seconds |\n| ---: | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(f"| {r['rounds']} | {r['ate_rmse_cm']:.2f} | {r.get('accuracy_cm', float('nan')):.2f} | "
+              f"{r.get('completion_cm', float('nan')):.2f} | {r.get('completion_ratio_pct', float('nan')):.1f} | {r['seconds']:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

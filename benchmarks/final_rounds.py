@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     for n in args.rounds:
         t0 = time.perf_counter()
         for _ in range(n - done):
-            slam._global_ba(slam.max_depth)
+            slam.global_ba()
         spent += time.perf_counter() - t0
         done = n
         rows.append({"rounds": n, "seconds": spent, **score(slam, dataset)})

@@ -138,7 +138,6 @@ class GlobalBAConfig:
     fused: bool = False                   #: rays render in the IDW blend of the sampled submaps, not each in its own
     final_rounds: int = 10                #: global BA calls after the last frame (SLAM.finish; 0: none)
 
-
     def __post_init__(self):
         if self.final_rounds < 0:
             raise ConfigError(f"global_ba.final_rounds must be >= 0, got {self.final_rounds}")

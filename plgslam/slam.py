@@ -489,15 +489,16 @@ class SLAM:
         self.timings["map"] += t2 - t1
         g = c.global_ba
         if g.enabled and len(self.keyframes) > 2 and (self._kf_since_gba >= g.every_keyframes or event is not None):
-            self._global_ba(max_depth)
+            self.global_ba(max_depth)
             if kf_id >= 0:
                 T = self.keyframes.poses[kf_id].clone()
             self.timings["global_ba"] += time.perf_counter() - t2
         return T
 
-    def _global_ba(self, max_depth: float) -> None:
+    def global_ba(self, max_depth: float | None = None) -> None:
         """One global BA call: keyframes drawn from the whole database, their poses and the
         submaps they see (moved to the device for it, then back) optimised jointly."""
+        max_depth = self.max_depth if max_depth is None else max_depth
         g, active = self.cfg.global_ba, self.submaps.active
         ids = self.mapper.global_keyframes(g.max_submaps)
         subs = {self.keyframes.frames[k].submap for k in ids}      # only these come to the device
@@ -566,7 +567,7 @@ class SLAM:
         t0 = time.perf_counter()
         with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
             for _ in range(g.final_rounds):
-                self._global_ba(self.max_depth)
+                self.global_ba()
             if self._mapping is not None:          # threaded: tracking goes on from the refined map
                 self._refresh_track_field()
                 with self._view_lock:

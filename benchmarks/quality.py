@@ -133,7 +133,8 @@ def run_case(case: str, args) -> dict:
     K = dataset.intrinsics
     final_s = slam.timings.get("final_ba", 0.0)
     metrics.update(size=f"{K.width}x{K.height}", wall_s_per_frame=(t1 - t0) / n, loop_s=t1 - t0,
-                   final_ba_s=final_s, ate_rmse_before_final_cm=before, mesh_s=t2 - t1 - final_s, eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),
+                   final_ba_s=final_s, ate_rmse_before_final_cm=before, mesh_s=t2 - t1 - final_s,
+                   eval_s=time.perf_counter() - t2, mode=slam.mode, submaps=len(slam.submaps),
                    memory=meter.peaks(),
                    overrides=[f"device={args.device}", *args.set], targets=check_targets(case, metrics))
     metrics.pop("events", None)

@@ -57,6 +57,8 @@ class TrackingConfig:
     warmup_iters: int = 40
     lr_rot: float = 2e-3
     lr_trans: float = 2e-3
+    lr_final: float = 1.0                 #: learning rates fall geometrically to this fraction at the last
+                                          #: iteration of a block (1: constant)
     border: int = 8                       #: pixels ignored at the image border
     robust_k: float = 10.0                #: drop pixels whose depth error > k * median
     use_sdf_losses: bool = True           #: also the SDF centre/tail and free-space terms (on teddy they bias
@@ -73,6 +75,8 @@ class TrackingConfig:
         if self.iters < 1 or self.max_iters < 0:
             raise ConfigError(f"tracking.iters must be >= 1 and tracking.max_iters >= 0, "
                               f"got {self.iters} and {self.max_iters}")
+        if not 0 < self.lr_final <= 1:
+            raise ConfigError(f"tracking.lr_final must be in (0, 1], got {self.lr_final}")
 
 
 @dataclass(frozen=True)

@@ -119,10 +119,11 @@ class Tracker:
 
     def _still_moving(self, step) -> bool:
         """Whether a block's update (6 floats: rotation, translation) went at least half as far
-        on some axis as Adam can in ``iters`` steps (about ``lr`` a step): the pose was still
+        on some axis as Adam can in ``iters`` steps (about the step's ``lr`` each): the pose was still
         travelling, limited by the step size, not settled at an optimum."""
         cfg = self.cfg
-        reach = [cfg.lr_rot * cfg.iters] * 3 + [cfg.lr_trans * cfg.iters] * 3
+        steps = sum(cfg.lr_final ** (i / max(cfg.iters - 1, 1)) for i in range(cfg.iters))
+        reach = [cfg.lr_rot * steps] * 3 + [cfg.lr_trans * steps] * 3
         return any(abs(v) >= 0.5 * r for v, r in zip(step, reach))
 
     def _run(self, field, *inputs):
@@ -189,7 +190,7 @@ class Tracker:
             best_delta = torch.where(better, delta.detach(), best_delta)
             best_loss = torch.where(better, loss.detach(), best_loss)
             (grad,) = torch.autograd.grad(loss, delta)
-            adam.step(delta, grad)
+            adam.step(delta, grad, cfg.lr_final ** (i / max(cfg.iters - 1, 1)))
         return best_loss, best_delta
 
 
@@ -204,14 +205,15 @@ class _Adam:
         self.m, self.v = torch.zeros_like(like), torch.zeros_like(like)
 
     @torch.no_grad()
-    def step(self, p: torch.Tensor, grad: torch.Tensor) -> None:
+    def step(self, p: torch.Tensor, grad: torch.Tensor, scale: float = 1.0) -> None:
+        """One Adam step with every group's learning rate times ``scale``."""
         b1, b2 = self.betas
         self.t += 1
         self.m.lerp_(grad, 1 - b1)
         self.v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
         denom = (self.v.sqrt() / (1 - b2 ** self.t) ** 0.5).add_(self.eps)
         for sl, lr in self.groups:
-            p[sl].addcdiv_(self.m[sl], denom[sl], value=-lr / (1 - b1 ** self.t))
+            p[sl].addcdiv_(self.m[sl], denom[sl], value=-lr * scale / (1 - b1 ** self.t))
 
 
 def graph_backend(backend: str) -> str:

@@ -32,6 +32,35 @@ def test_adam_matches_torch_adam_bit_for_bit():
     assert not torch.allclose(p, torch.zeros(6))
 
 
+def test_adam_scaled_steps_match_torch_adam_with_a_changing_lr():
+    """``step(..., scale)`` is torch's Adam with every group's lr times scale for that step
+    (tracking.lr_final's schedule)."""
+    g = torch.Generator().manual_seed(1)
+    target = torch.randn(6, generator=g)
+    p = torch.zeros(6, requires_grad=True)
+    ours = T._Adam(p, ((slice(0, 3), 1e-2), (slice(3, 6), 3e-2)))
+    ref_rot, ref_trans = torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [ref_rot], "lr": 1e-2}, {"params": [ref_trans], "lr": 3e-2}])
+    for i in range(12):
+        scale = 0.1 ** (i / 11)
+        (grad,) = torch.autograd.grad(((p - target) ** 4).sum(), p)
+        ours.step(p, grad, scale)
+        for group, lr in zip(opt.param_groups, (1e-2, 3e-2)):
+            group["lr"] = lr * scale
+        opt.zero_grad()
+        ((torch.cat([ref_rot, ref_trans]) - target) ** 4).sum().backward()
+        opt.step()
+    assert torch.equal(p.detach(), torch.cat([ref_rot, ref_trans]).detach())
+    assert not torch.allclose(p, torch.zeros(6))
+
+
+def test_lr_final_is_validated():
+    from plgslam.config import ConfigError
+    for bad in (0.0, 1.5):
+        with pytest.raises(ConfigError, match="lr_final"):
+            TrackingConfig(lr_final=bad)
+
+
 def test_graph_backend():
     assert T.graph_backend("torch") == "torch"
     assert T.graph_backend("warp") == "warp"

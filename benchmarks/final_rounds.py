@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-keyframe-poses", action="store_true", help="diagnostic: keyframes at their GT poses, fixed")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--out", default="benchmarks/results/final-rounds.json")
+    p.add_argument("--save", metavar="PATH", help="write the state after the last round (e.g. for benchmarks.tracker_noise)")
     return p
 
 
@@ -79,6 +80,8 @@ def main(argv=None) -> int:
         write_json(args.out, {"state": args.state, "gt_keyframe_poses": args.gt_keyframe_poses,
                               "iters_per_round": slam.cfg.global_ba.iters, "machine": machine(torch.device(args.device)),
                               "rows": rows})
+    if args.save:
+        slam.save(args.save)
     print("| rounds | ATE RMSE [cm] | acc. [cm] | comp. [cm] | comp. ratio [%] | seconds |\n| ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
         print(f"| {r['rounds']} | {r['ate_rmse_cm']:.2f} | {r.get('accuracy_cm', float('nan')):.2f} | "

@@ -178,7 +178,7 @@ def test_final_rounds_from_a_saved_room_state(tmp_path):
     assert quality.main(["--device", "cpu", "--only", "synthetic_room", "--frames", "9", "--out",
                          str(tmp_path / "q.json"), "--save-state", str(tmp_path), "--set", *fast]) == 0
     rows = {}
-    for name, extra in (("plain", []), ("gt", ["--gt-keyframe-poses"])):
+    for name, extra in (("plain", []), ("gt", ["--gt-keyframe-poses", "--save", str(tmp_path / "gt.pt")])):
         out = tmp_path / f"{name}.json"
         assert final_rounds.main([str(tmp_path / "synthetic_room.pt"), "--rounds", "0", "2", "--out", str(out),
                                   *extra]) == 0
@@ -200,3 +200,16 @@ def test_final_rounds_from_a_saved_room_state(tmp_path):
     for k, kf in enumerate(slam.keyframes.frames):
         want = np.linalg.inv(gt[slam.keyframes.frames[0].frame]) @ gt[kf.frame]
         np.testing.assert_allclose((torch.linalg.inv(first) @ slam.keyframes.poses[k]).numpy(), want, atol=1e-5)
+
+    # the tracker alone on that map: a frozen tracker keeps the start's error exactly, a running one
+    # moves the pose. (The fast settings track this clip to within degrees only, so its map is no test
+    # of the tracker's accuracy; tests/test_slam.py has those.)
+    from benchmarks import tracker_noise
+    out = tmp_path / "noise.json"
+    assert tracker_noise.main([str(tmp_path / "gt.pt"), "--every", "2", "--perturb-deg", "0.6", "--perturb-cm", "1.5",
+                               "--setting", "frozen:tracking.iters=1,tracking.lr_rot=1e-12,tracking.lr_trans=1e-12",
+                               "--setting", "tracker:tracking.iters=30", "--out", str(out)]) == 0
+    noise = json.loads(out.read_text())["rows"]
+    assert noise["frozen"]["rot_err_deg_mean"] == pytest.approx(0.6, abs=1e-3)
+    assert noise["frozen"]["trans_err_cm_mean"] == pytest.approx(1.5, abs=1e-3)
+    assert noise["tracker"]["start_moved_deg_mean"] > 0.05 and noise["tracker"]["frames"] == 4

@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, nargs="+", default=[0, 5, 10, 20], help="cumulative round counts to score")
     p.add_argument("--gt-keyframe-poses", action="store_true", help="diagnostic: keyframes at their GT poses, fixed")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (e.g. global_ba.reprojection=0.1)")
     p.add_argument("--out", default="benchmarks/results/final-rounds.json")
     p.add_argument("--save", metavar="PATH", help="write the state after the last round (e.g. for benchmarks.tracker_noise)")
     return p
@@ -64,7 +65,7 @@ def main(argv=None) -> int:
         print("final_rounds: --rounds must be ascending counts >= 0", file=sys.stderr)
         return 2
     extra = ["global_ba.lr_pose=0"] if args.gt_keyframe_poses else []
-    slam = SLAM.load(args.state, [f"device={args.device}", *extra])
+    slam = SLAM.load(args.state, [f"device={args.device}", *extra, *args.set])
     dataset = make_dataset("synthetic_room", argparse.Namespace(frames=len(slam.refs)))   # the frames it ran
     if args.gt_keyframe_poses:
         put_keyframes_at_gt(slam, np.asarray(dataset.gt_poses()))
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
         done = n
         rows.append({"rounds": n, "seconds": spent, **score(slam, dataset)})
         print(f"[final_rounds] {rows[-1]}", file=sys.stderr, flush=True)
-        write_json(args.out, {"state": args.state, "gt_keyframe_poses": args.gt_keyframe_poses,
+        write_json(args.out, {"state": args.state, "gt_keyframe_poses": args.gt_keyframe_poses, "overrides": args.set,
                               "iters_per_round": slam.cfg.global_ba.iters, "machine": machine(torch.device(args.device)),
                               "rows": rows})
     if args.save:

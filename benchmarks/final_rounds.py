@@ -28,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (e.g. global_ba.reprojection=0.1)")
     p.add_argument("--out", default="benchmarks/results/final-rounds.json")
+    p.add_argument("--match-span", type=int, default=0, metavar="N",
+                   help="first match SIFT between every two keyframes up to N apart (the run matches 2)")
     p.add_argument("--save", metavar="PATH", help="write the state after the last round (e.g. for benchmarks.tracker_noise)")
     return p
 
@@ -41,6 +43,19 @@ def put_keyframes_at_gt(slam, gt: np.ndarray) -> None:
     to_est = slam.keyframes.poses[0].double().cpu().numpy() @ np.linalg.inv(gt[first])
     for k, kf in enumerate(slam.keyframes.frames):
         slam.keyframes.poses[k] = torch.from_numpy(to_est @ gt[kf.frame]).to(slam.keyframes.poses)
+
+
+def match_span(slam, span: int) -> dict:
+    """Add the SIFT matches of every keyframe pair up to ``span`` apart that the run did not
+    match; returns {gap: pairs with matches}."""
+    from plgslam.features import match_pair
+    K = slam.K.cpu().double().numpy()
+    for b in range(len(slam.keyframes)):
+        for a in range(max(0, b - span), b):
+            if (a, b) not in slam.matches:
+                slam.matches[(a, b)] = match_pair(slam.sift[a], slam.sift[b], K)
+    found = [b - a for (a, b), m in slam.matches.items() if m is not None]
+    return {g: found.count(g) for g in range(1, span + 1)}
 
 
 def score(slam, dataset) -> dict:
@@ -69,6 +84,10 @@ def main(argv=None) -> int:
     dataset = make_dataset("synthetic_room", argparse.Namespace(frames=len(slam.refs)))   # the frames it ran
     if args.gt_keyframe_poses:
         put_keyframes_at_gt(slam, np.asarray(dataset.gt_poses()))
+    if args.match_span and not slam.sift:
+        print(f"final_rounds: {args.state} holds no SIFT features (global_ba.reprojection was 0)", file=sys.stderr)
+        return 2
+    matched = match_span(slam, args.match_span) if args.match_span else None
     rows, done, spent = [], 0, 0.0
     for n in args.rounds:
         t0 = time.perf_counter()
@@ -79,6 +98,7 @@ def main(argv=None) -> int:
         rows.append({"rounds": n, "seconds": spent, **score(slam, dataset)})
         print(f"[final_rounds] {rows[-1]}", file=sys.stderr, flush=True)
         write_json(args.out, {"state": args.state, "gt_keyframe_poses": args.gt_keyframe_poses, "overrides": args.set,
+                              "match_span": args.match_span, "matched_pairs_by_gap": matched,
                               "iters_per_round": slam.cfg.global_ba.iters, "machine": machine(torch.device(args.device)),
                               "rows": rows})
     if args.save:

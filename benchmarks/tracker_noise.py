@@ -44,6 +44,13 @@ def perturbation(rng: np.random.Generator, deg: float, cm: float) -> np.ndarray:
     return T
 
 
+def error_vectors(T: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """(6,) the error of T against ref in ref's camera axes: rotation vector (deg), translation (cm)."""
+    from scipy.spatial.transform import Rotation
+    E = np.linalg.inv(ref) @ T
+    return np.concatenate([np.degrees(Rotation.from_matrix(E[:3, :3]).as_rotvec()), E[:3, 3] * 100])
+
+
 def pose_error(T: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
     """(rotation deg, translation cm) of T against ref, both (4, 4) T_wc."""
     E = np.linalg.inv(ref) @ T
@@ -57,7 +64,7 @@ def score(state: str, overrides: list[str], frames, gt_map: np.ndarray, starts: 
 
     from plgslam.slam import SLAM
     slam = SLAM.load(state, [f"device={device}", *overrides])
-    rot, trans, moved = [], [], []
+    rot, trans, moved, vecs = [], [], [], []
     t0 = time.perf_counter()
     for i, rgb, depth in frames:
         f = slam._new_frame(rgb, depth, None)
@@ -66,10 +73,12 @@ def score(state: str, overrides: list[str], frames, gt_map: np.ndarray, starts: 
         T = res.pose.double().cpu().numpy()
         r, t = pose_error(T, gt_map[i])
         rot.append(r), trans.append(t), moved.append(pose_error(T, starts[i])[0])
+        vecs.append(error_vectors(T, gt_map[i]))
     return {"overrides": overrides, "frames": len(rot), "rot_err_deg_mean": float(np.mean(rot)),
             "rot_err_deg_median": float(np.median(rot)), "trans_err_cm_mean": float(np.mean(trans)),
             "trans_err_cm_median": float(np.median(trans)), "start_moved_deg_mean": float(np.mean(moved)),
-            "seconds_per_frame": (time.perf_counter() - t0) / max(len(rot), 1)}
+            "seconds_per_frame": (time.perf_counter() - t0) / max(len(rot), 1),
+            "error_vector_mean": np.mean(vecs, 0).round(4).tolist()}   # a bias: rotation (deg), translation (cm)
 
 
 def main(argv=None) -> int:

@@ -178,12 +178,13 @@ def test_final_rounds_from_a_saved_room_state(tmp_path):
     assert quality.main(["--device", "cpu", "--only", "synthetic_room", "--frames", "9", "--out",
                          str(tmp_path / "q.json"), "--save-state", str(tmp_path), "--set", *fast]) == 0
     rows = {}
-    for name, extra in (("plain", []), ("gt", ["--gt-keyframe-poses", "--save", str(tmp_path / "gt.pt")])):
+    for name, extra in (("plain", ["--match-span", "3"]), ("gt", ["--gt-keyframe-poses", "--save", str(tmp_path / "gt.pt")])):
         out = tmp_path / f"{name}.json"
         assert final_rounds.main([str(tmp_path / "synthetic_room.pt"), "--rounds", "0", "2", "--out", str(out),
                                   *extra]) == 0
         rows[name] = json.loads(out.read_text())["rows"]
     assert [r["rounds"] for r in rows["plain"]] == [0, 2]
+    assert sorted(json.loads((tmp_path / "plain.json").read_text())["matched_pairs_by_gap"]) == ["1", "2", "3"]
     q = json.loads((tmp_path / "q.json").read_text())["results"]["synthetic_room"]
     assert rows["plain"][0]["ate_rmse_cm"] == pytest.approx(q["ate_rmse_before_final_cm"])   # the saved state
     assert rows["gt"][1]["ate_rmse_cm"] == pytest.approx(rows["gt"][0]["ate_rmse_cm"], abs=1e-4)   # poses held

@@ -214,3 +214,26 @@ def test_final_rounds_from_a_saved_room_state(tmp_path):
     assert noise["frozen"]["rot_err_deg_mean"] == pytest.approx(0.6, abs=1e-3)
     assert noise["frozen"]["trans_err_cm_mean"] == pytest.approx(1.5, abs=1e-3)
     assert noise["tracker"]["start_moved_deg_mean"] > 0.05 and noise["tracker"]["frames"] == 4
+
+
+def test_motion_bias_recovers_a_constant_extra_turn():
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from benchmarks.motion_bias import motion_errors
+    rng = np.random.default_rng(0)
+    step, extra = np.eye(4), np.eye(4)
+    step[:3, :3] = Rotation.from_rotvec([0.0, np.radians(-1.5), 0.0]).as_matrix()
+    extra[:3, :3] = Rotation.from_rotvec([0.0, np.radians(0.1), 0.0]).as_matrix()
+    gt, est = [np.eye(4)], [np.eye(4)]
+    for _ in range(20):
+        move = step.copy()
+        move[:3, 3] = rng.normal(size=3) * 0.02
+        gt.append(gt[-1] @ move)
+        est.append(est[-1] @ move @ extra)          # every estimated motion turns 0.1 deg further
+    err, motion = motion_errors(np.array(est), np.array(gt))
+    np.testing.assert_allclose(err.mean(0), [0, 0.1, 0, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(err.std(0), 0, atol=1e-9)
+    np.testing.assert_allclose(motion.mean(0)[:3], [0, -1.5, 0], atol=1e-9)
+    zero, _ = motion_errors(np.array(gt), np.array(gt))
+    np.testing.assert_allclose(zero, 0, atol=1e-9)

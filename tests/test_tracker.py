@@ -14,35 +14,15 @@ from plgslam.render import rays_world, render_samples, sample_depths
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 
 
-def test_adam_matches_torch_adam_bit_for_bit():
-    g = torch.Generator().manual_seed(0)
-    target = torch.randn(6, generator=g)
+def _ours_and_torch_adam(seed: int, scales) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both Adams (lr 1e-2 on the rotation, 3e-2 on the translation, each times ``scales[i]`` at
+    step i) on one quartic from zero: (our result, torch's)."""
+    target = torch.randn(6, generator=torch.Generator().manual_seed(seed))
     p = torch.zeros(6, requires_grad=True)
     ours = T._Adam(p, ((slice(0, 3), 1e-2), (slice(3, 6), 3e-2)))
     ref_rot, ref_trans = torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)
     opt = torch.optim.Adam([{"params": [ref_rot], "lr": 1e-2}, {"params": [ref_trans], "lr": 3e-2}])
-    for _ in range(20):
-        (grad,) = torch.autograd.grad(((p - target) ** 4).sum(), p)
-        ours.step(p, grad)
-        opt.zero_grad()
-        ((torch.cat([ref_rot, ref_trans]) - target) ** 4).sum().backward()
-        opt.step()
-    # the same float operations in the same order as torch's CPU Adam: the trajectories are identical
-    assert torch.equal(p.detach(), torch.cat([ref_rot, ref_trans]).detach())
-    assert not torch.allclose(p, torch.zeros(6))
-
-
-def test_adam_scaled_steps_match_torch_adam_with_a_changing_lr():
-    """``step(..., scale)`` is torch's Adam with every group's lr times scale for that step
-    (tracking.lr_final's schedule)."""
-    g = torch.Generator().manual_seed(1)
-    target = torch.randn(6, generator=g)
-    p = torch.zeros(6, requires_grad=True)
-    ours = T._Adam(p, ((slice(0, 3), 1e-2), (slice(3, 6), 3e-2)))
-    ref_rot, ref_trans = torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)
-    opt = torch.optim.Adam([{"params": [ref_rot], "lr": 1e-2}, {"params": [ref_trans], "lr": 3e-2}])
-    for i in range(12):
-        scale = 0.1 ** (i / 11)
+    for scale in scales:
         (grad,) = torch.autograd.grad(((p - target) ** 4).sum(), p)
         ours.step(p, grad, scale)
         for group, lr in zip(opt.param_groups, (1e-2, 3e-2)):
@@ -50,8 +30,22 @@ def test_adam_scaled_steps_match_torch_adam_with_a_changing_lr():
         opt.zero_grad()
         ((torch.cat([ref_rot, ref_trans]) - target) ** 4).sum().backward()
         opt.step()
-    assert torch.equal(p.detach(), torch.cat([ref_rot, ref_trans]).detach())
-    assert not torch.allclose(p, torch.zeros(6))
+    return p.detach(), torch.cat([ref_rot, ref_trans]).detach()
+
+
+def test_adam_matches_torch_adam_bit_for_bit():
+    ours, ref = _ours_and_torch_adam(0, [1.0] * 20)
+    # the same float operations in the same order as torch's CPU Adam: the trajectories are identical
+    assert torch.equal(ours, ref)
+    assert not torch.allclose(ours, torch.zeros(6))
+
+
+def test_adam_scaled_steps_match_torch_adam_with_a_changing_lr():
+    """``step(..., scale)`` is torch's Adam with every group's lr times scale for that step
+    (tracking.lr_final's schedule)."""
+    ours, ref = _ours_and_torch_adam(1, [0.1 ** (i / 11) for i in range(12)])
+    assert torch.equal(ours, ref)
+    assert not torch.allclose(ours, torch.zeros(6))
 
 
 def test_lr_final_is_validated():

@@ -46,6 +46,11 @@ def predict_pose(poses: list[torch.Tensor], const_velocity: bool = True) -> torc
     return orthonormalize(b @ (invert(a) @ b)).to(poses[-1].dtype)
 
 
+def lr_scale(cfg: TrackingConfig, i: int) -> float:
+    """The learning-rate factor of iteration ``i`` of a block: 1 at the first, ``lr_final`` at the last."""
+    return cfg.lr_final ** (i / max(cfg.iters - 1, 1))
+
+
 def sample_pixels(depth: torch.Tensor, n: int, border: int, generator: torch.Generator):
     """(n, 2) uv of random pixels with valid depth away from the border (fewer if scarce)."""
     h, w = depth.shape
@@ -122,7 +127,7 @@ class Tracker:
         on some axis as Adam can in ``iters`` steps (about the step's ``lr`` each): the pose was still
         travelling, limited by the step size, not settled at an optimum."""
         cfg = self.cfg
-        steps = sum(cfg.lr_final ** (i / max(cfg.iters - 1, 1)) for i in range(cfg.iters))
+        steps = sum(lr_scale(cfg, i) for i in range(cfg.iters))
         reach = [cfg.lr_rot * steps] * 3 + [cfg.lr_trans * steps] * 3
         return any(abs(v) >= 0.5 * r for v, r in zip(step, reach))
 
@@ -190,7 +195,7 @@ class Tracker:
             best_delta = torch.where(better, delta.detach(), best_delta)
             best_loss = torch.where(better, loss.detach(), best_loss)
             (grad,) = torch.autograd.grad(loss, delta)
-            adam.step(delta, grad, cfg.lr_final ** (i / max(cfg.iters - 1, 1)))
+            adam.step(delta, grad, lr_scale(cfg, i))
         return best_loss, best_delta
 
 

@@ -53,6 +53,9 @@ def test_lr_final_is_validated():
     for bad in (0.0, 1.5):
         with pytest.raises(ConfigError, match="lr_final"):
             TrackingConfig(lr_final=bad)
+    cfg = TrackingConfig(iters=5, lr_final=0.1)
+    assert [T.lr_scale(cfg, i) for i in (0, 4)] == [1.0, pytest.approx(0.1)]
+    assert T.lr_scale(TrackingConfig(iters=1, lr_final=0.1), 0) == 1.0
 
 
 def test_graph_backend():

@@ -34,15 +34,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def put_keyframes_at_gt(slam, gt: np.ndarray) -> None:
-    """Every keyframe's pose := its GT pose T_wc (from ``gt`` (N, 4, 4)) in the estimate's frame,
-    anchored at the first keyframe (global BA holds it fixed; a position-only alignment of a
-    short, straight stretch would leave its roll free)."""
-    import torch
+def gt_in_estimate_frame(slam, gt: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) the GT poses T_wc ``gt`` (N, 4, 4) moved into the estimate's frame, anchored at
+    the first keyframe (global BA holds it fixed; a position-only alignment of a short, straight
+    stretch would leave its roll free)."""
     first = slam.keyframes.frames[0].frame
     to_est = slam.keyframes.poses[0].double().cpu().numpy() @ np.linalg.inv(gt[first])
+    return np.stack([to_est @ g for g in gt])
+
+
+def put_keyframes_at_gt(slam, gt: np.ndarray) -> None:
+    """Every keyframe's pose := its GT pose (from ``gt`` (N, 4, 4)) in the estimate's frame."""
+    import torch
+    gt_est = gt_in_estimate_frame(slam, gt)
     for k, kf in enumerate(slam.keyframes.frames):
-        slam.keyframes.poses[k] = torch.from_numpy(to_est @ gt[kf.frame]).to(slam.keyframes.poses)
+        slam.keyframes.poses[k] = torch.from_numpy(gt_est[kf.frame]).to(slam.keyframes.poses)
 
 
 def match_span(slam, span: int) -> dict:

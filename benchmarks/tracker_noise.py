@@ -52,10 +52,9 @@ def error_vectors(T: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 def pose_error(T: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
-    """(rotation deg, translation cm) of T against ref, both (4, 4) T_wc."""
-    E = np.linalg.inv(ref) @ T
-    return (float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))),
-            float(np.linalg.norm(T[:3, 3] - ref[:3, 3]) * 100))
+    """(rotation deg, translation cm) of T against ref, both (4, 4) T_wc: the error vectors' lengths."""
+    v = error_vectors(T, ref)
+    return float(np.linalg.norm(v[:3])), float(np.linalg.norm(v[3:]))
 
 
 def score(state: str, overrides: list[str], frames, gt_map: np.ndarray, starts: dict, device: str) -> dict:
@@ -71,9 +70,9 @@ def score(state: str, overrides: list[str], frames, gt_map: np.ndarray, starts: 
         T0 = torch.from_numpy(starts[i]).to(slam.keyframes.poses)
         res = slam.tracker.track(slam._tracking_field(T0), f.rgb, f.depth, T0, f.max_depth)
         T = res.pose.double().cpu().numpy()
-        r, t = pose_error(T, gt_map[i])
-        rot.append(r), trans.append(t), moved.append(pose_error(T, starts[i])[0])
         vecs.append(error_vectors(T, gt_map[i]))
+        rot.append(np.linalg.norm(vecs[-1][:3])), trans.append(np.linalg.norm(vecs[-1][3:]))
+        moved.append(pose_error(T, starts[i])[0])
     return {"overrides": overrides, "frames": len(rot), "rot_err_deg_mean": float(np.mean(rot)),
             "rot_err_deg_median": float(np.median(rot)), "trans_err_cm_mean": float(np.mean(trans)),
             "trans_err_cm_median": float(np.median(trans)), "start_moved_deg_mean": float(np.mean(moved)),
@@ -85,6 +84,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
+    from benchmarks.final_rounds import gt_in_estimate_frame
     from benchmarks.harness import machine
     from benchmarks.quality import make_dataset
     from benchmarks.slam_runs import write_json
@@ -93,10 +93,7 @@ def main(argv=None) -> int:
         or [("default", [])]
     slam = SLAM.load(args.state, [f"device={args.device}"])
     dataset = make_dataset("synthetic_room", argparse.Namespace(frames=len(slam.refs)))
-    gt = np.asarray(dataset.gt_poses())
-    first = slam.keyframes.frames[0].frame
-    to_map = slam.keyframes.poses[0].double().cpu().numpy() @ np.linalg.inv(gt[first])   # GT in the map's frame
-    gt_map = np.stack([to_map @ g for g in gt])
+    gt_map = gt_in_estimate_frame(slam, np.asarray(dataset.gt_poses()))   # GT in the map's frame
     rng = np.random.default_rng(args.seed)
     idx = list(range(1, len(dataset), args.every))
     starts = {i: gt_map[i] @ perturbation(rng, args.perturb_deg, args.perturb_cm) for i in idx}

@@ -70,8 +70,9 @@ def score(slam, dataset) -> dict:
     res = SLAMResult(np.array(slam.timestamps), slam.trajectory(), slam.mesh(), {}, list(slam.failures),
                      np.asarray(dataset.gt_poses())[:len(slam.refs)])
     m = evaluate_run(res, dataset, slam)
-    return {"ate_rmse_cm": m["ate"]["rmse_cm"], **m.get("mesh", {}), **({"mesh_error": m["mesh_error"]}
-                                                                         if "mesh_error" in m else {})}
+    observed = {f"observed_{k}": v for k, v in m.get("mesh_observed", {}).items() if k != "accuracy_cm"}
+    return {"ate_rmse_cm": m["ate"]["rmse_cm"], **m.get("mesh", {}), **observed,
+            **({"mesh_error": m["mesh_error"]} if "mesh_error" in m else {})}
 
 
 def main(argv=None) -> int:

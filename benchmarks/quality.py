@@ -8,7 +8,11 @@ Cases (each run once, in this process, one after the other):
     teddy_640       the same at the native 640x480
     room_ceiling    no SLAM: the mesh metrics of a perfect reconstruction of what the room case's
                     camera saw (every ground-truth depth pixel back-projected with the true pose),
-                    under the same frustum culling: the best any method can score there
+                    under the same culling: the best any method can score there
+Mesh metrics come in two cullings of the GT mesh (plgslam.runner.evaluate): ``mesh`` keeps the GT
+points inside some camera's frustum (the published protocol; occluded surface counts as missed,
+so the room's ceiling is below the 90 % target), ``mesh_observed`` keeps only those the frames'
+depth observed, for completion (accuracy is measured against the frustum-culled GT in both).
 Each case records the wall time per frame of the frame loop (reading, tracking and mapping
 every frame, the mapping backlog of threaded mode included; the final global BA, mesh extraction
 and evaluation apart), the SLAM module times per frame, and the peak GPU memory.
@@ -38,8 +42,10 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 TEDDY = [ROOT.parent / "shared/data/tum_fr3_teddy", ROOT / "shared/data/tum_fr3_teddy"]
 CASES = ("synthetic_room", "teddy_320", "teddy_640", "room_ceiling")
 #: issue #6's targets: metrics section, key, bound, whether the value must stay below it
+#: (the completion ratio under both cullings: ``mesh`` frustum only, ``mesh_observed`` occlusion too)
 TARGETS = {"synthetic_room": [("ate", "rmse_cm", 1.0, True), ("mesh", "accuracy_cm", 2.0, True),
-                              ("mesh", "completion_ratio_pct", 90.0, False)]}
+                              ("mesh", "completion_ratio_pct", 90.0, False),
+                              ("mesh_observed", "completion_ratio_pct", 90.0, False)]}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,7 +88,8 @@ def check_targets(case: str, metrics: dict) -> dict:
 
 def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> dict:
     """Mesh metrics (plgslam.eval.point_metrics) of ``n_points`` of the back-projected
-    ground-truth depth of every frame against the GT mesh, both frustum-culled as in a run."""
+    ground-truth depth of every frame against the GT mesh, culled as in a run (``mesh``: the GT
+    frustum-culled; ``mesh_observed``: also occlusion-culled)."""
     import numpy as np
     import torch
 
@@ -94,10 +101,12 @@ def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> 
     pts = [backproject(torch.as_tensor(dataset[i].depth, dtype=torch.float32), Kt,
                        torch.as_tensor(gt[i], dtype=torch.float32), per_frame, gen).numpy()
            for i in range(len(dataset))]
-    p_gt = ev.mesh.sample_points(dataset.gt_mesh(), n_points, seed + 1)
-    p_gt = p_gt[ev.frustum_mask(p_gt, gt, K)]
-    m = ev.point_metrics(np.concatenate(pts), p_gt)
-    return {"frames": len(dataset), "mesh": {k: m[k] for k in ("accuracy_cm", "completion_cm", "completion_ratio_pct")},
+    p_est, p_gt = np.concatenate(pts), ev.mesh.sample_points(dataset.gt_mesh(), n_points, seed + 1)
+    keys = ("accuracy_cm", "completion_cm", "completion_ratio_pct")
+    m = ev.point_metrics(p_est, p_gt[ev.frustum_mask(p_gt, gt, K)])
+    seen = ev.observed_mask(p_gt, gt, K, (dataset[i].depth for i in range(len(dataset))))
+    m_obs = ev.point_metrics(p_est, p_gt[ev.frustum_mask(p_gt, gt, K)], p_gt_completion=p_gt[seen])
+    return {"frames": len(dataset), "mesh": {k: m[k] for k in keys}, "mesh_observed": {k: m_obs[k] for k in keys},
             "size": f"{K.width}x{K.height}"}
 
 
@@ -151,7 +160,10 @@ def table(results: dict) -> str:
     def gpu(m):
         v = m.get("memory", {}).get("gpu_peak_mb")
         return "-" if v is None else f"{v:.0f}"
-    extra = [("size", lambda m: m.get("size", "-")), ("frames", lambda m: str(m.get("frames", "-"))),
+    def observed(m):
+        v = m.get("mesh_observed", {}).get("completion_ratio_pct")
+        return "-" if v is None else f"{v:.2f}"
+    extra = [("Comp. ratio, observed GT [%]", observed), ("size", lambda m: m.get("size", "-")), ("frames", lambda m: str(m.get("frames", "-"))),
              ("wall s/frame", lambda m: f"{m['wall_s_per_frame']:.3f}" if "wall_s_per_frame" in m else "-"),
              ("GPU peak [MiB]", gpu),
              ("targets", targets)]

@@ -46,7 +46,9 @@ def trajectory_error(result) -> dict | None:
 
 
 def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 200000, ate: dict | None = None) -> dict:
-    """Metrics of a finished run: ATE when GT poses exist, mesh metrics when a GT mesh exists.
+    """Metrics of a finished run: ATE when GT poses exist, mesh metrics when a GT mesh exists
+    (``mesh``: GT frustum-culled, the published protocol; ``mesh_observed``: GT culled further to
+    the surface the frames' depth observed, :func:`plgslam.eval.observed_mask`).
     ``ate`` is :func:`trajectory_error` of the run, when already computed."""
     metrics: dict = {"frames": int(len(result.poses)), "tracking_failures": len(result.tracking_failures),
                      "bad_frames_skipped": len(getattr(dataset, "bad_frames", []))}
@@ -58,8 +60,13 @@ def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 20000
         est = result.mesh.copy()
         est.apply_transform(a["transform"])              # compare in the GT frame
         intr = dataset.intrinsics
+        keys = ("accuracy_cm", "completion_cm", "completion_ratio_pct")
         m = ev.mesh_metrics(est, gt_mesh(), poses=result.gt_poses, intrinsics=intr, n_points=mesh_points)
-        metrics["mesh"] = {k: m[k] for k in ("accuracy_cm", "completion_cm", "completion_ratio_pct")}
+        metrics["mesh"] = {k: m[k] for k in keys}
+        depths = (dataset[i].depth for i in range(len(result.gt_poses)))    # the GT surface the camera saw
+        m = ev.mesh_metrics(est, gt_mesh(), poses=result.gt_poses, intrinsics=intr, n_points=mesh_points,
+                            gt_depths=depths)
+        metrics["mesh_observed"] = {k: m[k] for k in keys}
     if slam is not None:
         n = max(len(result.poses), 1)
         metrics["seconds_per_frame"] = {k: v / n for k, v in slam.timings.items()}
@@ -157,6 +164,6 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
     a = trajectory_error(result)
     metrics = evaluate(result, dataset, slam, ate=a)
     write_outputs(out, result, metrics, ate=a)
-    log.info("metrics: " + json.dumps({k: v for k, v in metrics.items() if k in ("ate", "mesh")}))
+    log.info("metrics: " + json.dumps({k: v for k, v in metrics.items() if k in ("ate", "mesh", "mesh_observed")}))
     log.info(f"wrote {', '.join(sorted(p.name for p in out.iterdir()))}")
     return metrics

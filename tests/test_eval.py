@@ -8,8 +8,9 @@ import trimesh
 
 from plgslam.datasets import Intrinsics, SyntheticScene
 from plgslam.datasets.base import quat_to_rot
-from plgslam.eval import (ate, depth_l1_cm, frustum_mask, load_trajectory_tum, mesh_metrics, plot_errors,
-                          plot_rgbd, plot_trajectory, save_mesh_ply, save_metrics_json, save_trajectory_tum)
+from plgslam.eval import (ate, depth_l1_cm, frustum_mask, load_trajectory_tum, mesh_metrics, observed_mask,
+                          plot_errors, plot_rgbd, plot_trajectory, point_metrics, save_mesh_ply, save_metrics_json,
+                          save_trajectory_tum)
 
 
 def _traj(n=60, seed=0):
@@ -126,6 +127,48 @@ def test_frustum_mask():
     T = np.eye(4)
     T[:3, 3] = [5, 0, 0]
     assert frustum_mask(pts, np.stack([np.eye(4), T]), K).tolist()[2]
+
+
+def test_observed_mask_leaves_out_occluded_and_unmeasured_points():
+    K = Intrinsics(100, 100, 49.5, 49.5, 100, 100)
+    depth = np.full((100, 100), 2.0)                  # a wall at z = 2 m
+    depth[:, :10] = 0.0                                # no measurement in the left columns
+    pts = np.array([[0, 0, 2.0], [0, 0, 1.0], [0, 0, 2.04], [0, 0, 2.2], [-0.95, 0, 1.0], [5, 0, 2.0]])
+    # on the wall, in front of it (free space), within the tolerance behind it, occluded, no depth there, outside
+    assert observed_mask(pts, np.eye(4)[None], K, [depth]).tolist() == [True, True, True, False, False, False]
+    assert observed_mask(pts, np.eye(4)[None], K, [depth], tolerance=0.3).tolist()[3]
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 1.5]                             # a second camera behind the wall sees the occluded point
+    assert observed_mask(pts, np.stack([np.eye(4), T]), K, [depth, np.full((100, 100), 1.0)]).tolist()[3]
+    with pytest.raises(ValueError, match=r"depth map of shape \(50, 50\), expected \(100, 100\)"):
+        observed_mask(pts, np.eye(4)[None], K, [np.ones((50, 50))])
+
+
+def test_observed_culling_counts_only_what_the_frames_saw():
+    s = SyntheticScene(layout="single_room", width=80, height=60, n_frames=40)
+    gt, poses, K = s.gt_mesh(), s.gt_poses(), s.intrinsics
+    depths = [s[i].depth for i in range(len(s))]
+    frustum = mesh_metrics(gt, gt, poses, K, n_points=60000)
+    observed = mesh_metrics(gt, gt, poses, K, n_points=60000, gt_depths=depths)
+    assert observed["n_gt_points"] < frustum["n_gt_points"]         # occluded surface left out
+    assert observed["n_est_points"] == frustum["n_est_points"]       # the estimate: frustum culling alone
+    assert observed["accuracy_cm"] == frustum["accuracy_cm"]     # measured against the frustum-culled GT
+    assert observed["completion_ratio_pct"] >= frustum["completion_ratio_pct"]
+    # a reconstruction of exactly what the frames saw: their back-projected depth
+    seen = []
+    for i in range(len(s)):
+        z = depths[i]
+        v, u = np.mgrid[0:K.height, 0:K.width]
+        pc = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], -1)[z > 0]
+        seen.append(pc @ poses[i][:3, :3].T + poses[i][:3, 3])
+    est = trimesh.PointCloud(np.concatenate(seen))
+    p_gt = trimesh.sample.sample_surface(gt, 60000, seed=1)[0]
+    in_view = p_gt[frustum_mask(p_gt, poses, K)]
+    full = point_metrics(est.vertices, in_view)
+    obs = point_metrics(est.vertices, in_view, p_gt_completion=p_gt[observed_mask(p_gt, poses, K, depths)])
+    assert obs["accuracy_cm"] == full["accuracy_cm"]
+    # measured: 85.6 % of the frustum-culled GT against 99.7 % of the observed GT
+    assert obs["completion_ratio_pct"] > 99 and obs["completion_ratio_pct"] > full["completion_ratio_pct"] + 10
 
 
 def test_io_roundtrips(tmp_path):

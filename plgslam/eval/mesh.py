@@ -1,9 +1,10 @@
-"""Mesh accuracy / completion / completion ratio (NICE-SLAM, ESLAM style) with frustum culling."""
+"""Mesh accuracy / completion / completion ratio (NICE-SLAM, ESLAM style) with frustum culling,
+and optionally with the ground truth also culled to the surface the camera observed."""
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["mesh_metrics", "sample_points", "frustum_mask"]
+__all__ = ["mesh_metrics", "sample_points", "frustum_mask", "observed_mask"]
 
 
 def sample_points(mesh, n: int, seed: int = 0) -> np.ndarray:
@@ -18,15 +19,32 @@ def sample_points(mesh, n: int, seed: int = 0) -> np.ndarray:
 def frustum_mask(points, poses, intrinsics, depth_range=(0.0, 10.0), chunk=1_000_000) -> np.ndarray:
     """(M,) bool: which points (M, 3) project inside the image of at least one T_wc (N, 4, 4)
     with camera-space z in ``depth_range`` (no occlusion test)."""
+    return _seen(points, poses, intrinsics, depth_range)
+
+
+def observed_mask(points, poses, intrinsics, depths, tolerance=0.05, depth_range=(0.0, 10.0)) -> np.ndarray:
+    """(M,) bool: points (M, 3) that some camera T_wc (N, 4, 4) observed: inside its image, z in
+    ``depth_range`` and no deeper than its depth map (N of (H, W), metres, 0 = invalid) at the
+    nearest pixel + ``tolerance`` m. ``depths`` may be any iterable aligned with ``poses``
+    (e.g. a generator over a dataset's frames). Occluded surface and surface behind holes of
+    the depth map are left out."""
+    return _seen(points, poses, intrinsics, depth_range, depths, tolerance)
+
+
+def _seen(points, poses, intrinsics, depth_range, depths=None, tolerance=0.0) -> np.ndarray:
     K = intrinsics
     pts = np.asarray(points, dtype=np.float64)
     seen = np.zeros(len(pts), bool)
+    depths = iter(depths) if depths is not None else None
     for T in np.asarray(poses, dtype=np.float64):
-        if not np.isfinite(T).all():
-            continue
+        depth = None if depths is None else np.asarray(next(depths), dtype=np.float64)
+        if depth is not None and depth.shape != (K.height, K.width):
+            raise ValueError(f"depth map of shape {depth.shape}, expected {(K.height, K.width)} (the intrinsics' size)")
         todo = np.flatnonzero(~seen)
         if todo.size == 0:
             break
+        if not np.isfinite(T).all():
+            continue
         R, t = T[:3, :3], T[:3, 3]
         pc = (pts[todo] - t) @ R  # world -> camera: R^T (p - t)
         z = pc[:, 2]
@@ -35,35 +53,48 @@ def frustum_mask(points, poses, intrinsics, depth_range=(0.0, 10.0), chunk=1_000
             v = K.fy * pc[:, 1] / z + K.cy
         ok = (z > depth_range[0]) & (z < depth_range[1]) & (u >= -0.5) & (u <= K.width - 0.5) \
             & (v >= -0.5) & (v <= K.height - 0.5)
+        if depth is not None:
+            i = np.flatnonzero(ok)
+            d = depth[np.clip(np.rint(v[i]), 0, K.height - 1).astype(int), np.clip(np.rint(u[i]), 0, K.width - 1).astype(int)]
+            ok[i] = (d > 0) & (z[i] <= d + tolerance)
         seen[todo[ok]] = True
     return seen
 
 
 def mesh_metrics(est_mesh, gt_mesh, poses=None, intrinsics=None, n_points=200000, threshold=0.05,
-                 seed=0, cull=True, depth_range=(0.0, 10.0)) -> dict:
+                 seed=0, cull=True, depth_range=(0.0, 10.0), gt_depths=None, occlusion_tolerance=0.05) -> dict:
     """Accuracy, completion (mean nearest-neighbour distances, cm) and completion ratio (% of GT
     points within ``threshold`` m of the estimate) between two trimesh meshes.
 
     ``n_points`` are sampled on each mesh (seeds ``seed`` for the estimate, ``seed + 1`` for GT).
     With ``cull`` and both ``poses`` (N, 4, 4) T_wc and ``intrinsics`` given, only points seen
     by at least one camera (inside the image, depth within ``depth_range``) are kept on both.
+    With ``gt_depths`` (the cameras' depth maps, see :func:`observed_mask`) the GT points are
+    further culled to the surface the cameras observed for completion (occluded GT surface, which
+    no method can reconstruct, is not counted missing); accuracy stays measured against the
+    frustum-culled GT, so it is unchanged, and the estimate keeps the frustum culling alone.
     Note: even identical meshes score about ``0.5 / sqrt(n_points / area)`` (2D Poisson
     nearest-neighbour distance; ~1.6 cm for 200 m^2 at 200k points), as in the published protocol.
     """
     p_est, p_gt = sample_points(est_mesh, n_points, seed), sample_points(gt_mesh, n_points, seed + 1)
+    p_gt_comp = None
     if cull and poses is not None and intrinsics is not None:
         p_est = p_est[frustum_mask(p_est, poses, intrinsics, depth_range)]
+        if gt_depths is not None:
+            p_gt_comp = p_gt[observed_mask(p_gt, poses, intrinsics, gt_depths, occlusion_tolerance, depth_range)]
         p_gt = p_gt[frustum_mask(p_gt, poses, intrinsics, depth_range)]
-    return point_metrics(p_est, p_gt, threshold)
+    return point_metrics(p_est, p_gt, threshold, p_gt_comp)
 
 
-def point_metrics(p_est, p_gt, threshold=0.05) -> dict:
-    """:func:`mesh_metrics` of point sets: estimated (M, 3) and ground-truth (G, 3) points."""
+def point_metrics(p_est, p_gt, threshold=0.05, p_gt_completion=None) -> dict:
+    """:func:`mesh_metrics` of point sets: estimated (M, 3) and ground-truth (G, 3) points;
+    completion is measured on ``p_gt_completion`` (C, 3) instead where given."""
     from scipy.spatial import cKDTree
-    if len(p_est) == 0 or len(p_gt) == 0:
+    p_gt_comp = p_gt if p_gt_completion is None else p_gt_completion
+    if len(p_est) == 0 or len(p_gt) == 0 or len(p_gt_comp) == 0:
         raise ValueError("no mesh point left after culling")
     d_acc = cKDTree(p_gt).query(p_est, workers=-1)[0]
-    d_comp = cKDTree(p_est).query(p_gt, workers=-1)[0]
+    d_comp = cKDTree(p_est).query(p_gt_comp, workers=-1)[0]
     return dict(accuracy_cm=float(d_acc.mean() * 100), completion_cm=float(d_comp.mean() * 100),
                 completion_ratio_pct=float((d_comp < threshold).mean() * 100),
-                n_est_points=len(p_est), n_gt_points=len(p_gt))
+                n_est_points=len(p_est), n_gt_points=len(p_gt_comp))

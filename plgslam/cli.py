@@ -6,7 +6,7 @@ import sys
 
 EXAMPLES = """examples:
   plgslam run demo --out runs/demo                      # the built-in synthetic scene
-  plgslam run data/tum_fr3_teddy --out runs/teddy --set tracking.iters=40 tracking.use_sdf_losses=false
+  plgslam run data/tum_fr3_teddy --out runs/teddy --config real_depth   # preset for Kinect-like depth
   plgslam run data/replica/room0 --out runs/room0 --config my.yaml --frames 200
   plgslam eval runs/teddy
   plgslam bench --device cpu --quick
@@ -56,6 +56,7 @@ def _bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .config import preset_names
     p = argparse.ArgumentParser(prog="plgslam", description="Neural RGB-D SLAM (PLGSLAM).",
                                 epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -63,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("data", help="dataset folder (TUM, Replica, ScanNet, 7-Scenes, Azure, generic) or 'demo'")
     r.add_argument("--out", required=True, help="run folder to write")
-    r.add_argument("--config", help="YAML config file (may use inherit_from)")
+    r.add_argument("--config", help="YAML config file (may use inherit_from), or a packaged preset: "
+                   f"{', '.join(preset_names())}")
     r.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. mapping.iters=20")
     r.add_argument("--frames", type=int, help="process at most this many frames")
     r.add_argument("--stride", type=int, help="use every n-th frame")

@@ -279,11 +279,29 @@ def parse_overrides(items) -> dict:
     return out
 
 
+#: packaged presets, given by name where a config file is expected (``--config accurate``)
+PRESETS = pathlib.Path(__file__).parent / "configs"
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESETS.glob("*.yaml"))
+
+
+def config_path(path) -> pathlib.Path:
+    """A YAML file's path, or the packaged preset of that name (see :data:`PRESETS`)."""
+    p, preset = pathlib.Path(path), PRESETS / f"{path}.yaml"
+    if p.is_file():
+        return p
+    if not p.suffix and len(p.parts) == 1 and preset.is_file():
+        return preset
+    raise ConfigError(f"config file {p} does not exist (or name a preset: {', '.join(preset_names())})")
+
+
 def load_config(path=None, overrides=None, base: SLAMConfig | None = None) -> SLAMConfig:
-    """SLAMConfig from an optional YAML file and ``key=value`` overrides."""
+    """SLAMConfig from an optional YAML file (or preset name) and ``key=value`` overrides."""
     cfg = base or SLAMConfig()
     if path is not None:
-        cfg = merge(cfg, _read_yaml(pathlib.Path(path)))
+        cfg = merge(cfg, _read_yaml(config_path(path)))
     if overrides:
         cfg = merge(cfg, overrides if isinstance(overrides, dict) else parse_overrides(overrides))
     return cfg

@@ -107,7 +107,8 @@ class SLAM:
     """Neural RGB-D SLAM (PLGSLAM).
 
     Args:
-        config: :class:`SLAMConfig`, a YAML path, or None for the defaults.
+        config: :class:`SLAMConfig`, a YAML path, a preset name (``plgslam.config.preset_names()``),
+            or None for the defaults.
         intrinsics: needed for :meth:`track`; :meth:`run` takes them from the dataset.
         overrides: ``["mapping.iters=20", ...]`` applied on top of ``config``.
 

@@ -3,8 +3,8 @@ import dataclasses
 
 import pytest
 
-from plgslam.config import (ConfigError, SLAMConfig, load_config, merge, parse_overrides, save_config,
-                            to_dict)
+from plgslam.config import (ConfigError, SLAMConfig, load_config, merge, parse_overrides, preset_names,
+                            save_config, to_dict)
 
 
 def test_defaults_are_frozen_dataclasses():
@@ -50,6 +50,18 @@ def test_missing_and_malformed_files(tmp_path):
     (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="mapping at the top level"):
         load_config(tmp_path / "list.yaml")
+
+
+def test_presets_load_by_name_and_a_file_of_that_name_wins(tmp_path, monkeypatch):
+    assert {"accurate", "real_depth"} <= set(preset_names())
+    assert load_config("accurate").mapping.every == 1 and load_config("accurate").mapping.keyframe_every == 2
+    real = load_config("real_depth", ["seed=3"])
+    assert real.tracking.iters == 40 and not real.tracking.use_sdf_losses and real.seed == 3
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "accurate").write_text("seed: 7\n")           # a file in the working directory comes first
+    assert load_config("accurate").seed == 7 and load_config("accurate").mapping.every == SLAMConfig().mapping.every
+    with pytest.raises(ConfigError, match=r"config file acurate does not exist \(or name a preset: accurate, "):
+        load_config("acurate")
 
 
 @pytest.mark.parametrize("override, suggestion", [

@@ -110,10 +110,12 @@ def main(argv=None) -> int:
                               "rows": rows})
     if args.save:
         slam.save(args.save)
-    print("| rounds | ATE RMSE [cm] | acc. [cm] | comp. [cm] | comp. ratio [%] | seconds |\n| ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| rounds | ATE RMSE [cm] | acc. [cm] | comp. [cm] | comp. ratio [%] | comp. ratio, observed GT [%] | seconds |\n"
+          "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    nan = float("nan")
     for r in rows:
-        print(f"| {r['rounds']} | {r['ate_rmse_cm']:.2f} | {r.get('accuracy_cm', float('nan')):.2f} | "
-              f"{r.get('completion_cm', float('nan')):.2f} | {r.get('completion_ratio_pct', float('nan')):.1f} | {r['seconds']:.0f} |")
+        print(f"| {r['rounds']} | {r['ate_rmse_cm']:.2f} | {r.get('accuracy_cm', nan):.2f} | {r.get('completion_cm', nan):.2f} | "
+              f"{r.get('completion_ratio_pct', nan):.1f} | {r.get('observed_completion_ratio_pct', nan):.1f} | {r['seconds']:.0f} |")
     return 0
 
 

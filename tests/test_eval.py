@@ -171,6 +171,25 @@ def test_observed_culling_counts_only_what_the_frames_saw():
     assert obs["completion_ratio_pct"] > 99 and obs["completion_ratio_pct"] > full["completion_ratio_pct"] + 10
 
 
+def test_run_metrics_score_the_mesh_under_both_cullings():
+    from plgslam.runner import evaluate
+    from plgslam.slam import SLAMResult
+    s = SyntheticScene(layout="single_room", width=80, height=60, n_frames=30)
+    gt = s.gt_poses()
+    res = SLAMResult(np.arange(30.0), gt, s.gt_mesh(), {}, [], gt)     # a perfect run: the GT mesh itself
+    m = evaluate(res, s, mesh_points=50000)
+    assert m["ate"]["rmse_cm"] < 1e-6
+    assert m["mesh_observed"]["accuracy_cm"] == m["mesh"]["accuracy_cm"]
+    # two independent samplings of one mesh: measured 98.4 % within 5 cm (the sampling floor at 50k points)
+    assert m["mesh_observed"]["completion_ratio_pct"] > 97 and m["mesh"]["completion_ratio_pct"] > 97
+    full = s.gt_mesh()
+    res.mesh = trimesh.Trimesh(full.vertices, full.faces[full.triangles_center[:, 2] > 1.0])   # only above 1 m
+    m = evaluate(res, s, mesh_points=50000)
+    assert m["mesh_observed"]["accuracy_cm"] == m["mesh"]["accuracy_cm"]
+    # both miss what lies below 1 m: measured 67.2 % (frustum) and 66.6 % (observed GT)
+    assert 50 < m["mesh"]["completion_ratio_pct"] < 80 and 50 < m["mesh_observed"]["completion_ratio_pct"] < 80
+
+
 def test_io_roundtrips(tmp_path):
     gt = _traj(10)
     ts = 1341841873.405959 + np.arange(10) / 30

@@ -50,11 +50,13 @@ def test_memory_meter_peak_rss_resets():
 
 def test_targets_and_tables():
     good = {"ate": {"rmse_cm": 0.9, "mean_cm": 0.8}, "mesh": {"accuracy_cm": 1.5, "completion_cm": 2.0,
-                                                          "completion_ratio_pct": 93.0}}
+                                                          "completion_ratio_pct": 93.0},
+            "mesh_observed": {"accuracy_cm": 1.5, "completion_cm": 1.0, "completion_ratio_pct": 97.0}}
     assert all(check_targets("synthetic_room", good).values())
     bad = {**good, "mesh": {**good["mesh"], "completion_ratio_pct": 80.0}}
     assert check_targets("synthetic_room", bad) == {"ate.rmse_cm <= 1.0": True, "mesh.accuracy_cm <= 2.0": True,
-                                                    "mesh.completion_ratio_pct >= 90.0": False}
+                                                    "mesh.completion_ratio_pct >= 90.0": False,
+                                                    "mesh_observed.completion_ratio_pct >= 90.0": True}
     assert check_targets("synthetic_room", {"ate": good["ate"]})["mesh.accuracy_cm <= 2.0"] is None
     assert check_targets("teddy_320", good) == {}
     t = paper_table({"full": good, "broken": {"error": "boom"}}).splitlines()

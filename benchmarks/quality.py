@@ -103,9 +103,9 @@ def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> 
            for i in range(len(dataset))]
     p_est, p_gt = np.concatenate(pts), ev.mesh.sample_points(dataset.gt_mesh(), n_points, seed + 1)
     keys = ("accuracy_cm", "completion_cm", "completion_ratio_pct")
-    m = ev.point_metrics(p_est, p_gt[ev.frustum_mask(p_gt, gt, K)])
+    in_view = p_gt[ev.frustum_mask(p_gt, gt, K)]
     seen = ev.observed_mask(p_gt, gt, K, (dataset[i].depth for i in range(len(dataset))))
-    m_obs = ev.point_metrics(p_est, p_gt[ev.frustum_mask(p_gt, gt, K)], p_gt_completion=p_gt[seen])
+    m, m_obs = ev.point_metrics(p_est, in_view), ev.point_metrics(p_est, in_view, p_gt_completion=p_gt[seen])
     return {"frames": len(dataset), "mesh": {k: m[k] for k in keys}, "mesh_observed": {k: m_obs[k] for k in keys},
             "size": f"{K.width}x{K.height}"}
 
@@ -163,7 +163,8 @@ def table(results: dict) -> str:
     def observed(m):
         v = m.get("mesh_observed", {}).get("completion_ratio_pct")
         return "-" if v is None else f"{v:.2f}"
-    extra = [("Comp. ratio, observed GT [%]", observed), ("size", lambda m: m.get("size", "-")), ("frames", lambda m: str(m.get("frames", "-"))),
+    extra = [("Comp. ratio, observed GT [%]", observed), ("size", lambda m: m.get("size", "-")),
+             ("frames", lambda m: str(m.get("frames", "-"))),
              ("wall s/frame", lambda m: f"{m['wall_s_per_frame']:.3f}" if "wall_s_per_frame" in m else "-"),
              ("GPU peak [MiB]", gpu),
              ("targets", targets)]

@@ -6,5 +6,5 @@ from .mesh import frustum_mask, mesh_metrics, observed_mask, point_metrics
 from .plots import plot_errors, plot_rgbd, plot_trajectory
 
 __all__ = ["ate", "umeyama", "depth_l1_cm", "mesh_metrics", "point_metrics", "frustum_mask", "observed_mask",
-           "save_trajectory_tum", "load_trajectory_tum", "save_metrics_json", "save_mesh_ply", "plot_trajectory", "plot_errors",
-           "plot_rgbd"]
+           "save_trajectory_tum", "load_trajectory_tum", "save_metrics_json", "save_mesh_ply", "plot_trajectory",
+           "plot_errors", "plot_rgbd"]

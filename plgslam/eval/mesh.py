@@ -16,7 +16,7 @@ def sample_points(mesh, n: int, seed: int = 0) -> np.ndarray:
     return np.asarray(pts, dtype=np.float64)
 
 
-def frustum_mask(points, poses, intrinsics, depth_range=(0.0, 10.0), chunk=1_000_000) -> np.ndarray:
+def frustum_mask(points, poses, intrinsics, depth_range=(0.0, 10.0)) -> np.ndarray:
     """(M,) bool: which points (M, 3) project inside the image of at least one T_wc (N, 4, 4)
     with camera-space z in ``depth_range`` (no occlusion test)."""
     return _seen(points, poses, intrinsics, depth_range)

@@ -104,8 +104,8 @@ def observed_surface_metrics(dataset, n_points: int = 200000, seed: int = 0) -> 
     p_est, p_gt = np.concatenate(pts), ev.mesh.sample_points(dataset.gt_mesh(), n_points, seed + 1)
     keys = ("accuracy_cm", "completion_cm", "completion_ratio_pct")
     in_view = p_gt[ev.frustum_mask(p_gt, gt, K)]
-    seen = ev.observed_mask(p_gt, gt, K, (dataset[i].depth for i in range(len(dataset))))
-    m, m_obs = ev.point_metrics(p_est, in_view), ev.point_metrics(p_est, in_view, p_gt_completion=p_gt[seen])
+    seen = in_view[ev.observed_mask(in_view, gt, K, (dataset[i].depth for i in range(len(dataset))))]
+    m, m_obs = ev.point_metrics(p_est, in_view), ev.point_metrics(p_est, in_view, p_gt_completion=seen)
     return {"frames": len(dataset), "mesh": {k: m[k] for k in keys}, "mesh_observed": {k: m_obs[k] for k in keys},
             "size": f"{K.width}x{K.height}"}
 

@@ -61,12 +61,10 @@ def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 20000
         est.apply_transform(a["transform"])              # compare in the GT frame
         intr = dataset.intrinsics
         keys = ("accuracy_cm", "completion_cm", "completion_ratio_pct")
-        m = ev.mesh_metrics(est, gt_mesh(), poses=result.gt_poses, intrinsics=intr, n_points=mesh_points)
-        metrics["mesh"] = {k: m[k] for k in keys}
         depths = (dataset[i].depth for i in range(len(result.gt_poses)))    # the GT surface the camera saw
-        m = ev.mesh_metrics(est, gt_mesh(), poses=result.gt_poses, intrinsics=intr, n_points=mesh_points,
-                            gt_depths=depths)
-        metrics["mesh_observed"] = {k: m[k] for k in keys}
+        frustum, observed = ev.mesh_metrics_both(est, gt_mesh(), result.gt_poses, intr, depths, n_points=mesh_points)
+        metrics["mesh"] = {k: frustum[k] for k in keys}
+        metrics["mesh_observed"] = {k: observed[k] for k in keys}
     if slam is not None:
         n = max(len(result.poses), 1)
         metrics["seconds_per_frame"] = {k: v / n for k, v in slam.timings.items()}

@@ -2,9 +2,9 @@
 from .ate import ate, umeyama
 from .depth import depth_l1_cm
 from .io import load_trajectory_tum, save_mesh_ply, save_metrics_json, save_trajectory_tum
-from .mesh import frustum_mask, mesh_metrics, observed_mask, point_metrics
+from .mesh import frustum_mask, mesh_metrics, mesh_metrics_both, observed_mask, point_metrics
 from .plots import plot_errors, plot_rgbd, plot_trajectory
 
-__all__ = ["ate", "umeyama", "depth_l1_cm", "mesh_metrics", "point_metrics", "frustum_mask", "observed_mask",
-           "save_trajectory_tum", "load_trajectory_tum", "save_metrics_json", "save_mesh_ply", "plot_trajectory",
+__all__ = ["ate", "umeyama", "depth_l1_cm", "mesh_metrics", "mesh_metrics_both", "point_metrics", "frustum_mask",
+           "observed_mask", "save_trajectory_tum", "load_trajectory_tum", "save_metrics_json", "save_mesh_ply", "plot_trajectory",
            "plot_errors", "plot_rgbd"]

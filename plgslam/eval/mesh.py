@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["mesh_metrics", "sample_points", "frustum_mask", "observed_mask"]
+__all__ = ["mesh_metrics", "mesh_metrics_both", "point_metrics", "sample_points", "frustum_mask", "observed_mask"]
 
 
 def sample_points(mesh, n: int, seed: int = 0) -> np.ndarray:
@@ -76,25 +76,52 @@ def mesh_metrics(est_mesh, gt_mesh, poses=None, intrinsics=None, n_points=200000
     Note: even identical meshes score about ``0.5 / sqrt(n_points / area)`` (2D Poisson
     nearest-neighbour distance; ~1.6 cm for 200 m^2 at 200k points), as in the published protocol.
     """
+    culled = cull and poses is not None and intrinsics is not None
+    depths = gt_depths if culled else None
+    frustum, observed = _metrics(est_mesh, gt_mesh, poses if culled else None, intrinsics, n_points, threshold, seed,
+                                 depth_range, depths, occlusion_tolerance, depths is None)
+    return frustum if depths is None else observed
+
+
+def mesh_metrics_both(est_mesh, gt_mesh, poses, intrinsics, gt_depths, n_points=200000, threshold=0.05, seed=0,
+                      depth_range=(0.0, 10.0), occlusion_tolerance=0.05) -> tuple[dict, dict]:
+    """(:func:`mesh_metrics` without ``gt_depths``, the same with them), from one sampling."""
+    return _metrics(est_mesh, gt_mesh, poses, intrinsics, n_points, threshold, seed, depth_range, gt_depths,
+                    occlusion_tolerance, True)
+
+
+def _metrics(est_mesh, gt_mesh, poses, intrinsics, n_points, threshold, seed, depth_range, gt_depths, tolerance,
+             frustum: bool) -> tuple[dict | None, dict | None]:
+    """(frustum-culled metrics if ``frustum`` else None, observed-GT metrics if ``gt_depths`` else None);
+    no culling at all without ``poses``."""
     p_est, p_gt = sample_points(est_mesh, n_points, seed), sample_points(gt_mesh, n_points, seed + 1)
-    p_gt_comp = None
-    if cull and poses is not None and intrinsics is not None:
+    if poses is not None:
         p_est = p_est[frustum_mask(p_est, poses, intrinsics, depth_range)]
-        if gt_depths is not None:
-            p_gt_comp = p_gt[observed_mask(p_gt, poses, intrinsics, gt_depths, occlusion_tolerance, depth_range)]
         p_gt = p_gt[frustum_mask(p_gt, poses, intrinsics, depth_range)]
-    return point_metrics(p_est, p_gt, threshold, p_gt_comp)
+    gt_sets = [p_gt] if frustum else []
+    if gt_depths is not None:     # observed points lie in the frustum: test only those
+        gt_sets.append(p_gt[observed_mask(p_gt, poses, intrinsics, gt_depths, tolerance, depth_range)])
+    out = _scores(p_est, p_gt, gt_sets, threshold)
+    return (out[0] if frustum else None), (out[-1] if gt_depths is not None else None)
 
 
 def point_metrics(p_est, p_gt, threshold=0.05, p_gt_completion=None) -> dict:
     """:func:`mesh_metrics` of point sets: estimated (M, 3) and ground-truth (G, 3) points;
     completion is measured on ``p_gt_completion`` (C, 3) instead where given."""
+    return _scores(p_est, p_gt, [p_gt if p_gt_completion is None else p_gt_completion], threshold)[0]
+
+
+def _scores(p_est, p_gt, gt_sets, threshold) -> list[dict]:
+    """Accuracy of ``p_est`` against ``p_gt`` (once), completion on each of ``gt_sets``."""
     from scipy.spatial import cKDTree
-    p_gt_comp = p_gt if p_gt_completion is None else p_gt_completion
-    if len(p_est) == 0 or len(p_gt) == 0 or len(p_gt_comp) == 0:
+    if len(p_est) == 0 or len(p_gt) == 0 or any(len(g) == 0 for g in gt_sets):
         raise ValueError("no mesh point left after culling")
-    d_acc = cKDTree(p_gt).query(p_est, workers=-1)[0]
-    d_comp = cKDTree(p_est).query(p_gt_comp, workers=-1)[0]
-    return dict(accuracy_cm=float(d_acc.mean() * 100), completion_cm=float(d_comp.mean() * 100),
-                completion_ratio_pct=float((d_comp < threshold).mean() * 100),
-                n_est_points=len(p_est), n_gt_points=len(p_gt_comp))
+    acc = float(cKDTree(p_gt).query(p_est, workers=-1)[0].mean() * 100)
+    tree = cKDTree(p_est)
+    out = []
+    for g in gt_sets:
+        d_comp = tree.query(g, workers=-1)[0]
+        out.append(dict(accuracy_cm=acc, completion_cm=float(d_comp.mean() * 100),
+                        completion_ratio_pct=float((d_comp < threshold).mean() * 100),
+                        n_est_points=len(p_est), n_gt_points=len(g)))
+    return out

@@ -141,10 +141,18 @@ class GlobalBAConfig:
     sift_features: int = 500              #: SIFT keypoints per keyframe
     fused: bool = False                   #: rays render in the IDW blend of the sampled submaps, not each in its own
     final_rounds: int = 10                #: global BA calls after the last frame (SLAM.finish; 0: none)
+    covisible: bool = False               #: draw the keyframes in pairs that see the same surface far apart in
+                                          #: the run (re-visits, loops across submaps); a pair warps and is SIFT-
+                                          #: matched into each other, which ties the two poses together
+    covisible_gap: int = 5                #: keyframes between the two of a co-visible pair, at least
+    covisible_overlap: float = 0.3        #: fraction of the first's surface points the second must see
 
     def __post_init__(self):
         if self.final_rounds < 0:
             raise ConfigError(f"global_ba.final_rounds must be >= 0, got {self.final_rounds}")
+        if self.covisible_gap < 1 or not 0 < self.covisible_overlap <= 1:
+            raise ConfigError(f"global_ba.covisible_gap must be >= 1 and global_ba.covisible_overlap in (0, 1], "
+                              f"got {self.covisible_gap} and {self.covisible_overlap}")
 
 
 @dataclass(frozen=True)

@@ -84,15 +84,14 @@ class Mapper:
             seen = [seen[i] for i in sorted(perm)]
         return sorted(set(seen + [candidates[-1]]))
 
-    def _ba_terms(self, r, o, d, which, poses, batch, packed):
-        """Warping (each slot into the next, the last into the one before) + reprojection."""
+    def _ba_terms(self, r, o, d, which, poses, batch, packed, partner=None):
+        """Warping (each slot into ``partner[slot]``, default :func:`_partners`) + reprojection."""
         n = poses.shape[0]
         loss = r["depth"].sum() * 0
         if n < 2:
             return loss
         if self.ba.warp_color > 0 or self.ba.warp_depth > 0:
-            partner = torch.arange(1, n + 1, device=poses.device)
-            partner[-1] = n - 2
+            partner = _partners(n, (), poses.device) if partner is None else partner
             lc, ld = warping_loss(r, o, d, which, partner, poses, (batch.rgb, batch.depth), self.kfs.K)
             loss = loss + self.ba.warp_color * lc + self.ba.warp_depth * ld
         if self.ba.reprojection > 0 and packed is not None:
@@ -143,28 +142,69 @@ class Mapper:
                 self.kfs.poses[window] = final[:n_w]
         return final[-1].detach()
 
-    def global_keyframes(self, max_submaps: int | None = None) -> list[int]:
-        """``ba.keyframes`` keyframes drawn at random from the whole database, from at most
-        ``max_submaps`` submaps (those of the first keyframes drawn)."""
+    def global_keyframes(self, max_submaps: int | None = None, chosen=()) -> list[int]:
+        """``ba.keyframes`` keyframes: ``chosen`` first, the rest drawn at random from the whole
+        database, from at most ``max_submaps`` submaps (those of the first keyframes taken)."""
         n = len(self.kfs)
-        ids, subs = [], set()
+        ids = list(dict.fromkeys(chosen))
+        subs = {self.kfs.frames[i].submap for i in ids}
         for i in torch.randperm(n, generator=self.gen).tolist():
+            if len(ids) >= min(self.ba.keyframes, n):
+                break
             s = self.kfs.frames[i].submap
-            if s not in subs and max_submaps is not None and len(subs) >= max_submaps:
+            if i in ids or (s not in subs and max_submaps is not None and len(subs) >= max_submaps):
                 continue
             subs.add(s)
             ids.append(i)
-            if len(ids) == min(self.ba.keyframes, n):
-                break
         return ids
 
+    def covisible_pairs(self, max_submaps: int | None = None) -> list[tuple[int, int]]:
+        """Keyframe pairs that see the same surface from far apart in the run (re-visits, loops
+        across submaps): up to ``ba.keyframes // 2`` anchors drawn at random, each with a partner
+        drawn among the keyframes at least ``ba.covisible_gap`` keyframes away that see at least
+        ``ba.covisible_overlap`` of the anchor's surface points; at most ``max_submaps`` submaps
+        in all. An anchor without such a partner is left out."""
+        frames, n = self.kfs.frames, len(self.kfs)
+        pairs, subs, used = [], set(), set()
+
+        def fits(*keyframes):
+            return max_submaps is None or len(subs | {frames[k].submap for k in keyframes}) <= max_submaps
+
+        for a in torch.randperm(n, generator=self.gen).tolist():
+            if len(pairs) >= self.ba.keyframes // 2:
+                break
+            if a in used or not fits(a):
+                continue
+            far = [k for k in range(n) if abs(k - a) >= self.ba.covisible_gap and k not in used and fits(a, k)]
+            b = self._covisible_partner(a, far)
+            if b is not None:
+                pairs.append((a, b))
+                used |= {a, b}
+                subs |= {frames[a].submap, frames[b].submap}
+        return pairs
+
+    def _covisible_partner(self, a: int, candidates: list[int]) -> int | None:
+        """One of ``candidates`` drawn at random among those that see at least
+        ``ba.covisible_overlap`` of 256 surface points of keyframe ``a``; None if none does."""
+        if not candidates:
+            return None
+        _, depth = self.kfs.image(a)
+        pts = backproject(depth, self.kfs.K, self.kfs.poses[a], 256, self.gen)
+        if pts.shape[0] == 0:
+            return None
+        score = self.kfs.overlap(pts, candidates).cpu().tolist()
+        ok = [k for k, s in zip(candidates, score) if s >= self.ba.covisible_overlap]
+        return ok[int(torch.randint(len(ok), (1,), generator=self.gen))] if ok else None
+
     def global_ba(self, fields: dict, max_depth: float, matches: dict | None = None,
-                  ids: list[int] | None = None, fused=None) -> list[int]:
+                  ids: list[int] | None = None, fused=None, pairs=()) -> list[int]:
         """Global BA: keyframes ``ids`` (default :meth:`global_keyframes`); their poses and the
         submaps they were mapped into (``fields``: submap index -> field) optimised jointly;
         keyframe 0 fixed. Each keyframe's rays render in its own submap, or, with ``fused`` (a
         :class:`~plgslam.submaps.FusedField` of ``fields``), in the blend of every submap that
-        holds the point, which ties the submaps' frames together. Returns the refined keyframe ids."""
+        holds the point, which ties the submaps' frames together. The keyframes of each of
+        ``pairs`` (e.g. :meth:`covisible_pairs`) warp into each other; the others each into the
+        next. Returns the refined keyframe ids."""
         if len(self.kfs) < 2:
             return []
         ids = self.global_keyframes() if ids is None else ids
@@ -180,6 +220,7 @@ class Mapper:
         spans = {s: (starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)}
         slot_of = {i: j for j, i in enumerate(ids)}
         packed = pack_matches(matches, slot_of, dev) if self.ba.reprojection > 0 else None
+        partner = _partners(len(ids), [(slot_of[a], slot_of[b]) for a, b in pairs], dev)
         trained = list(fields) if fused is not None else list(spans)     # the maps the rays see
         opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
         with _guarded(self, [fields[s] for s in trained], opts + [pose_opt]) as finite:
@@ -201,11 +242,22 @@ class Mapper:
                     renders.append(r)
                 self.step += 1
                 r_all = {key: torch.cat([r[key] for r in renders]) for key in ("depth", "color")}
-                finite.step(loss + self._ba_terms(r_all, o, d, which, poses, batch, packed))
+                finite.step(loss + self._ba_terms(r_all, o, d, which, poses, batch, packed, partner))
         if finite.ok:
             with torch.no_grad():
                 self.kfs.poses[ids] = apply_delta(base, delta * free)
         return ids
+
+
+def _partners(n: int, pairs, device) -> torch.Tensor:
+    """(n,) long: the slot each of ``n`` slots warps into: the next one (the last into the one
+    before), except that the slots of each of ``pairs`` warp into each other."""
+    partner = torch.arange(1, n + 1, device=device)
+    partner[-1] = n - 2
+    if pairs:
+        first, second = (list(t) for t in zip(*pairs))
+        partner[ops.upload(first + second, torch.long, device)] = ops.upload(second + first, torch.long, device)
+    return partner
 
 
 @torch.no_grad()

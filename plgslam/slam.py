@@ -501,16 +501,27 @@ class SLAM:
         submaps they see (moved to the device for it, then back) optimised jointly."""
         max_depth = self.max_depth if max_depth is None else max_depth
         g, active = self.cfg.global_ba, self.submaps.active
-        ids = self.mapper.global_keyframes(g.max_submaps)
+        pairs = self.mapper.covisible_pairs(g.max_submaps) if g.covisible else []
+        self._match_pairs(pairs)
+        ids = self.mapper.global_keyframes(g.max_submaps, chosen=[k for p in pairs for k in p])
         subs = {self.keyframes.frames[k].submap for k in ids}      # only these come to the device
         fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
         fused = self.submaps.fused(sorted(fields)) if g.fused and len(fields) > 1 else None
-        self.mapper.global_ba(fields, max_depth, self.matches, ids=ids, fused=fused)
+        self.mapper.global_ba(fields, max_depth, self.matches, ids=ids, fused=fused, pairs=pairs)
         for s in subs:
             if s != active:
                 self.mapper.forget(fields[s])
         self.submaps.release()
         self._kf_since_gba = 0
+
+    def _match_pairs(self, pairs) -> None:
+        """SIFT matches of keyframe ``pairs`` not yet matched, for the reprojection term."""
+        if self.cfg.global_ba.reprojection <= 0:
+            return
+        K = self.K.cpu().double().numpy()
+        for a, b in pairs:
+            if (a, b) not in self.matches and (b, a) not in self.matches:
+                self.matches[(a, b)] = match_pair(self.sift[a], self.sift[b], K)
 
     def _keyframes_in_active_box(self, exclude: int) -> list[int]:
         """Keyframes (of any submap, but ``exclude``) whose camera lies in the active submap's

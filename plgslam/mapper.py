@@ -73,16 +73,21 @@ class Mapper:
         among those with overlap > 0 (PLGSLAM local BA: only visually overlapping keyframes)."""
         if not candidates:
             return []
-        pts = backproject(depth, self.kfs.K, T_wc, 256, self.gen)
-        if pts.shape[0] == 0:
+        score = self._overlap(depth, T_wc, candidates)
+        if score is None:
             return candidates[-1:]
-        score = self.kfs.overlap(pts, candidates).cpu()
-        seen = [c for c, s in zip(candidates, score.tolist()) if s > 0.0 and c != candidates[-1]]
+        seen = [c for c, s in zip(candidates, score) if s > 0.0 and c != candidates[-1]]
         k = max(self.cfg.window - 2, 0)
         if len(seen) > k:
             perm = torch.randperm(len(seen), generator=self.gen)[:k].tolist()
             seen = [seen[i] for i in sorted(perm)]
         return sorted(set(seen + [candidates[-1]]))
+
+    def _overlap(self, depth: torch.Tensor, T_wc: torch.Tensor, candidates: list[int]) -> list[float] | None:
+        """Fraction of 256 random surface points of a (H, W) depth image at pose ``T_wc`` that
+        each keyframe of ``candidates`` sees; None without valid depth."""
+        pts = backproject(depth, self.kfs.K, T_wc, 256, self.gen)
+        return None if pts.shape[0] == 0 else self.kfs.overlap(pts, candidates).cpu().tolist()
 
     def _ba_terms(self, r, o, d, which, poses, batch, packed, partner=None):
         """Warping (each slot into ``partner[slot]``, default :func:`_partners`) + reprojection."""
@@ -188,12 +193,8 @@ class Mapper:
         ``ba.covisible_overlap`` of 256 surface points of keyframe ``a``; None if none does."""
         if not candidates:
             return None
-        _, depth = self.kfs.image(a)
-        pts = backproject(depth, self.kfs.K, self.kfs.poses[a], 256, self.gen)
-        if pts.shape[0] == 0:
-            return None
-        score = self.kfs.overlap(pts, candidates).cpu().tolist()
-        ok = [k for k, s in zip(candidates, score) if s >= self.ba.covisible_overlap]
+        score = self._overlap(self.kfs.image(a)[1], self.kfs.poses[a], candidates)
+        ok = [k for k, s in zip(candidates, score or []) if s >= self.ba.covisible_overlap]
         return ok[int(torch.randint(len(ok), (1,), generator=self.gen))] if ok else None
 
     def global_ba(self, fields: dict, max_depth: float, matches: dict | None = None,

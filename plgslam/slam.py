@@ -450,9 +450,7 @@ class SLAM:
         kf = self.keyframes.add(i, rgb_u8, depth, T, submap=self.submaps.active)
         if self.cfg.global_ba.reprojection > 0:
             self.sift[kf] = sift_features(rgb_u8.cpu().numpy(), depth.cpu().numpy(), self.cfg.global_ba.sift_features)
-            K = self.K.cpu().double().numpy()
-            for prev in range(max(0, kf - 2), kf):
-                self.matches[(prev, kf)] = match_pair(self.sift[prev], self.sift[kf], K)
+            self._match_pairs([(prev, kf) for prev in range(max(0, kf - 2), kf)])
         self._kf_since_gba += 1
         return kf
 

@@ -10,6 +10,9 @@ truth enters only that diagnostic, never the SLAM loop.
     python -m benchmarks.final_rounds runs/quality/synthetic_room.pt --rounds 0 5 20 50 \\
         --out benchmarks/results/final-rounds-cpu-room.json
     python -m benchmarks.final_rounds runs/quality/synthetic_room.pt --rounds 0 10 --gt-keyframe-poses ...
+
+``--tour WxH`` scores a state of ``benchmarks.long_sequence`` (<setting>/final.pt, saved after the
+last frame, before the run's own final rounds) on the four-room tour rendered at WxH instead.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import numpy as np
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("state", help="SLAM state saved by benchmarks.quality --save-state (synthetic_room)")
+    p.add_argument("--tour", metavar="WxH", help="the state is a long_sequence run of the four-room tour at WxH")
     p.add_argument("--rounds", type=int, nargs="+", default=[0, 5, 10, 20], help="cumulative round counts to score")
     p.add_argument("--gt-keyframe-poses", action="store_true", help="diagnostic: keyframes at their GT poses, fixed")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -79,6 +83,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
+    from benchmarks import long_sequence
     from benchmarks.harness import machine
     from benchmarks.quality import make_dataset
     from benchmarks.slam_runs import write_json
@@ -88,7 +93,9 @@ def main(argv=None) -> int:
         return 2
     extra = ["global_ba.lr_pose=0"] if args.gt_keyframe_poses else []
     slam = SLAM.load(args.state, [f"device={args.device}", *extra, *args.set])
-    dataset = make_dataset("synthetic_room", argparse.Namespace(frames=len(slam.refs)))   # the frames it ran
+    frames = len(slam.refs)                                                                   # the frames it ran
+    dataset = (long_sequence.make_dataset(argparse.Namespace(size=args.tour, resize=None, seed=0, frames=frames))
+               if args.tour else make_dataset("synthetic_room", argparse.Namespace(frames=frames)))
     if args.gt_keyframe_poses:
         put_keyframes_at_gt(slam, np.asarray(dataset.gt_poses()))
     if args.match_span and not slam.sift:
@@ -104,7 +111,7 @@ def main(argv=None) -> int:
         done = n
         rows.append({"rounds": n, "seconds": spent, **score(slam, dataset)})
         print(f"[final_rounds] {rows[-1]}", file=sys.stderr, flush=True)
-        write_json(args.out, {"state": args.state, "gt_keyframe_poses": args.gt_keyframe_poses, "overrides": args.set,
+        write_json(args.out, {"state": args.state, "tour": args.tour, "gt_keyframe_poses": args.gt_keyframe_poses, "overrides": args.set,
                               "match_span": args.match_span, "matched_pairs_by_gap": matched,
                               "iters_per_round": slam.cfg.global_ba.iters, "machine": machine(torch.device(args.device)),
                               "rows": rows})

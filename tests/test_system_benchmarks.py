@@ -113,6 +113,19 @@ def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monk
     assert not (tmp_path / "full" / "checkpoint.pt").exists()
     assert len(SLAM.load(tmp_path / "full" / "final.pt").refs) == 6      # kept for benchmarks.submap_drift
 
+    # benchmarks.final_rounds scores that state on the tour it ran (round 0: the saved trajectory)
+    import json
+
+    from benchmarks import final_rounds
+    from plgslam import eval as ev
+    out = tmp_path / "rounds.json"
+    assert final_rounds.main([str(tmp_path / "full" / "final.pt"), "--tour", "40x30", "--rounds", "0", "1",
+                              "--out", str(out), "--set", "mesh.voxel=0.2"]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    gt = L.make_dataset(args).gt_poses()
+    saved = ev.ate(SLAM.load(tmp_path / "full" / "final.pt").trajectory(), gt)["rmse_cm"]
+    assert [r["rounds"] for r in rows] == [0, 1] and rows[0]["ate_rmse_cm"] == pytest.approx(saved)
+
 
 def test_budget_sweep_summary_over_seeds():
     from benchmarks.budget_sweep import BUDGETS, summary, table as sweep_table

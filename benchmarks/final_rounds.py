@@ -26,7 +26,8 @@ import numpy as np
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("state", help="SLAM state saved by benchmarks.quality --save-state (synthetic_room)")
-    p.add_argument("--tour", metavar="WxH", help="the state is a long_sequence run of the four-room tour at WxH")
+    p.add_argument("--tour", metavar="WxH",
+                   help="the state is a long_sequence run of the four-room tour at WxH (scene seed 0, its default)")
     p.add_argument("--rounds", type=int, nargs="+", default=[0, 5, 10, 20], help="cumulative round counts to score")
     p.add_argument("--gt-keyframe-poses", action="store_true", help="diagnostic: keyframes at their GT poses, fixed")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -111,7 +112,8 @@ def main(argv=None) -> int:
         done = n
         rows.append({"rounds": n, "seconds": spent, **score(slam, dataset)})
         print(f"[final_rounds] {rows[-1]}", file=sys.stderr, flush=True)
-        write_json(args.out, {"state": args.state, "tour": args.tour, "gt_keyframe_poses": args.gt_keyframe_poses, "overrides": args.set,
+        write_json(args.out, {"state": args.state, "tour": args.tour, "gt_keyframe_poses": args.gt_keyframe_poses,
+                              "overrides": args.set,
                               "match_span": args.match_span, "matched_pairs_by_gap": matched,
                               "iters_per_round": slam.cfg.global_ba.iters, "machine": machine(torch.device(args.device)),
                               "rows": rows})

@@ -59,12 +59,7 @@ def put_keyframes_at_gt(slam, gt: np.ndarray) -> None:
 def match_span(slam, span: int) -> dict:
     """Add the SIFT matches of every keyframe pair up to ``span`` apart that the run did not
     match; returns {gap: pairs with matches}."""
-    from plgslam.features import match_pair
-    K = slam.K.cpu().double().numpy()
-    for b in range(len(slam.keyframes)):
-        for a in range(max(0, b - span), b):
-            if (a, b) not in slam.matches:
-                slam.matches[(a, b)] = match_pair(slam.sift[a], slam.sift[b], K)
+    slam._match_pairs([(a, b) for b in range(len(slam.keyframes)) for a in range(max(0, b - span), b)])
     found = [b - a for (a, b), m in slam.matches.items() if m is not None]
     return {g: found.count(g) for g in range(1, span + 1)}
 

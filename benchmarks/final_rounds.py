@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("state", help="SLAM state saved by benchmarks.quality --save-state (synthetic_room)")
     p.add_argument("--tour", metavar="WxH",
                    help="the state is a long_sequence run of the four-room tour at WxH (scene seed 0, its default)")
+    p.add_argument("--layout", default="four_rooms", help="with --tour: that run's layout")
     p.add_argument("--rounds", type=int, nargs="+", default=[0, 5, 10, 20], help="cumulative round counts to score")
     p.add_argument("--gt-keyframe-poses", action="store_true", help="diagnostic: keyframes at their GT poses, fixed")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -90,7 +91,8 @@ def main(argv=None) -> int:
     extra = ["global_ba.lr_pose=0"] if args.gt_keyframe_poses else []
     slam = SLAM.load(args.state, [f"device={args.device}", *extra, *args.set])
     frames = len(slam.refs)                                                                   # the frames it ran
-    dataset = (long_sequence.make_dataset(argparse.Namespace(size=args.tour, resize=None, seed=0, frames=frames))
+    dataset = (long_sequence.make_dataset(argparse.Namespace(size=args.tour, resize=None, seed=0,
+                                                                layout=args.layout, frames=frames))
                if args.tour else make_dataset("synthetic_room", argparse.Namespace(frames=frames)))
     if args.gt_keyframe_poses:
         put_keyframes_at_gt(slam, np.asarray(dataset.gt_poses()))

@@ -1,7 +1,9 @@
 """Issue #8: the full system and the ablation rows on a long multi-room synthetic sequence.
 
 The sequence is the default SyntheticScene tour (four rooms, about 440-470 frames a round):
-1500 frames go round about three times, leaving and re-entering every room. Each setting runs
+1500 frames go round about three times, leaving and re-entering every room. ``--layout
+eight_rooms`` takes two rows of four rooms instead (12.0-14.4 x 6.0-7.2 m, about 960-990 frames
+a round), several submap boxes across: 1500 frames go round about 1.5 times. Each setting runs
 in its own process, one after the other, and records ATE (mean, RMSE), mesh accuracy,
 completion and completion ratio (plgslam.runner.evaluate), seconds per frame, and the peak GPU
 memory (torch.cuda.max_memory_allocated) and peak RSS of the frames up to 25 %, 25-50 % and
@@ -63,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", default="320x240", help="rendered image size WxH")
     p.add_argument("--resize", type=float, help="scale the rendered images (and intrinsics) by this factor")
     p.add_argument("--seed", type=int, default=0, help="the scene's seed")
+    p.add_argument("--layout", default="four_rooms", choices=["four_rooms", "six_rooms", "eight_rooms"],
+                   help="the scene: two rows of 2, 3 or 4 rooms (a round of about 460, 710 or 970 frames)")
     p.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
     p.add_argument("--only", nargs="+", default=ROWS, choices=list(VARIANTS))
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every setting")
@@ -82,7 +86,8 @@ def make_dataset(args):
     from plgslam.datasets import SyntheticScene
     w, h = (int(v) for v in args.size.lower().split("x"))
     opts = {} if args.resize is None else {"resize": args.resize}
-    return SyntheticScene(seed=args.seed, width=w, height=h, n_frames=args.frames, **opts)
+    return SyntheticScene(seed=args.seed, layout=getattr(args, "layout", "four_rooms"), width=w, height=h,
+                          n_frames=args.frames, **opts)
 
 
 def segment_ends(n: int) -> dict[int, float]:
@@ -220,7 +225,7 @@ def main(argv=None) -> int:
     results = out.get("results", {})
     if args.resume:
         results.update(_finished_rows(args))
-    record = {"frames": args.frames, "size": args.size, "resize": args.resize, "seed": args.seed,
+    record = {"frames": args.frames, "size": args.size, "resize": args.resize, "seed": args.seed, "layout": args.layout,
               "overrides": args.set, "machine": machine(torch.device(args.device))}
     todo = [name for name in args.only if not (args.resume and _finished(results.get(name, {})))]
     start = time.perf_counter()

@@ -56,12 +56,13 @@ def main(argv=None) -> int:
     p.add_argument("checkpoints", nargs="+", help="SLAM checkpoints of runs on the synthetic tour")
     p.add_argument("--frames", type=int, default=450)
     p.add_argument("--size", default="80x60", help="the runs' image size WxH")
+    p.add_argument("--layout", default="four_rooms", help="the runs' SyntheticScene layout")
     p.add_argument("--out", help="JSON with the figures")
     args = p.parse_args(argv)
     from plgslam.datasets import SyntheticScene
     from plgslam.slam import SLAM
     w, h = (int(v) for v in args.size.lower().split("x"))
-    gt = np.asarray(SyntheticScene(seed=0, width=w, height=h, n_frames=args.frames).gt_poses())
+    gt = np.asarray(SyntheticScene(seed=0, layout=args.layout, width=w, height=h, n_frames=args.frames).gt_poses())
     out = {}
     for path in args.checkpoints:
         slam = SLAM.load(path, ["device=cpu"])

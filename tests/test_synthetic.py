@@ -228,3 +228,40 @@ def test_long_tour_leaves_and_reenters_every_room():
     assert set(rooms.tolist()) == {0, 1, 2, 3}
     # measured (seeds 0-2): 13-14 door crossings, each room entered 3-4 times, 316-457 frames in each
     assert len(entered) >= 12 and (counts >= 3).all() and (np.bincount(rooms, minlength=4) > 250).all(), counts
+
+
+@pytest.mark.parametrize("layout, columns", [("six_rooms", 3), ("eight_rooms", 4)])
+def test_wider_layouts_tour_every_room_with_clear_furniture(layout, columns):
+    """Two rows of 3 or 4 rooms: the tour goes through every room and back to its start, keeps
+    clear of the furniture, and no piece of furniture cuts into a wall or into another piece."""
+    s = SyntheticScene(layout=layout, n_frames=1000)
+    lo, hi = s.scene_bounds()
+    assert 3.0 * columns <= hi[0] <= 3.6 * columns and 6.0 <= hi[1] <= 7.2
+    P = s.gt_poses()
+    c = P[:, :3, 3]
+    k = int(round(s.frames_per_tour))
+    assert 230 * columns < k < 260 * columns                          # measured: seeds 0-2, 694-990
+    assert set(s._room_of(c[:k]).tolist()) == set(range(2 * columns))
+    loop = SyntheticScene(layout=layout, n_frames=k + 1).gt_poses()
+    assert np.linalg.norm(loop[k, :3, 3] - loop[0, :3, 3]) < 0.05
+    gap = np.maximum(np.maximum(s._lo[None] - c[:, None], c[:, None] - s._hi[None]), 0)
+    assert np.linalg.norm(gap, axis=2).min() > 0.3
+    step = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    assert 0.01 < step.min() and step.max() < 0.03
+    furniture = np.flatnonzero(s._kind == 3)
+    overlap = ((s._lo[furniture, None] < s._hi[None] - 1e-9) & (s._lo[None] < s._hi[furniture, None] - 1e-9)).all(2)
+    overlap[np.arange(len(furniture)), furniture] = False              # a box with itself
+    assert not overlap.any()
+
+
+def test_eight_rooms_depth_matches_ray_cast_of_gt_mesh():
+    s = SyntheticScene(layout="eight_rooms", n_frames=1000, width=40, height=30)
+    tris = np.asarray(s.gt_mesh().triangles)
+    K = s.intrinsics
+    u, v = np.meshgrid(np.arange(1, K.width, 3), np.arange(1, K.height, 3))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+    for i in (150, 700):                                             # rooms 1 and 5: middle ones, of each row
+        T = s.gt_poses()[i]
+        t_mesh = _ray_mesh(T[:3, 3], rays @ T[:3, :3].T, tris)
+        err = np.abs(t_mesh - s[i].depth[v.ravel(), u.ravel()])
+        assert np.isfinite(t_mesh).all() and np.mean(err < 1e-4) > 0.99, (i, np.sort(err)[-5:])

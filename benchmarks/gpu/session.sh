@@ -10,7 +10,8 @@
 #             teddy-eager, teddy-torch, teddy-queue2 (graph, mapping_queue=2); teddy is staged
 #             in /root/stage/slam by `remote.sh stage p3 slam`
 #   sweep ARGS  benchmarks.budget_sweep on teddy (staged as for bench), JOBS runs side by side (default 4)
-#   long [S [T [ROW..]]]  the 1500-frame tour (FRAMES=N: its first N frames), the rows (default all four) side by side, stops cleanly
+#   long [S [T [ROW..]]]  the 1500-frame tour (FRAMES=N: its first N frames; LAYOUT=eight_rooms: the 2 x 4 rooms), the rows
+#             (default all four) side by side, stops cleanly
 #             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
 #             frame takes minutes)
 set -uo pipefail
@@ -44,8 +45,9 @@ case "${1:-}" in
            done ;;
   sweep)   python -m benchmarks.budget_sweep --device cuda --teddy /root/stage/slam/tum_fr3_teddy --jobs "${JOBS:-4}" \
              --out "$OUT/budget-sweep.json" "${@:2}" > "$OUT/sweep.log" 2>&1; tail -12 "$OUT/sweep.log" ;;
-  long)    R=/root/runs/long_sequence${FRAMES:+-$FRAMES}   # outside the repo: kept between calls while warm
+  long)    R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}   # outside the repo: kept between calls while warm
            timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames "${FRAMES:-1500}" --size 160x120 --parallel \
+             --layout "${LAYOUT:-four_rooms}" \
              --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"; cp $R/*/row.json $R/*/state.json "$OUT/rows/" 2>/dev/null
            tail -8 "$OUT/long.log" ;;

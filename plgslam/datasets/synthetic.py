@@ -18,6 +18,12 @@ Long sequences: past ``frames_per_tour`` the camera goes round again, so ``n_fra
 (about three tours) leaves and re-enters each of the four rooms three times, along the same
 path each time.
 
+``layout="six_rooms"`` and ``"eight_rooms"`` widen the building to two rows of 3 or 4 rooms
+(9.0-10.8 or 12.0-14.4 m long): doors join neighbours within a row, and the end columns' rooms
+across the rows, so the tour goes out along one row and back along the other (about 710 or 970
+frames a round; the look-around keeps about its rate per metre). A middle room has its cabinet beside
+the door in its lower-x wall.
+
 ``layout="single_room"`` instead renders one closed room (4.2-4.8 m square, no doors) with a
 piece of furniture against each wall and tall blocks in two opposite corners; the camera
 circles its centre on an ellipse (about 6 m round, 240 frames at the default speed) looking
@@ -32,7 +38,8 @@ from .base import Intrinsics, RGBDDataset
 
 __all__ = ["LAYOUTS", "SyntheticScene"]
 
-LAYOUTS = ("four_rooms", "single_room")
+LAYOUTS = ("four_rooms", "six_rooms", "eight_rooms", "single_room")
+COLUMNS = {"four_rooms": 2, "six_rooms": 3, "eight_rooms": 4}  #: the multi-room layouts: 2 rows of this many rooms
 
 HEIGHT, WALL, DOOR_W, DOOR_H = 2.5, 0.12, 0.9, 2.1
 FLOOR, CEILING, WALLS, FURNITURE = 0, 1, 2, 3
@@ -40,11 +47,12 @@ _SHADE = np.array([[0.80, 0.92], [0.72, 0.86], [0.70, 1.0]])  # [axis, normal>0]
 
 
 class SyntheticScene(RGBDDataset):
-    """Procedural 4-room (or 1-room) RGB-D sequence (``name='synthetic'``, exact GT poses, depth and mesh).
+    """Procedural multi-room (or 1-room) RGB-D sequence (``name='synthetic'``, exact GT poses, depth and mesh).
 
     Args:
         seed: layout, furniture, colours and textures.
-        layout: 'four_rooms' (the tour through four rooms) or 'single_room' (one room, a loop inside it).
+        layout: 'four_rooms' (the tour through four rooms), 'six_rooms' or 'eight_rooms' (two rows of 3 or 4
+            rooms), or 'single_room' (one room, a loop inside it).
         width, height: image size (intrinsics fx = fy = 0.75 * width, centred principal point).
         n_frames: raw frame count (before ``stride``/``start``/``end``).
         speed: metres per frame along the tour, or None to fit one tour into ``n_frames``.
@@ -63,10 +71,11 @@ class SyntheticScene(RGBDDataset):
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
         self.layout = layout
+        self._columns = COLUMNS.get(layout, 1)
         self.seed, self.depth_noise, self._cache_max = int(seed), float(depth_noise), int(cache_frames)
         self._cache: dict[int, tuple] = {}
         rng = np.random.default_rng(self.seed)
-        if layout == "four_rooms":
+        if layout in COLUMNS:
             self._build_layout(rng)
             self._build_texture(rng)
             self._build_path(rng)
@@ -84,11 +93,13 @@ class SyntheticScene(RGBDDataset):
 
     # ------------------------------------------------------------------ layout
     def _build_layout(self, rng):
-        wx, wy = rng.uniform(3.0, 3.6, 2), rng.uniform(3.0, 3.6, 2)
+        n = self._columns
+        wx, wy = rng.uniform(3.0, 3.6, n), rng.uniform(3.0, 3.6, 2)
         X, Y, t = wx.sum(), wy.sum(), WALL / 2
         self._wx, self._wy = wx, wy
         self._shell = (np.zeros(3), np.array([X, Y, HEIGHT]))
-        self._col_c = np.array([wx[0] / 2, wx[0] + wx[1] / 2])  # room centres (x of column, y of row)
+        xs = np.cumsum(wx)
+        self._col_c = xs - wx / 2  # room centres (x of column, y of row)
         self._row_c = np.array([wy[0] / 2, wy[0] + wy[1] / 2])
         boxes, kinds = [], []
 
@@ -96,17 +107,19 @@ class SyntheticScene(RGBDDataset):
             boxes.append((np.array(lo, float), np.array(hi, float)))
             kinds.append(kind)
 
-        # wall at x = wx0 (doors A-B and D-C), wall at y = wy0 (doors A-D and B-C); spans as (a, b).
-        x0, y0, d = wx[0], wy[0], DOOR_W / 2
-        for a, b in self._spans(0, Y, self._row_c, []):
-            add((x0 - t, a, 0), (x0 + t, b, HEIGHT))
-        for c in self._row_c:
-            add((x0 - t, c - d, DOOR_H), (x0 + t, c + d, HEIGHT))
-        for a, b in self._spans(0, X, self._col_c, [(x0 - t, x0 + t)]):
+        # walls at x = xs[k] (a door in each row) and at y = wy0 (doors in the end columns); spans as (a, b).
+        y0, d = wy[0], DOOR_W / 2
+        for x0 in xs[:-1]:
+            for a, b in self._spans(0, Y, self._row_c, []):
+                add((x0 - t, a, 0), (x0 + t, b, HEIGHT))
+            for c in self._row_c:
+                add((x0 - t, c - d, DOOR_H), (x0 + t, c + d, HEIGHT))
+        ends = self._col_c[[0, -1]]
+        for a, b in self._spans(0, X, ends, [(x0 - t, x0 + t) for x0 in xs[:-1]]):
             add((a, y0 - t, 0), (b, y0 + t, HEIGHT))
-        for c in self._col_c:
+        for c in ends:
             add((c - d, y0 - t, DOOR_H), (c + d, y0 + t, HEIGHT))
-        for i in range(2):
+        for i in range(n):
             for j in range(2):
                 for lo, hi in self._furniture(rng, i, j):
                     add(lo, hi, FURNITURE)
@@ -167,36 +180,44 @@ class SyntheticScene(RGBDDataset):
         return out + ([(cur, b)] if cur < b else [])
 
     def _furniture(self, rng, i, j):
-        """Boxes along room (i, j)'s two outer walls plus a corner block and a box on a table."""
+        """Boxes along room (i, j)'s outer y-wall and an x-wall (the outer one in an end column, else
+        the one at its lower x, beside its door) plus a corner block and a box on a table."""
         (x0, x1), (y0, y1) = self._room_rect(i, j)
-        sx, sy = (1, -1)[i], (1, -1)[j]  # direction away from the outer walls
-        ox, oy = (x0, x1)[i], (y0, y1)[j]  # outer wall coordinates
-        ix, iy = (x1, x0)[i] - sx * WALL / 2, (y1, y0)[j] - sy * WALL / 2  # inner wall faces
+        last = i == self._columns - 1
+        sx, sy = (1, -1)[last], (1, -1)[j]  # direction away from the outer walls
+        ox, oy = (x0, x1)[last], (y0, y1)[j]  # outer wall coordinates
+        if 0 < i < self._columns - 1:       # middle column: the x-wall at x0 is inner, with a door
+            ox += WALL / 2
+        ix, iy = (x1, x0)[last] - sx * WALL / 2, (y1, y0)[j] - sy * WALL / 2  # inner wall faces
         cx, cy = self._col_c[i], self._row_c[j]
 
         def block(ax, ay, bx, by, z0, z1):
             return (np.array([min(ax, bx), min(ay, by), z0]), np.array([max(ax, bx), max(ay, by), z1]))
 
         out = []
-        # cabinet / shelf against the outer x-wall, in the half of the room near the inner y-wall
+        # cabinet / shelf against that x-wall, in the half of the room near the inner y-wall (past its door)
         dep, ln, h = rng.uniform(0.35, 0.6), rng.uniform(0.7, 1.2), rng.uniform(0.8, 1.9)
+        door = DOOR_W / 2 if 0 < i < self._columns - 1 else 0.0
+        ln = min(ln, abs(iy - cy) - door - 0.2) if door else ln
         lo, hi = min(cy, iy) + ln / 2 + 0.1, max(cy, iy) - ln / 2 - 0.1
+        lo, hi = (lo + door, hi) if iy > cy else (lo, hi - door)
         yc = rng.uniform(lo, hi) if hi > lo else (cy + iy) / 2
         out.append(block(ox, yc - ln / 2, ox + sx * dep, yc + ln / 2, 0.0, h))
-        # table / bed against the outer y-wall, near the inner x-wall, with a box on top
+        # table / bed against the outer y-wall, near the other x-wall, with a box on top
         dep, ln, h = rng.uniform(0.5, 0.8), rng.uniform(0.9, 1.4), rng.uniform(0.45, 0.8)
         xc = (cx + ix) / 2 + rng.uniform(-0.2, 0.2)
+        xc -= sx * max(0.0, sx * (xc + sx * ln / 2 - ix))  # not into that wall
         out.append(block(xc - ln / 2, oy, xc + ln / 2, oy + sy * dep, 0.0, h))
         s, hs = rng.uniform(0.2, 0.35), rng.uniform(0.15, 0.35)
         px, py = xc + rng.uniform(-0.2, 0.2), oy + sy * dep / 2
         out.append(block(px - s / 2, py - s / 2, px + s / 2, py + s / 2, h, h + hs))
-        # tall block in the outer corner
+        # tall block in the corner of that x-wall and the outer y-wall
         s, h = rng.uniform(0.35, 0.55), rng.uniform(1.0, 2.0)
         out.append(block(ox, oy, ox + sx * s, oy + sy * s, 0.0, h))
         return out
 
     def _room_rect(self, i, j):
-        xs, ys = [0, self._wx[0], self._wx.sum()], [0, self._wy[0], self._wy.sum()]
+        xs, ys = np.concatenate([[0.0], np.cumsum(self._wx)]), [0, self._wy[0], self._wy.sum()]
         return (xs[i], xs[i + 1]), (ys[j], ys[j + 1])
 
     # ------------------------------------------------------------------ appearance
@@ -208,7 +229,7 @@ class SyntheticScene(RGBDDataset):
         self._waves = dirs * freq[:, None]
         self._phase = rng.uniform(0, 2 * np.pi, k)
         self._amp = 1.0 / np.sqrt(freq) / np.sum(1.0 / np.sqrt(freq)) * 2.0
-        hue = rng.uniform(0, 1, 4)
+        hue = rng.uniform(0, 1, max(4, 2 * self._columns))
         self._room_wall = np.stack([_hsv(h, 0.25, 0.9) for h in hue])
         self._room_floor = np.stack([_hsv(h, 0.45, 0.65) for h in (hue + 0.5) % 1])
         nf = int((self._kind == FURNITURE).sum())
@@ -223,7 +244,8 @@ class SyntheticScene(RGBDDataset):
     def _room_of(self, p):
         if self.layout == "single_room":
             return np.zeros(len(p), int)
-        return (p[:, 0] > self._wx[0]).astype(int) + 2 * (p[:, 1] > self._wy[0]).astype(int)
+        column = np.searchsorted(np.cumsum(self._wx)[:-1], p[:, 0])
+        return column + self._columns * (p[:, 1] > self._wy[0]).astype(int)
 
     def shade(self, p, axis, sign, box):
         """Colour in [0, 1] (M, 3) of surface points p (M, 3) with normal ``sign * e_axis``;
@@ -266,15 +288,17 @@ class SyntheticScene(RGBDDataset):
     # ------------------------------------------------------------------ camera path
     def _build_path(self, rng, step=0.01, sigma=0.75):
         cx, cy = self._col_c, self._row_c
-        x0, y0 = self._wx[0], self._wy[0]
-        way = np.array([[cx[0], cy[0]], [x0, cy[0]], [cx[1], cy[0]], [cx[1], y0],
-                        [cx[1], cy[1]], [x0, cy[1]], [cx[0], cy[1]], [cx[0], y0]])
+        xs, y0 = np.cumsum(self._wx)[:-1], self._wy[0]
+        row = [cx[0]]                                   # x of the room centres and the doors between them
+        for x, c in zip(xs, cx[1:]):
+            row += [x, c]
+        way = np.array([[x, cy[0]] for x in row] + [[cx[-1], y0]] + [[x, cy[1]] for x in row[::-1]] + [[cx[0], y0]])
         pts = _resample(np.vstack([way, way[:1]]), step)[:-1]
         pts = _circular_smooth(pts, sigma / step)
         self._set_loop(pts, step)
         self._phases = rng.uniform(0, 2 * np.pi, 4)
-        self._wiggles = (5, 3, 4, 6)
-        start = np.array([x0 - 0.9, cy[0]])
+        self._wiggles = tuple(k * self._columns // 2 for k in (5, 3, 4, 6))  # the same per metre of tour
+        start = np.array([xs[0] - 0.9, cy[0]])
         self._s0 = float(np.argmin(np.linalg.norm(self._path - start, axis=1)) * step)
 
     def _build_room_path(self, rng, step=0.01, clearance=1.25, outwards=0.5):

@@ -86,7 +86,7 @@ def make_dataset(args):
     from plgslam.datasets import SyntheticScene
     w, h = (int(v) for v in args.size.lower().split("x"))
     opts = {} if args.resize is None else {"resize": args.resize}
-    return SyntheticScene(seed=args.seed, layout=getattr(args, "layout", "four_rooms"), width=w, height=h,
+    return SyntheticScene(seed=args.seed, layout=args.layout, width=w, height=h,
                           n_frames=args.frames, **opts)
 
 

@@ -99,6 +99,7 @@ class SyntheticScene(RGBDDataset):
         self._wx, self._wy = wx, wy
         self._shell = (np.zeros(3), np.array([X, Y, HEIGHT]))
         xs = np.cumsum(wx)
+        self._x_walls = xs[:-1]    # x of the walls between columns
         self._col_c = xs - wx / 2  # room centres (x of column, y of row)
         self._row_c = np.array([wy[0] / 2, wy[0] + wy[1] / 2])
         boxes, kinds = [], []
@@ -109,13 +110,13 @@ class SyntheticScene(RGBDDataset):
 
         # walls at x = xs[k] (a door in each row) and at y = wy0 (doors in the end columns); spans as (a, b).
         y0, d = wy[0], DOOR_W / 2
-        for x0 in xs[:-1]:
+        for x0 in self._x_walls:
             for a, b in self._spans(0, Y, self._row_c, []):
                 add((x0 - t, a, 0), (x0 + t, b, HEIGHT))
             for c in self._row_c:
                 add((x0 - t, c - d, DOOR_H), (x0 + t, c + d, HEIGHT))
         ends = self._col_c[[0, -1]]
-        for a, b in self._spans(0, X, ends, [(x0 - t, x0 + t) for x0 in xs[:-1]]):
+        for a, b in self._spans(0, X, ends, [(x0 - t, x0 + t) for x0 in self._x_walls]):
             add((a, y0 - t, 0), (b, y0 + t, HEIGHT))
         for c in ends:
             add((c - d, y0 - t, DOOR_H), (c + d, y0 + t, HEIGHT))
@@ -183,10 +184,10 @@ class SyntheticScene(RGBDDataset):
         """Boxes along room (i, j)'s outer y-wall and an x-wall (the outer one in an end column, else
         the one at its lower x, beside its door) plus a corner block and a box on a table."""
         (x0, x1), (y0, y1) = self._room_rect(i, j)
-        last = i == self._columns - 1
+        last, middle = i == self._columns - 1, 0 < i < self._columns - 1
         sx, sy = (1, -1)[last], (1, -1)[j]  # direction away from the outer walls
         ox, oy = (x0, x1)[last], (y0, y1)[j]  # outer wall coordinates
-        if 0 < i < self._columns - 1:       # middle column: the x-wall at x0 is inner, with a door
+        if middle:                          # the x-wall at x0 is inner, with a door
             ox += WALL / 2
         ix, iy = (x1, x0)[last] - sx * WALL / 2, (y1, y0)[j] - sy * WALL / 2  # inner wall faces
         cx, cy = self._col_c[i], self._row_c[j]
@@ -197,8 +198,8 @@ class SyntheticScene(RGBDDataset):
         out = []
         # cabinet / shelf against that x-wall, in the half of the room near the inner y-wall (past its door)
         dep, ln, h = rng.uniform(0.35, 0.6), rng.uniform(0.7, 1.2), rng.uniform(0.8, 1.9)
-        door = DOOR_W / 2 if 0 < i < self._columns - 1 else 0.0
-        ln = min(ln, abs(iy - cy) - door - 0.2) if door else ln
+        door = DOOR_W / 2 if middle else 0.0
+        ln = min(ln, abs(iy - cy) - door - 0.2) if middle else ln
         lo, hi = min(cy, iy) + ln / 2 + 0.1, max(cy, iy) - ln / 2 - 0.1
         lo, hi = (lo + door, hi) if iy > cy else (lo, hi - door)
         yc = rng.uniform(lo, hi) if hi > lo else (cy + iy) / 2
@@ -217,7 +218,7 @@ class SyntheticScene(RGBDDataset):
         return out
 
     def _room_rect(self, i, j):
-        xs, ys = np.concatenate([[0.0], np.cumsum(self._wx)]), [0, self._wy[0], self._wy.sum()]
+        xs, ys = [0.0, *self._x_walls, self._wx.sum()], [0, self._wy[0], self._wy.sum()]
         return (xs[i], xs[i + 1]), (ys[j], ys[j + 1])
 
     # ------------------------------------------------------------------ appearance
@@ -244,7 +245,7 @@ class SyntheticScene(RGBDDataset):
     def _room_of(self, p):
         if self.layout == "single_room":
             return np.zeros(len(p), int)
-        column = np.searchsorted(np.cumsum(self._wx)[:-1], p[:, 0])
+        column = np.searchsorted(self._x_walls, p[:, 0])
         return column + self._columns * (p[:, 1] > self._wy[0]).astype(int)
 
     def shade(self, p, axis, sign, box):
@@ -288,7 +289,7 @@ class SyntheticScene(RGBDDataset):
     # ------------------------------------------------------------------ camera path
     def _build_path(self, rng, step=0.01, sigma=0.75):
         cx, cy = self._col_c, self._row_c
-        xs, y0 = np.cumsum(self._wx)[:-1], self._wy[0]
+        xs, y0 = self._x_walls, self._wy[0]
         row = [cx[0]]                                   # x of the room centres and the doors between them
         for x, c in zip(xs, cx[1:]):
             row += [x, c]

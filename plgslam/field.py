@@ -73,7 +73,8 @@ class TriplaneField(nn.Module):
         self.color_decoder = mlp(blob + cfg.latent + n_app * c, cfg.hidden, cfg.layers, 3)
         self.log_beta = nn.Parameter(torch.tensor(math.log(cfg.beta_init)))
         self.seen_cell = self.step / 2
-        self.register_buffer("seen", self._empty_seen())
+        self.register_buffer("seen", self._empty_seen())        # cells holding an observed surface
+        self.register_buffer("observed", self._empty_seen())    # cells a ray crossed or ended in
 
     def _empty_seen(self) -> torch.Tensor:
         n = [round((b - a) * self.step / self.seen_cell) for a, b in zip(*self.cells)]
@@ -86,30 +87,59 @@ class TriplaneField(nn.Module):
         return idx.clamp(torch.zeros_like(n), n - 1), ok
 
     @torch.no_grad()
-    def mark_seen(self, x: torch.Tensor) -> None:
-        """Record observed surface points (M, 3): the cells (half the coarse voxel) they fall in."""
+    def mark_seen(self, x: torch.Tensor, origin: torch.Tensor | None = None) -> None:
+        """Record observed surface points (M, 3): the cells (half the coarse voxel) they fall in.
+        With the camera ``origin`` (3,), also record the cells on each segment origin -> point as
+        observed (free space the rays crossed; the field was trained there)."""
         idx, ok = self._seen_index(x)
         idx = idx[ok]
         self.seen[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        self.observed[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        if origin is None or x.shape[0] == 0:
+            return
+        o = origin.to(x)
+        n = max(1, math.ceil(float((x - o).norm(dim=-1).max()) / (self.seen_cell / 2)))   # samples per segment
+        for t in torch.linspace(0, 1, n + 1, device=x.device, dtype=x.dtype)[:-1].split(16):
+            idx, ok = self._seen_index((o + t[:, None, None] * (x - o)).reshape(-1, 3))
+            idx = idx[ok]
+            self.observed[idx[:, 0], idx[:, 1], idx[:, 2]] = True
 
-    def _seen_dilated(self) -> torch.Tensor:
-        """(nx, ny, nz) float: 1 in cells that hold an observed surface or touch one."""
-        return torch.nn.functional.max_pool3d(self.seen[None, None].float(), 3, 1, 1)[0, 0]
+    @staticmethod
+    def _dilated(grid: torch.Tensor) -> torch.Tensor:
+        """(nx, ny, nz) float: 1 in cells that are set in the bool ``grid`` or touch one."""
+        return torch.nn.functional.max_pool3d(grid[None, None].float(), 3, 1, 1)[0, 0]
+
+    def _lookup(self, grid: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(M,) bool: points in or next to a cell set in ``grid``."""
+        idx, ok = self._seen_index(x)
+        return ok & (self._dilated(grid)[idx[:, 0], idx[:, 1], idx[:, 2]] > 0)
+
+    def _interpolate(self, grid: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(M,) in [0, 1]: :meth:`_lookup`'s cells interpolated trilinearly between cell centres
+        (continuous in x; 0 outside the box)."""
+        u = (2 * (x - self.lo.to(x.dtype)) / (self.hi - self.lo).to(x.dtype) - 1).flip(-1)  # grid_sample's (z, y, x)
+        return torch.nn.functional.grid_sample(self._dilated(grid).to(x.dtype)[None, None], u.view(1, -1, 1, 1, 3),
+                                               mode="bilinear", padding_mode="zeros", align_corners=False).view(-1)
 
     @torch.no_grad()
     def is_seen(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) bool: points in a cell (or a neighbour of a cell) that holds an observed surface."""
-        idx, ok = self._seen_index(x)
-        return ok & (self._seen_dilated()[idx[:, 0], idx[:, 1], idx[:, 2]] > 0)
+        return self._lookup(self.seen, x)
+
+    @torch.no_grad()
+    def is_observed(self, x: torch.Tensor) -> torch.Tensor:
+        """(M,) bool: points in or next to a cell that a ray of this field's training crossed or ended in."""
+        return self._lookup(self.observed, x)
 
     @torch.no_grad()
     def seen_weight(self, x: torch.Tensor) -> torch.Tensor:
-        """(M,) in [0, 1]: :meth:`is_seen`'s cells interpolated trilinearly between cell centres
-        (continuous in x; 0 outside the box)."""
-        u = (2 * (x - self.lo.to(x.dtype)) / (self.hi - self.lo).to(x.dtype) - 1).flip(-1)  # grid_sample's (z, y, x)
-        grid = self._seen_dilated().to(x.dtype)[None, None]
-        return torch.nn.functional.grid_sample(grid, u.view(1, -1, 1, 1, 3), mode="bilinear",
-                                               padding_mode="zeros", align_corners=False).view(-1)
+        """(M,) in [0, 1]: :meth:`is_seen` made continuous in x (0 outside the box)."""
+        return self._interpolate(self.seen, x)
+
+    @torch.no_grad()
+    def observed_weight(self, x: torch.Tensor) -> torch.Tensor:
+        """(M,) in [0, 1]: :meth:`is_observed` made continuous in x (0 outside the box)."""
+        return self._interpolate(self.observed, x)
 
     def _set_box(self, cells):
         self.cells = (list(cells[0]), list(cells[1]))
@@ -162,6 +192,9 @@ class TriplaneField(nn.Module):
         f._set_box(cells)                                                          # the grown box
         f.features = nn.Parameter(torch.zeros_like(state["features"]))
         f.seen = torch.zeros_like(state["seen"])
+        if "observed" not in state:           # a checkpoint from before the observed grid: its surfaces only
+            state = {**state, "observed": state["seen"]}
+        f.observed = torch.zeros_like(state["observed"])
         f.load_state_dict(state)
         return f
 
@@ -210,8 +243,9 @@ class TriplaneField(nn.Module):
         new = self._fresh_features((new_lo, new_hi)).to(device=old.device, dtype=old.dtype)
         self._place(old, old_cells, new)
         self.features = nn.Parameter(new)
-        seen, sh = self._empty_seen(), [round((a - b) * self.step / self.seen_cell) for a, b in zip(old_lo, new_lo)]
-        o = self.seen
-        seen[sh[0]:sh[0] + o.shape[0], sh[1]:sh[1] + o.shape[1], sh[2]:sh[2] + o.shape[2]] = o
-        self.seen = seen
+        sh = [round((a - b) * self.step / self.seen_cell) for a, b in zip(old_lo, new_lo)]
+        for name in ("seen", "observed"):
+            old_grid, grid = getattr(self, name), self._empty_seen()
+            grid[sh[0]:sh[0] + old_grid.shape[0], sh[1]:sh[1] + old_grid.shape[1], sh[2]:sh[2] + old_grid.shape[2]] = old_grid
+            setattr(self, name, grid)
         return True

@@ -483,7 +483,7 @@ class SLAM:
             self.keyframes.poses[kf_id] = orthonormalize(T)
         if i % mc.every == 0 or event is not None:
             with self._phase("mark_seen"):
-                self.field.mark_seen(backproject(depth, self.K, T, 20000, self.gen))
+                self.field.mark_seen(backproject(depth, self.K, T, 20000, self.gen), origin=T[:3, 3])
         t2 = time.perf_counter()
         self.timings["map"] += t2 - t1
         g = c.global_ba
@@ -588,7 +588,8 @@ class SLAM:
     # ---- outputs -------------------------------------------------------------------------
     def mesh(self, voxel: float | None = None, submap: int | None = None):
         """Mesh (trimesh) of all submaps fused by IDW (or of one ``submap``), limited to
-        space seen by a keyframe."""
+        space seen by a keyframe and observed by a submap (an untrained field's zero level
+        set is no surface)."""
         import trimesh
         self.flush()
         if self.field is None:
@@ -598,7 +599,7 @@ class SLAM:
             lo = torch.stack([m.lo for m in f.fields]).min(0).values
             hi = torch.stack([m.hi for m in f.fields]).max(0).values
             tr = self.cfg.field.truncation
-            mask_fn = (lambda p: seen_mask(p, self.keyframes, tr)) if self.cfg.mesh.visibility else None
+            mask_fn = (lambda p: seen_mask(p, self.keyframes, tr) & f.is_observed(p)) if self.cfg.mesh.visibility else None
             mesh = extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, voxel or self.cfg.mesh.voxel, mask_fn)
         self.submaps.release()
         return mesh

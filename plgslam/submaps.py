@@ -29,9 +29,10 @@ class Submap:
 class FusedField(torch.nn.Module):
     """Several submaps seen as one field: at each point the SDF and colour of every submap
     whose box contains it, blended with weights 1 / |x - centre|^p (PLGSLAM's IDW fusion).
-    A submap that has not observed the surface near a point (its seen grid, interpolated) gets
-    ``unseen`` times its weight there: its features are untrained, so where another submap has
-    seen the point the blend is that submap's (``unseen=1``: plain IDW). Exposes the interface
+    A submap's weight at a point is scaled by its trust there: 1 where it saw a surface near the
+    point, ``unseen`` where its rays only crossed the point as free space, ``unseen``^2 where it
+    has no observation at all (its features are untrained). So where another submap has seen
+    the point the blend is that submap's (``unseen=1``: plain IDW). Exposes the interface
     of :class:`TriplaneField` that rendering and meshing use."""
 
     def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0,
@@ -53,13 +54,15 @@ class FusedField(torch.nn.Module):
 
     def _weights(self, x):
         """(N, S) normalised weights: 1/d^p, tapered linearly to 0 over the last ``taper`` metres
-        inside each box so that the blend has no seam at a box face, times a factor from
-        ``unseen`` (no surface seen near x) to 1 (seen). Continuous in x."""
+        inside each box so that the blend has no seam at a box face, times the trust (from
+        ``unseen``^2: not observed, over ``unseen``: free space, to 1: surface seen). Continuous in x."""
         d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
         to_face = torch.stack([torch.minimum(x - f.lo, f.hi - x).min(-1).values for f in self.fields], -1)
         taper = (to_face / self.taper).clamp(0, 1)
         seen = torch.stack([f.seen_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
-        trust = self.unseen + (1 - self.unseen) * seen
+        observed = torch.stack([f.observed_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
+        u = self.unseen
+        trust = u * u + (u - u * u) * observed + (1 - u) * seen
         w = torch.where(to_face >= 0, d.pow(-self.power) * taper * trust, torch.zeros_like(d))
         total = w.sum(-1, keepdim=True)
         return w / total.clamp_min(1e-12), total[:, 0] > 0
@@ -83,6 +86,11 @@ class FusedField(torch.nn.Module):
     def is_seen(self, x):
         """(M,) bool: points that some submap has seen (see :meth:`TriplaneField.is_seen`)."""
         return torch.stack([f.is_seen(x) for f in self.fields], -1).any(-1)
+
+    @torch.no_grad()
+    def is_observed(self, x):
+        """(M,) bool: points that some submap has observed (see :meth:`TriplaneField.is_observed`)."""
+        return torch.stack([f.is_observed(x) for f in self.fields], -1).any(-1)
 
 
 class SubmapManager:

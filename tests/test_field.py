@@ -157,6 +157,23 @@ def test_mark_seen_is_seen_and_grow_keeps_it():
     assert f.is_seen(p).all() and not f.is_seen(far).any()
 
 
+def test_mark_seen_with_an_origin_marks_the_free_space_on_each_ray_and_grow_keeps_it():
+    f = _field()
+    o = torch.tensor([0.1, 0.1, 0.1])
+    ends = torch.tensor([[0.1, 0.1, 0.9], [0.7, 0.1, 0.1]])
+    f.mark_seen(ends, origin=o)
+    c = f.seen_cell
+    on_rays = torch.cat([o + t * (ends - o) for t in torch.linspace(0, 1, 7)])
+    off = torch.tensor([[0.7, 0.1, 0.9], [0.1, 0.7, 0.1]])    # 0.6 m from both rays, many cells
+    assert f.is_observed(on_rays).all() and not f.is_observed(off).any()
+    assert f.is_seen(ends).all() and not f.is_seen(on_rays[:4]).any()     # surfaces only at the ends
+    assert f.seen.sum() == 2 and f.observed.sum() >= 2 * round(0.8 / c) - 1
+    assert f.observed_weight(on_rays).min() > 0.99 and float(f.observed_weight(off).max()) == 0.0
+    n = int(f.observed.sum())
+    f.grow(torch.tensor([-1.3, -0.3, 0.1]), torch.tensor([0.7, 1.4, 2.1]))
+    assert int(f.observed.sum()) == n and f.is_observed(on_rays).all() and not f.is_observed(off).any()
+
+
 def test_one_blob_shape_and_range():
     u = torch.rand(100, 3, generator=seeded(6))
     b = one_blob(u, 16)

@@ -167,8 +167,12 @@ def test_fusion_follows_the_submap_that_saw_the_point():
     a.mark_seen(ov)                                           # only a observed this surface
     w, _ = f._weights(ov)
     torch.testing.assert_close(w.sum(-1), torch.ones(5))
-    unseen = f.unseen * ub                                    # b keeps 1e-3 of its IDW weight
-    torch.testing.assert_close(w[:, 1], unseen / (ua + unseen))
+    u = f.unseen
+    torch.testing.assert_close(w[:, 1], u * u * ub / (ua + u * u * ub))   # b never observed it: 1e-6 of its weight
+    b.mark_seen(_line(0.3, 0.3, 1).expand(50, 3), origin=torch.tensor([2.3, 0.1, -0.2]))  # b's rays crossed it
+    assert b.is_observed(ov).all() and not b.is_seen(ov).any()
+    w, _ = f._weights(ov)
+    torch.testing.assert_close(w[:, 1], u * ub / (ua + u * ub))           # free space: 1e-3 of its weight
     assert (w[:, 1] < 1e-2).all()
     with torch.no_grad():
         s, sa, sb = f.sdf(ov), a.sdf(ov), b.sdf(ov)
@@ -178,6 +182,18 @@ def test_fusion_follows_the_submap_that_saw_the_point():
     b.mark_seen(ov)                                           # both saw it: plain IDW again
     wo, _ = f._weights(ov)
     torch.testing.assert_close(wo[:, 0], ua / (ua + ub))
+
+
+def test_fusion_prefers_the_submap_whose_rays_crossed_the_point_over_an_untrained_one():
+    a, b, f = _two_fields()
+    ov = _line(0.65, 0.85, 5)
+    b.mark_seen(_line(2.4, 2.4, 1), origin=torch.tensor([0.6, 0.1, -0.2]))  # b saw free space up to x = 2.4
+    assert b.is_observed(ov).all() and not a.is_observed(ov).any()
+    w, _ = f._weights(ov)
+    assert (w[:, 1] > 0.99).all()                             # a's untrained features barely count
+    fa = FusedField([a], [f.centres[0]])
+    assert not f.is_observed(_line(-0.9, 0.3, 10)).any() and f.is_observed(ov).all()
+    assert not fa.is_observed(ov).any()
 
 
 def test_seen_weight_is_one_near_seen_surface_zero_far_and_continuous():

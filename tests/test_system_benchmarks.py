@@ -126,6 +126,26 @@ def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monk
     saved = ev.ate(SLAM.load(tmp_path / "full" / "final.pt").trajectory(), gt)["rmse_cm"]
     assert [r["rounds"] for r in rows] == [0, 1] and rows[0]["ate_rmse_cm"] == pytest.approx(saved)
 
+    # benchmarks.mesh_errors: a GT mesh plus a triangle in mid-air shows exactly that triangle, in its room
+    import numpy as np
+    import trimesh
+
+    from benchmarks import mesh_errors
+    slam, scene = SLAM.load(tmp_path / "full" / "final.pt"), L.make_dataset(args)
+    A = ev.ate(slam.trajectory(), scene.gt_poses())["transform"]
+    phantom = trimesh.Trimesh([[1.0, 1.0, 2.2], [1.3, 1.0, 2.2], [1.0, 1.3, 2.2]], [[0, 1, 2]])
+    mesh = trimesh.util.concatenate([scene.gt_mesh(), phantom]).apply_transform(np.linalg.inv(A))
+    found = mesh_errors.locate(slam, scene, mesh, far=0.10, samples=40_000)
+    room = int(scene._room_of(phantom.vertices)[0])
+    assert found["far_vertices"] == 3 and found["far_by_room"] == {room: 3}
+    assert len(found["far_per_submap"]) == len(slam.submaps.submaps)
+    mesh.export(tmp_path / "phantom.ply")
+    out = tmp_path / "mesh-errors.json"
+    assert mesh_errors.main([str(tmp_path / "full" / "final.pt"), "--size", "40x30", "--frames", "6",
+                             "--mesh", str(tmp_path / "phantom.ply"), "--samples", "40000", "--out", str(out)]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["vertices"] == len(mesh.vertices) and rec["far_by_room"] == {str(room): 3}
+
 
 def test_budget_sweep_summary_over_seeds():
     from benchmarks.budget_sweep import BUDGETS, summary, table as sweep_table

@@ -111,7 +111,8 @@ class SubmapConfig:
     init_iters: int = 60                  #: iterations that train a new submap on overlapping frames
     init_frames: int = 4                  #: keyframes (most recent, inside the new box) it trains on
     idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
-    unseen_weight: float = 1e-3           #: fusion weight factor where a submap saw no surface (1: plain IDW)
+    unseen_weight: float = 1e-3           #: fusion trust where a submap saw only free space (its square where it
+                                          #: observed nothing; 1: plain IDW)
     track_neighbours: int = 0             #: track through the fusion of the active submap and up to this many
                                           #: others whose box (core + margin) holds the camera (0: active alone)
     shared_window: bool = False           #: local BA may also draw other submaps' keyframes taken in the active

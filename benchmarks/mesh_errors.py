@@ -4,8 +4,9 @@ From a state that ``benchmarks.long_sequence`` keeps (<setting>/final.pt: after 
 before the run's final rounds), mesh it (or read a mesh exported from it), align it to the
 ground truth by the trajectory's ATE fit, and measure each vertex's distance to samples of the
 whole GT surface (no culling: a wall where there is none counts wherever it is). Reports the
-share of vertices farther than ``--far``, where they lie (room, 1 m cell), and for them, per
-submap: the share its box holds, its rays observed, it saw as surface, and its fusion weight.
+share of vertices farther than ``--far``, where they lie (room, 1 m cell), the share of them in
+some keyframe's view, and per submap: the shares its box holds, its rays observed and it saw as
+surface, and its mean fusion weight there.
 
     python -m benchmarks.mesh_errors RUNS/full/final.pt --layout eight_rooms --size 80x60 --frames 600 \\
         --out benchmarks/results/mesh-errors-cpu-eight-rooms-600.json
@@ -66,6 +67,15 @@ def per_submap(slam, x) -> list[dict]:
     return rows
 
 
+def in_keyframe_view(slam, x) -> float:
+    """The share of points ``x`` (M, 3) that the mesh's view mask keeps: inside some keyframe's
+    frustum, no deeper than its depth + truncation."""
+    import torch
+    from plgslam.mesh import seen_mask
+    x = torch.as_tensor(x, dtype=torch.float32)
+    return float(seen_mask(x, slam.keyframes, slam.cfg.field.truncation).float().mean()) if len(x) else 0.0
+
+
 def locate(slam, scene, mesh, far: float, samples: int) -> dict:
     """The share of ``mesh``'s vertices farther than ``far`` from the GT surface, and where they lie."""
     import trimesh
@@ -82,7 +92,7 @@ def locate(slam, scene, mesh, far: float, samples: int) -> dict:
                                                              np.arange(np.floor(lo[1]), hi[1] + 1)])
     return {"vertices": len(v), "faces": len(mesh.faces), "mean_distance_cm": float(d.mean() * 100),
             "share_over_5cm": float((d > 0.05).mean()), f"share_over_{round(far * 100)}cm": float(bad.mean()),
-            "far_vertices": int(bad.sum()),
+            "far_vertices": int(bad.sum()), "far_in_keyframe_view": in_keyframe_view(slam, mesh.vertices[bad]),
             "far_by_room": {int(r): int((rooms == r).sum()) for r in np.unique(rooms)},
             "far_per_1m_cell_x_rows_y_cols": cells.astype(int).tolist(),
             "cells_start_xy_m": [float(np.floor(lo[0])), float(np.floor(lo[1]))],

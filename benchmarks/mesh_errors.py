@@ -57,6 +57,8 @@ def per_submap(slam, x) -> list[dict]:
     """For points ``x`` (M, 3) in the SLAM frame: per submap, the shares its box holds, it has
     observed and seen as surface, and its mean fusion weight."""
     import torch
+    if len(x) == 0:
+        return []
     x = torch.as_tensor(x, dtype=torch.float32)
     fused = slam.submaps.fused(None)
     w, _ = fused._weights(x)

@@ -599,10 +599,17 @@ class SLAM:
             lo = torch.stack([m.lo for m in f.fields]).min(0).values
             hi = torch.stack([m.hi for m in f.fields]).max(0).values
             tr = self.cfg.field.truncation
-            mask_fn = (lambda p: seen_mask(p, self.keyframes, tr) & f.is_observed(p)) if self.cfg.mesh.visibility else None
+            mask_fn = (lambda p: self._visible(f, p, tr)) if self.cfg.mesh.visibility else None
             mesh = extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, voxel or self.cfg.mesh.voxel, mask_fn)
         self.submaps.release()
         return mesh
+
+    def _visible(self, fused, p: torch.Tensor, truncation: float) -> torch.Tensor:
+        """(M,) bool: points some submap observed and some keyframe saw (the keyframe test, the
+        costly one, only where the first holds)."""
+        ok = fused.is_observed(p)
+        ok[ok.clone()] = seen_mask(p[ok], self.keyframes, truncation)
+        return ok
 
     # ---- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict:

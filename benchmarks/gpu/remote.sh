@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # There: `stage pN [extra]` copies a carried piece (and the carried folder .gpu/extra) to
-# /root/stage; `install` reassembles and installs.
+# /root/stage; `install` reassembles and installs; `light` (carry .gpu/light) installs trimesh and
+# dill alone, in one call: enough for the torch backend (`--set backend=torch`), no Warp or Taichi.
 set -euo pipefail
 case "$1" in
   stage) mkdir -p /root/stage && cp ".gpu/$2"/* /root/stage/
@@ -12,5 +13,8 @@ case "$1" in
     cat warp.part.0 warp.part.1 warp.part.2 > "$(cat warp.name)"
     python3 -m pip install -q --no-index --no-deps --no-compile --target /root/site ./*.whl
     ;;
-  *) echo "usage: remote.sh stage pN | install" >&2; exit 2 ;;
+  light)
+    python3 -m pip install -q --no-index --no-deps --no-compile --target /root/site .gpu/light/*.whl
+    ;;
+  *) echo "usage: remote.sh stage pN | install | light" >&2; exit 2 ;;
 esac

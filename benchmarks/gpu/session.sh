@@ -13,7 +13,7 @@
 #   long [S [T [ROW..]]]  the 1500-frame tour (FRAMES=N: its first N frames; LAYOUT=eight_rooms: the 2 x 4 rooms), the rows
 #             (default all four) side by side, stops cleanly
 #             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
-#             frame takes minutes)
+#             frame takes minutes); SET="K=V ..": overrides for every row (e.g. backend=torch after remote.sh light)
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -48,7 +48,7 @@ case "${1:-}" in
   long)    R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}   # outside the repo: kept between calls while warm
            timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames "${FRAMES:-1500}" --size 160x120 --parallel \
              --layout "${LAYOUT:-four_rooms}" \
-             --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
+             --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} ${SET:+--set $SET} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"; cp $R/*/row.json $R/*/state.json "$OUT/rows/" 2>/dev/null
            tail -8 "$OUT/long.log" ;;
   *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]" >&2; exit 2 ;;

@@ -44,6 +44,7 @@ ROWS = ["full", "no_submaps", "no_global_ba", "no_joint_encoding"]
 #: the ablation's settings and variants of the full system tried against them
 VARIANTS = {**SETTINGS,
             "track_fused": ["submaps.track_neighbours=1"],
+            "gba_fused": ["global_ba.fused=true"],
             "track_fused_gba_fused": ["submaps.track_neighbours=1", "global_ba.fused=true"],
             "shared_window": ["submaps.shared_window=true"],
             "track_fused_shared_window": ["submaps.track_neighbours=1", "submaps.shared_window=true"],

@@ -104,17 +104,27 @@ class TriplaneField(nn.Module):
             idx = idx[ok]
             self.observed[idx[:, 0], idx[:, 1], idx[:, 2]] = True
 
-    @staticmethod
-    def _dilated(grid: torch.Tensor) -> torch.Tensor:
-        """(nx, ny, nz) float: 1 in cells that are set in the bool ``grid`` or touch one."""
-        return torch.nn.functional.max_pool3d(grid[None, None].float(), 3, 1, 1)[0, 0]
+    def _dilated(self, name: str) -> torch.Tensor:
+        """(nx, ny, nz) float: 1 in cells that are set in the bool grid ``name`` ("seen" or
+        "observed") or touch one. Kept until the grid is written to or replaced (the fusion asks
+        for it per mesh chunk and per tracking iteration); moving the field drops it."""
+        grid, cache = getattr(self, name), self.__dict__.setdefault("_dilation", {})
+        hit = cache.get(name)
+        if hit is None or hit[0] is not grid or hit[1] != grid._version:
+            hit = (grid, grid._version, torch.nn.functional.max_pool3d(grid[None, None].float(), 3, 1, 1)[0, 0])
+            cache[name] = hit
+        return hit[2]
 
-    def _lookup(self, grid: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """(M,) bool: points in or next to a cell set in ``grid``."""
+    def _apply(self, fn, *args, **kwargs):
+        self.__dict__.pop("_dilation", None)       # no copy left behind on the device a field leaves
+        return super()._apply(fn, *args, **kwargs)
+
+    def _lookup(self, grid: str, x: torch.Tensor) -> torch.Tensor:
+        """(M,) bool: points in or next to a cell set in the grid named ``grid``."""
         idx, ok = self._seen_index(x)
         return ok & (self._dilated(grid)[idx[:, 0], idx[:, 1], idx[:, 2]] > 0)
 
-    def _interpolate(self, grid: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _interpolate(self, grid: str, x: torch.Tensor) -> torch.Tensor:
         """(M,) in [0, 1]: :meth:`_lookup`'s cells interpolated trilinearly between cell centres
         (continuous in x; 0 outside the box)."""
         u = (2 * (x - self.lo.to(x.dtype)) / (self.hi - self.lo).to(x.dtype) - 1).flip(-1)  # grid_sample's (z, y, x)
@@ -124,22 +134,22 @@ class TriplaneField(nn.Module):
     @torch.no_grad()
     def is_seen(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) bool: points in a cell (or a neighbour of a cell) that holds an observed surface."""
-        return self._lookup(self.seen, x)
+        return self._lookup("seen", x)
 
     @torch.no_grad()
     def is_observed(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) bool: points in or next to a cell that a ray of this field's training crossed or ended in."""
-        return self._lookup(self.observed, x)
+        return self._lookup("observed", x)
 
     @torch.no_grad()
     def seen_weight(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) in [0, 1]: :meth:`is_seen` made continuous in x (0 outside the box)."""
-        return self._interpolate(self.seen, x)
+        return self._interpolate("seen", x)
 
     @torch.no_grad()
     def observed_weight(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) in [0, 1]: :meth:`is_observed` made continuous in x (0 outside the box)."""
-        return self._interpolate(self.observed, x)
+        return self._interpolate("observed", x)
 
     def _set_box(self, cells):
         self.cells = (list(cells[0]), list(cells[1]))

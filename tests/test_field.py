@@ -157,6 +157,19 @@ def test_mark_seen_is_seen_and_grow_keeps_it():
     assert f.is_seen(p).all() and not f.is_seen(far).any()
 
 
+def test_the_dilated_grid_is_kept_until_the_grid_changes_or_the_field_moves():
+    f = _field()
+    first = f._dilated("seen")
+    assert f._dilated("seen") is first and float(first.sum()) == 0.0         # kept between calls
+    f.mark_seen(torch.tensor([[0.1, 0.1, 0.5]]))                              # written in place
+    marked = f._dilated("seen")
+    assert marked is not first and float(marked.sum()) == 27.0                # the cell and its 26 neighbours
+    f.grow(torch.tensor([-1.3, -0.3, 0.1]), torch.tensor([0.7, 1.4, 2.1]))   # replaced
+    assert f._dilated("seen").shape == f.seen.shape != marked.shape
+    f.to(torch.float32)                                                       # moving drops the copy
+    assert "_dilation" not in f.__dict__ and float(f._dilated("seen").sum()) == 27.0
+
+
 def test_mark_seen_with_an_origin_marks_the_free_space_on_each_ray_and_grow_keeps_it():
     f = _field()
     o = torch.tensor([0.1, 0.1, 0.1])

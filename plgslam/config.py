@@ -108,8 +108,10 @@ class SubmapConfig:
     margin: float = 1.5                   #: the field box extends this far beyond the core (overlap)
     max_margin: float = 4.0               #: the active box grows to observed points up to this far beyond the core
     hysteresis: float = 0.3               #: leave the core by this much before switching
-    init_iters: int = 60                  #: iterations that train a new submap on overlapping frames
-    init_frames: int = 4                  #: keyframes (most recent, inside the new box) it trains on
+    init_iters: int = 200                 #: iterations that train a new submap on overlapping frames
+    init_frames: int = 8                  #: keyframes (most recent, inside the new box) it trains on; 200 x 8
+                                          #: instead of 60 x 4: eight-room tour, 600 frames (CPU, 80x60, one
+                                          #: seed), ATE RMSE 1.08 against 1.81 cm, one map 0.98 (benchmarks/README)
     idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
     unseen_weight: float = 1e-3           #: fusion trust where a submap saw only free space (its square where it
                                           #: observed nothing; 1: plain IDW)

@@ -51,6 +51,13 @@ def analyse(est: np.ndarray, gt: np.ndarray, events: list, top: int = 8) -> dict
                                "frames_after_event": int(f - event_frames[event_frames <= f].max())} for f in worst]}
 
 
+def run_names(paths: list[str]) -> list[str]:
+    """A key per checkpoint: its file name without suffix, or folder/name where two share it
+    (every long_sequence setting keeps its state as <setting>/final.pt)."""
+    stems = [pathlib.Path(p).stem for p in paths]
+    return [s if stems.count(s) == 1 else f"{pathlib.Path(p).parent.name}/{s}" for p, s in zip(paths, stems)]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoints", nargs="+", help="SLAM checkpoints of runs on the synthetic tour")
@@ -64,11 +71,11 @@ def main(argv=None) -> int:
     w, h = (int(v) for v in args.size.lower().split("x"))
     gt = np.asarray(SyntheticScene(seed=0, layout=args.layout, width=w, height=h, n_frames=args.frames).gt_poses())
     out = {}
-    for path in args.checkpoints:
+    for path, name in zip(args.checkpoints, run_names(args.checkpoints)):
         slam = SLAM.load(path, ["device=cpu"])
         est = slam.trajectory()
-        r = out[pathlib.Path(path).stem] = analyse(est, gt[:len(est)], slam.events)
-        print(f"{pathlib.Path(path).stem}: ATE RMSE {r['ate_rmse_cm']:.2f} cm, frame-to-frame motion error "
+        r = out[name] = analyse(est, gt[:len(est)], slam.events)
+        print(f"{name}: ATE RMSE {r['ate_rmse_cm']:.2f} cm, frame-to-frame motion error "
               f"{r['motion_error_mean_cm']:.2f} cm on average")
         print("| frames | submap | RMSE, whole run's alignment [cm] | RMSE, own alignment [cm] |\n| --- | ---: | ---: | ---: |")
         for s in r["stretches"]:

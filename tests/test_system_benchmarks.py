@@ -203,6 +203,11 @@ def test_submap_drift_separates_drift_between_submaps_from_error_within_one():
     assert next(m for m in r["worst_motions"] if m["frame"] == 12)["frames_after_event"] == 0
 
 
+def test_submap_drift_names_each_state_even_where_two_files_share_a_name():
+    from benchmarks.submap_drift import run_names
+    assert run_names(["runs/a/final.pt", "runs/b/final.pt", "x/one.pt"]) == ["a/final", "b/final", "one"]
+
+
 def test_final_rounds_from_a_saved_room_state(tmp_path):
     import json
 

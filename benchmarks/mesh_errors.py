@@ -44,13 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
 def observe_keyframes(slam, n: int = 20000, seed: int = 0) -> None:
     """Mark each keyframe's rays in the observed grid of the submap it was taken in."""
     import torch
-    from plgslam.keyframes import backproject
+    from plgslam.slam import mark_view
     gen = torch.Generator().manual_seed(seed)
     kf = slam.keyframes
     for i, frame in enumerate(kf.frames):
-        _, depth = kf.image(i)
-        T = kf.poses[i]
-        slam.submaps.submaps[frame.submap].field.mark_seen(backproject(depth, slam.K, T, n, gen), origin=T[:3, 3])
+        mark_view(slam.submaps.submaps[frame.submap].field, kf.image(i)[1], slam.K, kf.poses[i], gen, n)
 
 
 def per_submap(slam, x) -> list[dict]:

@@ -35,6 +35,12 @@ from .threads import MappingThread
 from .tracker import Tracker, graph_backend, predict_pose
 
 
+def mark_view(field, depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor, generator, n: int = 20000) -> None:
+    """Mark in ``field`` what the view (depth (H, W), intrinsics K, pose T_wc (4, 4)) observed: the
+    surface points of ``n`` random rays and the free space between the camera and them."""
+    field.mark_seen(backproject(depth, K, T, n, generator), origin=T[:3, 3])
+
+
 @dataclass
 class SLAMResult:
     timestamps: np.ndarray                 #: (N,)
@@ -483,7 +489,7 @@ class SLAM:
             self.keyframes.poses[kf_id] = orthonormalize(T)
         if i % mc.every == 0 or event is not None:
             with self._phase("mark_seen"):
-                self.field.mark_seen(backproject(depth, self.K, T, 20000, self.gen), origin=T[:3, 3])
+                mark_view(self.field, depth, self.K, T, self.gen)
         t2 = time.perf_counter()
         self.timings["map"] += t2 - t1
         g = c.global_ba

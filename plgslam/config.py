@@ -162,6 +162,12 @@ class GlobalBAConfig:
 class MeshConfig:
     voxel: float = 0.04                   #: marching cubes spacing (m)
     visibility: bool = True               #: mesh only space seen by a keyframe
+    surface_share: float = 0.5            #: ... and where submaps that saw a surface carry at least this share
+                                          #: of the fusion (0: where any submap observed the space)
+
+    def __post_init__(self):
+        if not 0 <= self.surface_share <= 1:
+            raise ConfigError(f"mesh.surface_share must be in [0, 1], got {self.surface_share}")
 
 
 @dataclass(frozen=True)

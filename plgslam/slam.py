@@ -611,9 +611,12 @@ class SLAM:
         return mesh
 
     def _visible(self, fused, p: torch.Tensor, truncation: float) -> torch.Tensor:
-        """(M,) bool: points some submap observed and some keyframe saw (the keyframe test, the
-        costly one, only where the first holds)."""
-        ok = fused.is_observed(p)
+        """(M,) bool: points where the fusion is carried by submaps that saw a surface there
+        (``mesh.surface_share``; with 0, points some submap observed) and that some keyframe saw
+        (the keyframe test, the costly one, only where the first holds). A zero crossing in space
+        that was only crossed by rays, or at the edge of what a submap saw, is no observed surface."""
+        share = self.cfg.mesh.surface_share
+        ok = fused.surface_share(p) >= share if share > 0 else fused.is_observed(p)
         ok[ok.clone()] = seen_mask(p[ok], self.keyframes, truncation)
         return ok
 

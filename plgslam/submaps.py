@@ -56,6 +56,12 @@ class FusedField(torch.nn.Module):
         """(N, S) normalised weights: 1/d^p, tapered linearly to 0 over the last ``taper`` metres
         inside each box so that the blend has no seam at a box face, times the trust (from
         ``unseen``^2: not observed, over ``unseen``: free space, to 1: surface seen). Continuous in x."""
+        w, _ = self._raw_weights(x)
+        total = w.sum(-1, keepdim=True)
+        return w / total.clamp_min(1e-12), total[:, 0] > 0
+
+    def _raw_weights(self, x):
+        """((N, S) unnormalised weights of :meth:`_weights`, (N, S) each submap's seen weight)."""
         d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
         to_face = torch.stack([torch.minimum(x - f.lo, f.hi - x).min(-1).values for f in self.fields], -1)
         taper = (to_face / self.taper).clamp(0, 1)
@@ -63,9 +69,15 @@ class FusedField(torch.nn.Module):
         observed = torch.stack([f.observed_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
         u = self.unseen
         trust = u * u + (u - u * u) * observed + (1 - u) * seen
-        w = torch.where(to_face >= 0, d.pow(-self.power) * taper * trust, torch.zeros_like(d))
-        total = w.sum(-1, keepdim=True)
-        return w / total.clamp_min(1e-12), total[:, 0] > 0
+        return torch.where(to_face >= 0, d.pow(-self.power) * taper * trust, torch.zeros_like(d)), seen
+
+    @torch.no_grad()
+    def surface_share(self, x):
+        """(N,) in [0, 1]: the share of the blend at ``x`` (N, 3) carried by submaps that saw a
+        surface there (their seen weight); 0 outside every box. Where it is low, the blend's zero
+        level set is no observed surface: free space or the edge of what a submap saw."""
+        w, seen = self._raw_weights(x)
+        return (w * seen).sum(-1) / w.sum(-1).clamp_min(1e-30)
 
     def forward(self, x):
         if len(self.fields) == 1:

@@ -1,4 +1,6 @@
 """The SLAM system end to end on tiny synthetic sequences (CPU, torch backend, few iterations)."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -76,6 +78,33 @@ def test_run_mesh_not_empty(run12):
     f = slam.field
     lo, hi = f.lo.numpy(), f.hi.numpy()
     assert (mesh.vertices >= lo - 1e-4).all() and (mesh.vertices <= hi + 1e-4).all()
+
+
+def test_mesh_space_is_where_a_surface_was_seen_not_free_space_rays_crossed(run12):
+    slam, _ = run12
+    kf, tr = slam.keyframes, slam.cfg.field.truncation
+    _, depth = kf.image(0)
+    v, u = torch.meshgrid(torch.arange(4, H - 4, 4), torch.arange(4, W - 4, 4), indexing="ij")
+    d = depth[v, u].flatten()
+    rays = torch.stack([(u.flatten() - slam.K[0, 2]) / slam.K[0, 0], (v.flatten() - slam.K[1, 2]) / slam.K[1, 1],
+                        torch.ones_like(d)], -1)
+    near = d > 1.5                                            # halfway is then > 0.75 m from the surface
+    surface = rays[near] * d[near, None]
+    free = rays[near] * (0.5 * d[near, None])                 # on the ray, halfway to the surface
+    T = kf.poses[0]
+    surface, free = surface @ T[:3, :3].T + T[:3, 3], free @ T[:3, :3].T + T[:3, 3]
+    fused = slam.submaps.fused()
+    assert near.sum() > 10 and fused.is_observed(free).float().mean() > 0.9      # rays crossed it
+    assert slam._visible(fused, surface, tr).float().mean() > 0.9
+    assert slam._visible(fused, free, tr).float().mean() < 0.1                    # seen as free space only
+    cfg = slam.cfg                                            # the rule before: observed space counted
+    slam.cfg = dataclasses.replace(cfg, mesh=dataclasses.replace(cfg.mesh, surface_share=0.0))
+    try:
+        assert slam._visible(fused, free, tr).float().mean() > 0.9
+    finally:
+        slam.cfg = cfg
+    with pytest.raises(ConfigError, match="mesh.surface_share"):
+        load_config(None, ["mesh.surface_share=1.5"])
 
 
 def test_streaming_track_returns_poses(scene):

@@ -196,6 +196,23 @@ def test_fusion_prefers_the_submap_whose_rays_crossed_the_point_over_an_untraine
     assert not fa.is_observed(ov).any()
 
 
+def test_surface_share_is_the_blend_carried_by_submaps_that_saw_a_surface():
+    a, b, f = _two_fields()
+    ov = _line(0.65, 0.85, 5)                                 # inside both boxes
+    out = torch.tensor([[5.0, 0.0, 0.0]])
+    assert torch.equal(f.surface_share(ov), torch.zeros(5)) and float(f.surface_share(out)) == 0.0
+    b.mark_seen(_line(2.4, 2.4, 1), origin=torch.tensor([0.6, 0.1, -0.2]))   # b's rays crossed ov, no surface
+    assert b.is_observed(ov).all() and not f.is_seen(ov).any()
+    assert (f.surface_share(ov) == 0).all()                   # b carries the blend, but saw only free space
+    a.mark_seen(ov)                                           # a saw a surface at ov
+    w, _ = f._weights(ov)
+    torch.testing.assert_close(f.surface_share(ov), w[:, 0])  # a's weight, b's is 1e-3 of its IDW weight
+    assert (f.surface_share(ov) > 0.99).all()
+    b.mark_seen(ov)                                           # both saw it
+    torch.testing.assert_close(f.surface_share(ov), torch.ones(5))
+    assert float(f.surface_share(out)) == 0.0
+
+
 def test_seen_weight_is_one_near_seen_surface_zero_far_and_continuous():
     a, _, _ = _two_fields()
     p = torch.tensor([[0.05, 0.05, 0.05]])

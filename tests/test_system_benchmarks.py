@@ -146,6 +146,16 @@ def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monk
     rec = json.loads(out.read_text())
     assert rec["vertices"] == len(mesh.vertices) and rec["far_by_room"] == {str(room): 3}
 
+    # benchmarks.mesh_rule meshes the state once per mesh.surface_share and leaves its config as it was
+    from benchmarks import mesh_rule
+    cfg = slam.cfg
+    r = mesh_rule.score(slam, scene, 1.0)
+    assert slam.cfg is cfg and r["ate_rmse_cm"] == pytest.approx(saved) and r["mesh_faces"] >= 0
+    out = tmp_path / "mesh-rule.json"
+    assert mesh_rule.main([str(tmp_path / "full" / "final.pt"), "--size", "40x30", "--frames", "6",
+                           "--shares", "0", "0.5", "--out", str(out)]) == 0
+    assert list(json.loads(out.read_text())["rows"]["full/final.pt"]) == ["0.0", "0.5"]
+
 
 def test_budget_sweep_summary_over_seeds():
     from benchmarks.budget_sweep import BUDGETS, summary, table as sweep_table

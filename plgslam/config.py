@@ -163,7 +163,9 @@ class MeshConfig:
     voxel: float = 0.04                   #: marching cubes spacing (m)
     visibility: bool = True               #: mesh only space seen by a keyframe
     surface_share: float = 0.5            #: ... and where submaps that saw a surface carry at least this share
-                                          #: of the fusion (0: where any submap observed the space)
+                                          #: of the fusion (0: where any submap observed the space). Eight-room
+                                          #: tour, 600 frames: full system's acc. 5.68 -> 3.37 cm, comp. ratio
+                                          #: 32.5 -> 32.4 %; the demo's mesh is the same (benchmarks/README)
 
     def __post_init__(self):
         if not 0 <= self.surface_share <= 1:

@@ -19,13 +19,8 @@ import time
 
 
 def score(slam, dataset, mesh) -> dict:
-    import numpy as np
-
-    from benchmarks.slam_runs import evaluate_run
-    from plgslam.slam import SLAMResult
-    gt = np.asarray(dataset.gt_poses())[:len(slam.refs)]
-    r = SLAMResult(np.array(slam.timestamps), slam.trajectory(), mesh, {}, list(slam.failures), gt)
-    m = evaluate_run(r, dataset, slam)
+    from benchmarks.slam_runs import evaluate_state
+    m = evaluate_state(slam, dataset, mesh)
     return {"ate_rmse_cm": m["ate"]["rmse_cm"], **m.get("mesh", {}), "mesh_faces": m["mesh_faces"]}
 
 

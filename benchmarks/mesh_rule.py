@@ -22,10 +22,7 @@ import time
 
 def score(slam, dataset, share: float) -> dict:
     """``slam``'s mesh under ``mesh.surface_share=share``, scored against ``dataset``."""
-    import numpy as np
-
-    from benchmarks.slam_runs import evaluate_run
-    from plgslam.slam import SLAMResult
+    from benchmarks.slam_runs import evaluate_state
     cfg = slam.cfg
     slam.cfg = dataclasses.replace(cfg, mesh=dataclasses.replace(cfg.mesh, surface_share=share))
     try:
@@ -34,8 +31,7 @@ def score(slam, dataset, share: float) -> dict:
         mesh_s = time.perf_counter() - t0
     finally:
         slam.cfg = cfg
-    gt = np.asarray(dataset.gt_poses())[:len(slam.refs)]
-    m = evaluate_run(SLAMResult(np.array(slam.timestamps), slam.trajectory(), mesh, {}, [], gt), dataset, slam)
+    m = evaluate_state(slam, dataset, mesh)
     return {"ate_rmse_cm": m["ate"]["rmse_cm"], "mesh": m.get("mesh"), "mesh_observed": m.get("mesh_observed"),
             "mesh_faces": m["mesh_faces"], "mesh_s": round(mesh_s, 1)}
 

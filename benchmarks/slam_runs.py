@@ -64,6 +64,17 @@ def evaluate_run(result, dataset, slam, ate: dict | None = None) -> dict:
         return {**evaluate(result, dataset, slam, ate=ate), "mesh_faces": faces, "mesh_error": str(e)}
 
 
+def evaluate_state(slam, dataset, mesh) -> dict:
+    """:func:`evaluate_run` of a loaded SLAM state's trajectory with ``mesh`` (e.g. meshed again
+    under another rule), against the first frames of ``dataset``."""
+    import numpy as np
+
+    from plgslam.slam import SLAMResult
+    gt = np.asarray(dataset.gt_poses())[:len(slam.refs)]
+    return evaluate_run(SLAMResult(np.array(slam.timestamps), slam.trajectory(), mesh, {}, list(slam.failures), gt),
+                        dataset, slam)
+
+
 def _cell(metrics: dict, section: str, key: str) -> str:
     v = metrics.get(section, {}).get(key)
     return "-" if v is None else f"{v:.2f}"

@@ -9,14 +9,29 @@ from skimage import measure
 from .geometry import invert, transform
 
 
+def lattice(lo: torch.Tensor, hi: torch.Tensor, voxel: float):
+    """The points (M, 3) of the lattice of spacing ``voxel`` over [lo, hi] (on ``lo``'s device),
+    and its axes (list of 1-D np arrays)."""
+    axes = [torch.arange(float(a), float(b) + 1e-6, voxel) for a, b in zip(lo.tolist(), hi.tolist())]
+    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).to(lo.device)
+    return grid, [a.numpy() for a in axes]
+
+
+@torch.no_grad()
+def evaluate(fn, points: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+    """``fn`` (M, 3) -> (M, ...) over ``points`` in chunks, on the CPU."""
+    if points.shape[0] == 0:
+        return fn(points).cpu()
+    return torch.cat([fn(points[i:i + chunk]).cpu() for i in range(0, points.shape[0], chunk)])
+
+
 @torch.no_grad()
 def query_grid(fn, lo: torch.Tensor, hi: torch.Tensor, voxel: float, chunk: int = 65536):
     """Evaluate ``fn`` (M, 3) -> (M, ...) on the lattice of spacing ``voxel`` over [lo, hi].
     Returns (values (nx, ny, nz, ...), axes list of 1-D np arrays)."""
-    axes = [torch.arange(float(a), float(b) + 1e-6, voxel) for a, b in zip(lo.tolist(), hi.tolist())]
-    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).to(lo.device)
-    vals = torch.cat([fn(grid[i:i + chunk]) for i in range(0, grid.shape[0], chunk)])
-    return vals.reshape(*[len(a) for a in axes], *vals.shape[1:]).cpu(), [a.numpy() for a in axes]
+    grid, axes = lattice(lo, hi, voxel)
+    vals = evaluate(fn, grid, chunk)
+    return vals.reshape(*[len(a) for a in axes], *vals.shape[1:]), axes
 
 
 @torch.no_grad()
@@ -42,13 +57,23 @@ def seen_mask(points: torch.Tensor, keyframes, truncation: float, stride: int = 
 def extract_mesh(sdf_fn, color_fn, lo: torch.Tensor, hi: torch.Tensor, voxel: float,
                  mask_fn=None) -> trimesh.Trimesh:
     """Zero level set of ``sdf_fn`` over [lo, hi]; ``mask_fn`` (M, 3) -> bool limits it to
-    observed space. Vertex colours (uint8) come from ``color_fn`` (M, 3) -> (M, 3) in [0, 1]."""
-    sdf, axes = query_grid(sdf_fn, lo, hi, voxel)
-    mask = None
-    if mask_fn is not None:
-        mask = query_grid(mask_fn, lo, hi, voxel)[0].numpy().astype(bool)
+    observed space. Vertex colours (uint8) come from ``color_fn`` (M, 3) -> (M, 3) in [0, 1].
+    With a mask, ``sdf_fn`` is evaluated only at the corners of the cubes marching cubes visits
+    (the mask dilated by one voxel); the mesh is the same as with it evaluated everywhere."""
+    grid, axes = lattice(lo, hi, voxel)
+    shape = [len(a) for a in axes]
+    if mask_fn is None:
+        sdf, mask = evaluate(sdf_fn, grid).reshape(shape), None
+    else:
+        mask = evaluate(mask_fn, grid).reshape(shape).bool()
+        if not mask.any():
+            return trimesh.Trimesh()
+        corners = torch.nn.functional.max_pool3d(mask[None, None].float(), 3, 1, 1)[0, 0] > 0
+        sdf = torch.ones(shape)                        # outside: no cube visited reads it
+        sdf[corners] = evaluate(sdf_fn, grid[corners.reshape(-1).to(grid.device)]).float()
+        mask = mask.numpy()
     vol = sdf.numpy().astype(np.float32)
-    if not (vol.min() < 0 < vol.max()) or (mask is not None and not mask.any()):
+    if not (vol.min() < 0 < vol.max()):
         return trimesh.Trimesh()
     try:
         verts, faces, _, _ = measure.marching_cubes(vol, level=0.0, spacing=(voxel,) * 3, mask=mask)

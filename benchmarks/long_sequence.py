@@ -46,7 +46,8 @@ VARIANTS = {**SETTINGS,
             "track_fused": ["submaps.track_neighbours=1"],
             "gba_fused": ["global_ba.fused=true"],
             "track_fused_gba_fused": ["submaps.track_neighbours=1", "global_ba.fused=true"],
-            "shared_window": ["submaps.shared_window=true"],
+            "shared_window": ["submaps.shared_window=true"],      # the default since session 18
+            "own_window": ["submaps.shared_window=false"],        # the default before
             "track_fused_shared_window": ["submaps.track_neighbours=1", "submaps.shared_window=true"],
             "fused_all": ["submaps.track_neighbours=1", "global_ba.fused=true", "submaps.shared_window=true"],
             "long_submap_init": ["submaps.init_iters=200", "submaps.init_frames=8"],   # the defaults since session 16

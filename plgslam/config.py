@@ -117,8 +117,10 @@ class SubmapConfig:
                                           #: observed nothing; 1: plain IDW)
     track_neighbours: int = 0             #: track through the fusion of the active submap and up to this many
                                           #: others whose box (core + margin) holds the camera (0: active alone)
-    shared_window: bool = False           #: local BA may also draw other submaps' keyframes taken in the active
-                                          #: core + margin (poses fixed): the overlap frames that anchor a new submap
+    shared_window: bool = True            #: local BA may also draw other submaps' keyframes taken in the active
+                                          #: core + margin (poses fixed): the overlap frames that anchor a new submap.
+                                          #: Eight-room tour, 600 frames (CPU, 80x60), ATE RMSE 1.08 -> 1.02 cm
+                                          #: (SLAM seed 0) and 1.92 -> 1.23 cm (seed 1); one map 0.98 and 0.84
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:

@@ -19,9 +19,7 @@ def lattice(lo: torch.Tensor, hi: torch.Tensor, voxel: float):
 
 @torch.no_grad()
 def evaluate(fn, points: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
-    """``fn`` (M, 3) -> (M, ...) over ``points`` in chunks, on the CPU."""
-    if points.shape[0] == 0:
-        return fn(points).cpu()
+    """``fn`` (M, 3) -> (M, ...) over ``points`` (M >= 1) in chunks, on the CPU."""
     return torch.cat([fn(points[i:i + chunk]).cpu() for i in range(0, points.shape[0], chunk)])
 
 
@@ -81,7 +79,7 @@ def extract_mesh(sdf_fn, color_fn, lo: torch.Tensor, hi: torch.Tensor, voxel: fl
         return trimesh.Trimesh()
     verts = verts + np.array([a[0] for a in axes])
     v = torch.from_numpy(verts).float().to(lo.device)
-    colors = torch.cat([color_fn(v[i:i + 65536]) for i in range(0, v.shape[0], 65536)]) if len(v) else v
+    colors = evaluate(color_fn, v) if len(v) else v
     rgba = np.concatenate([(colors.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8),
                            np.full((len(verts), 1), 255, np.uint8)], 1)
     return trimesh.Trimesh(verts, faces, vertex_colors=rgba, process=False)

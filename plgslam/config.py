@@ -121,10 +121,17 @@ class SubmapConfig:
                                           #: core + margin (poses fixed): the overlap frames that anchor a new submap.
                                           #: Eight-room tour, 600 frames (CPU, 80x60), ATE RMSE 1.08 -> 1.02 cm
                                           #: (SLAM seed 0) and 1.92 -> 1.23 cm (seed 1); one map 0.98 and 0.84
+    anchor: float = 0.0                   #: weight of the overlap term: the active map's SDF held to the fusion of
+                                          #: the other submaps near surfaces they saw in its box (squared error in
+                                          #: metres, as the SDF centre loss; 0: off)
+    anchor_points: int = 20000            #: points of that term, drawn once per activation
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:
             raise ConfigError(f"submaps.unseen_weight must be in (0, 1], got {self.unseen_weight}")
+        if self.anchor < 0 or self.anchor_points < 1:
+            raise ConfigError(f"submaps.anchor must be >= 0 and submaps.anchor_points >= 1, "
+                              f"got {self.anchor} and {self.anchor_points}")
         if self.track_neighbours < 0:
             raise ConfigError(f"submaps.track_neighbours must be >= 0, got {self.track_neighbours}")
 

@@ -105,11 +105,13 @@ class Mapper:
 
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
             optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None,
-            fixed_kfs=()):
+            fixed_kfs=(), anchor=None):
         """Local BA: optimise ``field`` and the poses of the window keyframes and of the current
-        frame (the oldest window keyframe, keyframe 0 and ``fixed_kfs`` fixed). Refined keyframe
-        poses are written back; returns the refined current pose (4, 4). A non-finite loss
-        restores the map and poses from before the call (counted in ``self.recoveries``)."""
+        frame (the oldest window keyframe, keyframe 0 and ``fixed_kfs`` fixed). ``anchor``:
+        (points (M, 3), SDF (M,), weight), an SDF the field is held to there (other submaps'
+        geometry in the overlap, see :func:`anchor_loss`). Refined keyframe poses are written
+        back; returns the refined current pose (4, 4). A non-finite loss restores the map and
+        poses from before the call (counted in ``self.recoveries``)."""
         cfg = self.cfg
         optimize_poses = cfg.optimize_poses if optimize_poses is None else optimize_poses
         dev = depth.device
@@ -140,6 +142,8 @@ class Mapper:
                     loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
                 if pose_opt is not None:
                     loss = loss + self._ba_terms(r, o, d, which, poses, batch, packed)
+                if anchor is not None:
+                    loss = loss + anchor_loss(field, *anchor, cfg.pixels, self.truncation, self.dgen)
                 finite.step(loss)
         with torch.no_grad():
             final = apply_delta(base, delta * free) if finite.ok else base
@@ -275,6 +279,13 @@ def _carry_state(old: torch.optim.Optimizer, old_cells, new: torch.optim.Optimiz
             elif p_new is field.features:
                 new.state[p_new] = {k: field.regrid(v, old_cells) if k.startswith("exp_avg") else v
                                     for k, v in st.items()}
+
+
+def anchor_loss(field, points, sdf, weight: float, n: int, truncation: float, generator) -> torch.Tensor:
+    """``weight`` x the mean squared difference (metres) between ``field``'s SDF and ``sdf``
+    (truncation units) at ``n`` of ``points`` (M, 3) drawn at random."""
+    idx = torch.randint(points.shape[0], (n,), generator=generator, device=points.device)
+    return weight * ((field.sdf(points[idx]) - sdf[idx]) * truncation).pow(2).mean()
 
 
 def _ends_inside(field, o, d, depth) -> torch.Tensor:

@@ -146,6 +146,7 @@ class SLAM:
         self.matches: dict[tuple[int, int], object] = {}   # (kf a, kf b) -> consistent matches
         self.events: list[tuple[int, str, int]] = []       # (frame, what happened, submap)
         self._kf_since_gba = 0
+        self._anchor, self._anchor_at = None, None       # submaps.anchor's points, drawn at event count _anchor_at
         self._finished_at: int | None = None           # frame count at the last finish()
         self.mode = "threaded" if _resolve_threaded(config.mode, self.device) else "sequential"
         self._mapping: MappingThread | None = None       # threaded: the mapping thread, started on frame 1
@@ -470,11 +471,12 @@ class SLAM:
                 kf_id = self._add_keyframe(i, rgb_u8, depth, T)
         active = self.submaps.active
         candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
+        anchor = self._overlap_anchor()
         if event == "allocated":                 # train the new submap on overlapping frames first
             near = self._keyframes_in_active_box(kf_id)
             with self._phase("submap_init"):
                 self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
-                                max_depth, optimize_poses=False)
+                                max_depth, optimize_poses=False, anchor=anchor)
         if i % mc.every == 0 or event is not None:
             shared = ([k for k in self._keyframes_in_active_box(kf_id) if self.keyframes.frames[k].submap != active]
                       if c.submaps.shared_window else [])
@@ -484,7 +486,7 @@ class SLAM:
             with self._phase("local_ba"):
                 T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, max_depth,
                                     optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches,
-                                    fixed_kfs=set(shared))
+                                    fixed_kfs=set(shared), anchor=anchor)
         if kf_id >= 0:
             self.keyframes.poses[kf_id] = orthonormalize(T)
         if i % mc.every == 0 or event is not None:
@@ -499,6 +501,18 @@ class SLAM:
                 T = self.keyframes.poses[kf_id].clone()
             self.timings["global_ba"] += time.perf_counter() - t2
         return T
+
+    def _overlap_anchor(self):
+        """(points, SDF, weight) that hold the active map to the other submaps where they overlap
+        (``submaps.anchor``), drawn once per submap event; None when off or nothing overlaps."""
+        c = self.cfg.submaps
+        if not c.enabled or c.anchor <= 0:
+            return None
+        if self._anchor_at != len(self.events):
+            with self._phase("anchor"):
+                self._anchor = self.submaps.anchor_points(c.anchor_points, self.gen)
+            self._anchor_at = len(self.events)
+        return None if self._anchor is None else (*self._anchor, c.anchor)
 
     def global_ba(self, max_depth: float | None = None) -> None:
         """One global BA call: keyframes drawn from the whole database, their poses and the

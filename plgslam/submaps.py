@@ -168,6 +168,32 @@ class SubmapManager:
         return FusedField([self.submaps[i].field for i in ids], [self.submaps[i].centre for i in ids],
                           self.cfg.idw_power, unseen=self.cfg.unseen_weight)
 
+    def overlapping(self) -> list[int]:
+        """Indices of the submaps other than the active one whose box meets the active box."""
+        f = self.field
+        lo, hi = f.lo.cpu(), f.hi.cpu()
+        return [i for i, s in enumerate(self.submaps) if i != self.active
+                and bool(((s.field.lo.cpu() < hi) & (s.field.hi.cpu() > lo)).all())]
+
+    @torch.no_grad()
+    def anchor_points(self, n: int, generator: torch.Generator | None = None, oversample: int = 16):
+        """Up to ``n`` points of the active box within the truncation band of surfaces that other
+        submaps saw, and their fused SDF there: ((M, 3), (M,) in truncation units), on the device,
+        or None where no other submap saw a surface in the box. Drawn uniformly at random."""
+        others = self.overlapping()
+        if not others:
+            return None
+        f = self.field
+        lo, hi = f.lo.cpu(), f.hi.cpu()
+        x = lo + (hi - lo) * torch.rand(n * oversample, 3, generator=generator, dtype=lo.dtype)
+        fused = self.fused(others)
+        x = x.to(self.device)
+        x = x[fused.is_seen(x)]
+        sdf = torch.cat([fused.sdf(c) for c in x.split(65536)]) if len(x) else x[:, 0]
+        self.release()
+        band = sdf.abs() < 1
+        return (x[band][:n], sdf[band][:n]) if bool(band.any()) else None
+
     def neighbours(self, position: torch.Tensor, n: int) -> list[int]:
         """Up to ``n`` submaps other than the active one whose core, widened by the overlap
         margin (the box they were created with), contains ``position`` (3,); nearest centre first."""

@@ -8,7 +8,7 @@ from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
 from plgslam.keyframes import KeyframeDatabase, backproject
-from plgslam.mapper import Mapper, _bilinear, pack_matches, packed_reprojection_loss, reprojection_loss
+from plgslam.mapper import Mapper, _bilinear, anchor_loss, pack_matches, packed_reprojection_loss, reprojection_loss
 
 from _common import seeded
 
@@ -145,3 +145,30 @@ def test_global_keyframes_touch_at_most_max_submaps():
             assert len(ids) == want and len(set(ids)) == want
             assert limit is None or len(subs) <= limit
     assert len({kfs.frames[i].submap for _ in range(10) for i in mapper.global_keyframes(None)}) == 4
+
+
+def test_anchor_loss_is_the_weighted_squared_sdf_error_in_metres_at_drawn_points():
+    g = seeded(3)
+    field = TriplaneField(torch.zeros(3), torch.ones(3), load_config(None, CFG).field, "torch", generator=g)
+    x, t = torch.rand(300, 3, generator=g), torch.rand(300, generator=g) * 2 - 1
+    got = anchor_loss(field, x, t, 7.0, 50, 0.06, seeded(4))
+    idx = torch.randint(300, (50,), generator=seeded(4))
+    with torch.no_grad():
+        want = 7.0 * ((field.sdf(x[idx]) - t[idx]) * 0.06).pow(2).mean()
+    torch.testing.assert_close(got.detach(), want)
+
+
+def test_mapping_with_an_anchor_pulls_the_sdf_there_towards_it(setup):
+    field0, mapper, kfs, max_depth = setup
+    rgb, depth = kfs.image(1)
+    g = seeded(5)
+    x = field0.lo + (field0.hi - field0.lo) * torch.rand(500, 3, generator=g)
+    t = torch.full((500,), 0.5)                                   # a target the rendering terms do not ask for
+    errors = []
+    for anchor in (None, (x, t, 2e4)):
+        field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
+        mapper.run(field, rgb, depth, kfs.poses[1].clone(), 40, [0], max_depth, optimize_poses=False, anchor=anchor)
+        with torch.no_grad():
+            errors.append(float((field.sdf(x) - t).abs().mean()))
+        mapper.forget(field)
+    assert errors[1] < 0.5 * errors[0], errors

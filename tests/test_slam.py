@@ -263,6 +263,27 @@ def test_shared_window_draws_overlap_keyframes_of_other_submaps_and_keeps_their_
             torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)      # held fixed
 
 
+def test_anchor_holds_each_new_submap_to_the_others_from_its_first_training_on(scene, monkeypatch):
+    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0", "submaps.anchor=200"),
+                scene.intrinsics)
+    calls, run = [], slam.mapper.run
+
+    def recording(field, *a, anchor=None, **k):
+        calls.append((slam.submaps.active, len(slam.submaps), anchor))
+        return run(field, *a, anchor=anchor, **k)
+    monkeypatch.setattr(slam.mapper, "run", recording)
+    res = slam.run(scene, max_frames=5)
+    assert len(slam.submaps) >= 2 and np.isfinite(res.poses).all()
+    assert all(a is None for _, n, a in calls if n == 1)            # nothing to hold the first submap to
+    later = [(s, a) for s, n, a in calls if n > 1]
+    assert later and all(a is not None and a[2] == 200 for _, a in later)
+    for s, (x, sdf, _) in later:
+        assert slam.submaps.submaps[s].field.contains(x).all() and (sdf.abs() < 1).all()
+    assert slam.phases["anchor"][1] == len(slam.events)           # drawn once per submap event
+    with pytest.raises(ConfigError, match="submaps.anchor"):
+        _cfg("submaps.anchor=-1")
+
+
 def _short_run(seed, frames=5):
     slam = SLAM(_cfg(f"seed={seed}", "mapping.first_iters=10"))
     return slam.run(SyntheticScene(width=W, height=H, n_frames=frames)).poses

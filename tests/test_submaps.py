@@ -314,3 +314,23 @@ def test_resident_neighbours_survive_release_until_out_of_reach():
     log.clear()
     m.tracking_field(torch.tensor([3.0, 0.0, 0.0]), 1)
     assert m.resident == set() and (0, "cpu") in log
+
+
+def test_anchor_points_lie_near_surfaces_other_submaps_saw_in_the_active_box():
+    m = _manager()
+    m.allocate(torch.zeros(3))                                   # box [-1.5, 1.5]^3
+    g = seeded(2)
+    wall = torch.cat([torch.full((400, 1), 1.2), torch.rand(400, 2, generator=g) * 2 - 1], 1)
+    m.submaps[0].field.mark_seen(wall)                           # a wall at x = 1.2, in the overlap
+    assert m.anchor_points(100) is None                          # no other submap yet
+    m.update(torch.tensor([2.0, 0.0, 0.0]))                      # allocates submap 1, box [0.5, 3.5] x ...
+    x, sdf = m.anchor_points(100, seeded(3))
+    assert 0 < len(x) <= 100 and x.shape == (len(sdf), 3)
+    assert m.field.contains(x).all() and m.submaps[0].field.is_seen(x).all()
+    assert ((x[:, 0] - 1.2).abs() <= 0.5).all()                  # within the dilated seen cells of the wall
+    with torch.no_grad():
+        torch.testing.assert_close(sdf, m.submaps[0].field.sdf(x))  # the only other submap there
+    assert (sdf.abs() < 1).all()
+    assert m.overlapping() == [0]
+    m.update(torch.tensor([4.5, 0.0, 0.0]))                      # submap 2: box [3.0, 6.0], meets submap 1 only
+    assert m.overlapping() == [1] and m.anchor_points(100) is None   # submap 1 saw nothing there

@@ -122,7 +122,7 @@ class SubmapConfig:
                                           #: Eight-room tour, 600 frames (CPU, 80x60), ATE RMSE 1.08 -> 1.02 cm
                                           #: (SLAM seed 0) and 1.92 -> 1.23 cm (seed 1); one map 0.98 and 0.84
     anchor: float = 0.0                   #: weight of the overlap term: the active map's SDF held to the fusion of
-                                          #: the other submaps near surfaces they saw in its box (squared error in
+                                          #: the older submaps near surfaces they saw in its box (squared error in
                                           #: metres, as the SDF centre loss; 0: off)
     anchor_points: int = 20000            #: points of that term, drawn once per activation
 

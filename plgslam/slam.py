@@ -503,7 +503,7 @@ class SLAM:
         return T
 
     def _overlap_anchor(self):
-        """(points, SDF, weight) that hold the active map to the other submaps where they overlap
+        """(points, SDF, weight) that hold the active map to the older submaps where they overlap
         (``submaps.anchor``), drawn once per submap event; None when off or nothing overlaps."""
         c = self.cfg.submaps
         if not c.enabled or c.anchor <= 0:

@@ -168,19 +168,22 @@ class SubmapManager:
         return FusedField([self.submaps[i].field for i in ids], [self.submaps[i].centre for i in ids],
                           self.cfg.idw_power, unseen=self.cfg.unseen_weight)
 
-    def overlapping(self) -> list[int]:
-        """Indices of the submaps other than the active one whose box meets the active box."""
+    def overlapping(self, older: bool = False) -> list[int]:
+        """Indices of the submaps other than the active one (``older``: made before it) whose box
+        meets the active box."""
         f = self.field
         lo, hi = f.lo.cpu(), f.hi.cpu()
-        return [i for i, s in enumerate(self.submaps) if i != self.active
+        return [i for i, s in enumerate(self.submaps[:self.active] if older else self.submaps) if i != self.active
                 and bool(((s.field.lo.cpu() < hi) & (s.field.hi.cpu() > lo)).all())]
 
     @torch.no_grad()
     def anchor_points(self, n: int, generator: torch.Generator | None = None, oversample: int = 16):
-        """Up to ``n`` points of the active box within the truncation band of surfaces that other
+        """Up to ``n`` points of the active box within the truncation band of surfaces that older
         submaps saw, and their fused SDF there: ((M, 3), (M,) in truncation units), on the device,
-        or None where no other submap saw a surface in the box. Drawn uniformly at random."""
-        others = self.overlapping()
+        or None where no older submap saw a surface in the box. Drawn uniformly at random. Older
+        submaps only: they hold the world frame, as keyframe 0 does (a re-activated first submap
+        is held to none; one made later would pull it towards its drift)."""
+        others = self.overlapping(older=True)
         if not others:
             return None
         f = self.field

@@ -334,3 +334,7 @@ def test_anchor_points_lie_near_surfaces_other_submaps_saw_in_the_active_box():
     assert m.overlapping() == [0]
     m.update(torch.tensor([4.5, 0.0, 0.0]))                      # submap 2: box [3.0, 6.0], meets submap 1 only
     assert m.overlapping() == [1] and m.anchor_points(100) is None   # submap 1 saw nothing there
+    m.submaps[1].field.mark_seen(wall)
+    assert m.update(torch.zeros(3)) == "reactivated" and m.active == 0
+    assert m.overlapping() == [1] and m.overlapping(older=True) == []
+    assert m.anchor_points(100) is None                          # the first submap is held to no later one

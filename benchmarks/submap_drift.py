@@ -64,17 +64,20 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=450)
     p.add_argument("--size", default="80x60", help="the runs' image size WxH")
     p.add_argument("--layout", default="four_rooms", help="the runs' SyntheticScene layout")
+    p.add_argument("--same-stretches", action="store_true",
+                   help="split every run at the first run's submap events (e.g. one map over the full system's stretches)")
     p.add_argument("--out", help="JSON with the figures")
     args = p.parse_args(argv)
     from plgslam.datasets import SyntheticScene
     from plgslam.slam import SLAM
     w, h = (int(v) for v in args.size.lower().split("x"))
     gt = np.asarray(SyntheticScene(seed=0, layout=args.layout, width=w, height=h, n_frames=args.frames).gt_poses())
-    out = {}
+    out, first_events = {}, None
     for path, name in zip(args.checkpoints, run_names(args.checkpoints)):
         slam = SLAM.load(path, ["device=cpu"])
         est = slam.trajectory()
-        r = out[name] = analyse(est, gt[:len(est)], slam.events)
+        first_events = slam.events if first_events is None else first_events
+        r = out[name] = analyse(est, gt[:len(est)], first_events if args.same_stretches else slam.events)
         print(f"{name}: ATE RMSE {r['ate_rmse_cm']:.2f} cm, frame-to-frame motion error "
               f"{r['motion_error_mean_cm']:.2f} cm on average")
         print("| frames | submap | RMSE, whole run's alignment [cm] | RMSE, own alignment [cm] |\n| --- | ---: | ---: | ---: |")

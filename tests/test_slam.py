@@ -263,9 +263,11 @@ def test_shared_window_draws_overlap_keyframes_of_other_submaps_and_keeps_their_
             torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)      # held fixed
 
 
-def test_anchor_holds_each_new_submap_to_the_others_from_its_first_training_on(scene, monkeypatch):
-    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0", "submaps.anchor=200"),
-                scene.intrinsics)
+@pytest.mark.parametrize("device", DEVICES)
+def test_anchor_holds_each_new_submap_to_the_older_ones_from_its_first_training_on(scene, device, monkeypatch):
+    on_gpu = [] if device == "cpu" else ["device=cuda", "backend=auto"]
+    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0", "submaps.anchor=200",
+                     *on_gpu), scene.intrinsics)
     calls, run = [], slam.mapper.run
 
     def recording(field, *a, anchor=None, **k):
@@ -278,7 +280,8 @@ def test_anchor_holds_each_new_submap_to_the_others_from_its_first_training_on(s
     later = [(s, a) for s, n, a in calls if n > 1]
     assert later and all(a is not None and a[2] == 200 for _, a in later)
     for s, (x, sdf, _) in later:
-        assert slam.submaps.submaps[s].field.contains(x).all() and (sdf.abs() < 1).all()
+        f = slam.submaps.submaps[s].field                           # frozen ones are back on the host
+        assert x.device.type == device and f.contains(x.to(f.lo.device)).all() and (sdf.abs() < 1).all()
     assert slam.phases["anchor"][1] == len(slam.events)           # drawn once per submap event
     with pytest.raises(ConfigError, match="submaps.anchor"):
         _cfg("submaps.anchor=-1")

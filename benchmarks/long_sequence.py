@@ -53,6 +53,8 @@ VARIANTS = {**SETTINGS,
             "long_submap_init": ["submaps.init_iters=200", "submaps.init_frames=8"],   # the defaults since session 16
             "short_submap_init": ["submaps.init_iters=60", "submaps.init_frames=4"],   # the defaults before
             "anchor": ["submaps.anchor=200"],                    # the active map held to the older ones in overlaps
+            "fused_mapping": ["submaps.fused_mapping=true"],      # mapping renders in the blend of overlapping submaps
+            "fused_everywhere": ["submaps.fused_mapping=true", "submaps.track_neighbours=1", "global_ba.fused=true"],
             "covisible": ["global_ba.covisible=true"],
             "fused_covisible": ["submaps.track_neighbours=1", "global_ba.fused=true", "global_ba.covisible=true"],
             "no_submaps_covisible": ["submaps.enabled=false", "global_ba.covisible=true"]}

@@ -125,6 +125,10 @@ class SubmapConfig:
                                           #: the older submaps near surfaces they saw in its box (squared error in
                                           #: metres, as the SDF centre loss; 0: off)
     anchor_points: int = 20000            #: points of that term, drawn once per activation
+    fused_mapping: bool = False           #: a new submap's training and local BA render in the IDW blend of
+                                          #: the active submap and every other whose box meets it (PLGSLAM
+                                          #: Sec. 3.1: IDW fusion of the overlapping representations at each
+                                          #: supervising frame); only the active one is optimised
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:

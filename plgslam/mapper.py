@@ -105,9 +105,11 @@ class Mapper:
 
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
             optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None,
-            fixed_kfs=(), anchor=None):
+            fixed_kfs=(), anchor=None, view=None):
         """Local BA: optimise ``field`` and the poses of the window keyframes and of the current
-        frame (the oldest window keyframe, keyframe 0 and ``fixed_kfs`` fixed). ``anchor``:
+        frame (the oldest window keyframe, keyframe 0 and ``fixed_kfs`` fixed). ``view``: the
+        field the rays render in (default ``field``), e.g. the :class:`~plgslam.submaps.FusedField`
+        of ``field`` and frozen submaps that overlap it; only ``field`` is optimised. ``anchor``:
         (points (M, 3), SDF (M,), weight), an SDF the field is held to there (other submaps'
         geometry in the overlap, see :func:`anchor_loss`). Refined keyframe poses are written
         back; returns the refined current pose (4, 4). A non-finite loss restores the map and
@@ -129,14 +131,15 @@ class Mapper:
             slot_of[current_kf] = n_w
         packed = pack_matches(matches, slot_of, dev) if optimize_poses and self.ba.reprojection > 0 else None
         steps = [opt] + ([pose_opt] if pose_opt is not None else [])
-        with _guarded(self, field, steps) as finite:
+        view = field if view is None else view
+        with _guarded(self, field, steps) as finite, _trains_only(field, view):
             for _ in range(iters):
                 poses = apply_delta(base, delta * free)
                 which, uv, col, dep = batch.sample(cfg.pixels, self.dgen)
                 o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
-                r = render_rays(field, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
+                r = render_rays(view, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
                 self.step += 1
-                loss, _ = rendering_loss(r, col, dep, _ends_inside(field, o, d, dep), self.loss_cfg,
+                loss, _ = rendering_loss(r, col, dep, _ends_inside(view, o, d, dep), self.loss_cfg,
                                          self.truncation)
                 if self.loss_cfg.smooth > 0:
                     loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
@@ -307,6 +310,21 @@ class _Finite:
         loss.backward()
         for opt in self.optimizers:
             opt.step()
+
+
+@contextlib.contextmanager
+def _trains_only(field, view):
+    """Within: the parameters of ``view`` that are not ``field``'s take no gradient (frozen submaps
+    in a fused view); restored after."""
+    own = {id(p) for p in field.parameters()}
+    others = [p for p in view.parameters() if id(p) not in own and p.requires_grad]
+    for p in others:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in others:
+            p.requires_grad_(True)
 
 
 @contextlib.contextmanager

@@ -128,7 +128,7 @@ class SLAM:
         elif overrides:
             config = load_config(None, overrides, base=config)
         self.cfg: SLAMConfig = config
-        if config.submaps.track_neighbours and not config.global_ba.fused:
+        if config.submaps.track_neighbours and not (config.global_ba.fused or config.submaps.fused_mapping):
             warnings.warn("submaps.track_neighbours without global_ba.fused: the fused submaps were never trained "
                           "together, and in the one measured run tracking lost the track (benchmarks/README.md)")
         self.device = _resolve_device(config.device)
@@ -472,11 +472,12 @@ class SLAM:
         active = self.submaps.active
         candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
         anchor = self._overlap_anchor()
+        view = self._mapping_view()
         if event == "allocated":                 # train the new submap on overlapping frames first
             near = self._keyframes_in_active_box(kf_id)
             with self._phase("submap_init"):
                 self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
-                                max_depth, optimize_poses=False, anchor=anchor)
+                                max_depth, optimize_poses=False, anchor=anchor, view=view)
         if i % mc.every == 0 or event is not None:
             shared = ([k for k in self._keyframes_in_active_box(kf_id) if self.keyframes.frames[k].submap != active]
                       if c.submaps.shared_window else [])
@@ -486,7 +487,9 @@ class SLAM:
             with self._phase("local_ba"):
                 T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, max_depth,
                                     optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches,
-                                    fixed_kfs=set(shared), anchor=anchor)
+                                    fixed_kfs=set(shared), anchor=anchor, view=view)
+        if view is not None:
+            self.submaps.release()               # the other submaps of the view back to the host
         if kf_id >= 0:
             self.keyframes.poses[kf_id] = orthonormalize(T)
         if i % mc.every == 0 or event is not None:
@@ -501,6 +504,13 @@ class SLAM:
                 T = self.keyframes.poses[kf_id].clone()
             self.timings["global_ba"] += time.perf_counter() - t2
         return T
+
+    def _mapping_view(self):
+        """With ``submaps.fused_mapping``: the IDW fusion of the active submap (first) and every
+        other whose box meets it, for mapping's rays to render in; else None (the active one)."""
+        c = self.cfg.submaps
+        others = self.submaps.overlapping() if c.enabled and c.fused_mapping else []
+        return self.submaps.fused([self.submaps.active, *others]) if others else None
 
     def _overlap_anchor(self):
         """(points, SDF, weight) that hold the active map to the older submaps where they overlap

@@ -8,6 +8,7 @@ from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
 from plgslam.keyframes import KeyframeDatabase, backproject
+from plgslam.submaps import FusedField
 from plgslam.mapper import Mapper, _bilinear, anchor_loss, pack_matches, packed_reprojection_loss, reprojection_loss
 
 from _common import seeded
@@ -172,3 +173,30 @@ def test_mapping_with_an_anchor_pulls_the_sdf_there_towards_it(setup):
             errors.append(float((field.sdf(x) - t).abs().mean()))
         mapper.forget(field)
     assert errors[1] < 0.5 * errors[0], errors
+
+
+def test_mapping_through_a_fused_view_trains_the_active_field_for_the_blend_and_leaves_the_others(setup):
+    field0, mapper, kfs, max_depth = setup
+    rgb, depth = kfs.image(1)
+    surface = backproject(depth, kfs.K, kfs.poses[1], 500, seeded(6))
+    other = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(2))
+    with torch.no_grad():
+        other.geo_decoder[-1].bias[0] = 1.0                       # a frozen map that is wrong: SDF ~ +1 at surfaces
+    frozen = [p.detach().clone() for p in other.parameters()]
+    centre = (field0.lo + field0.hi) / 2
+    errors = {}
+    for fused in (False, True):
+        field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
+        view = FusedField([field, other], [centre, centre], unseen=1.0)      # equal weights: blend = mean
+        mapper.run(field, rgb, depth, kfs.poses[1].clone(), 60, [0], max_depth, optimize_poses=False,
+                   view=view if fused else None)
+        with torch.no_grad():
+            errors[fused] = (float(field.sdf(surface).abs().mean()), float(view.sdf(surface).abs().mean()))
+        mapper.forget(field)
+    for p, v in zip(other.parameters(), frozen):
+        assert p.requires_grad and p.grad is None                          # no backward into it, restored after
+        torch.testing.assert_close(p.detach(), v, rtol=0, atol=0)             # the other map is not trained
+    alone, blend = errors[False]
+    assert alone < blend, errors                   # trained alone: its own zero level is at the surface
+    alone, blend = errors[True]
+    assert blend < alone, errors                   # trained through the blend: the blend's is

@@ -287,6 +287,38 @@ def test_anchor_holds_each_new_submap_to_the_older_ones_from_its_first_training_
         _cfg("submaps.anchor=-1")
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_fused_mapping_renders_in_the_blend_of_the_overlapping_submaps_and_trains_only_the_active(scene, device,
+                                                                                                   monkeypatch):
+    on_gpu = [] if device == "cpu" else ["device=cuda", "backend=auto"]
+    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0", "submaps.fused_mapping=true",
+                     "global_ba.enabled=false", *on_gpu), scene.intrinsics)
+    calls, run = [], slam.mapper.run
+
+    def recording(field, *a, view=None, **k):
+        others = [f for f in (view.fields[1:] if view is not None else [])]
+        before = [[p.detach().clone() for p in f.parameters()] for f in others]
+        out = run(field, *a, view=view, **k)
+        calls.append((slam.submaps.active, len(slam.submaps), field, view, others, before))
+        return out
+    monkeypatch.setattr(slam.mapper, "run", recording)
+    res = slam.run(scene, max_frames=5)
+    assert len(slam.submaps) >= 3 and np.isfinite(res.poses).all()
+    assert all(v is None for _, n, _, v, _, _ in calls if n == 1)            # one submap: it alone
+    later = [c for c in calls if c[1] > 1]
+    assert later
+    for active, n, field, view, others, before in later:
+        assert view is not None and view.fields[0] is field                  # the active one first
+        want = {id(slam.submaps.submaps[i].field) for i in range(n) if i != active}   # all overlap (margin 2 m)
+        assert {id(f) for f in others} == want
+        for f, ps in zip(others, before):
+            for p, v in zip(f.parameters(), ps):
+                assert p.requires_grad
+                torch.testing.assert_close(p.detach(), v, rtol=0, atol=0)    # frozen submaps are not trained
+    for i, s in enumerate(slam.submaps.submaps):
+        assert s.field.lo.device.type == (device if i == slam.submaps.active else "cpu")   # back on the host
+
+
 def _short_run(seed, frames=5):
     slam = SLAM(_cfg(f"seed={seed}", "mapping.first_iters=10"))
     return slam.run(SyntheticScene(width=W, height=H, n_frames=frames)).poses

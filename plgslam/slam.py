@@ -472,13 +472,14 @@ class SLAM:
         active = self.submaps.active
         candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
         anchor = self._overlap_anchor()
-        view = self._mapping_view()
+        maps_now = i % mc.every == 0 or event is not None
+        view = self._mapping_view() if maps_now else None
         if event == "allocated":                 # train the new submap on overlapping frames first
             near = self._keyframes_in_active_box(kf_id)
             with self._phase("submap_init"):
                 self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
                                 max_depth, optimize_poses=False, anchor=anchor, view=view)
-        if i % mc.every == 0 or event is not None:
+        if maps_now:
             shared = ([k for k in self._keyframes_in_active_box(kf_id) if self.keyframes.frames[k].submap != active]
                       if c.submaps.shared_window else [])
             with self._phase("window"):
@@ -492,7 +493,7 @@ class SLAM:
             self.submaps.release()               # the other submaps of the view back to the host
         if kf_id >= 0:
             self.keyframes.poses[kf_id] = orthonormalize(T)
-        if i % mc.every == 0 or event is not None:
+        if maps_now:
             with self._phase("mark_seen"):
                 mark_view(self.field, depth, self.K, T, self.gen)
         t2 = time.perf_counter()

@@ -135,7 +135,10 @@ class SubmapManager:
 
     def _activate(self, i: int):
         if self.active >= 0 and self.active != i:
-            self.submaps[self.active].field.to("cpu")          # frozen: off the device
+            frozen = self.submaps[self.active].field
+            for p in frozen.parameters():
+                p.grad = None                                  # no stale gradients kept with it
+            frozen.to("cpu")                                   # frozen: off the device
         self.active = i
         self.submaps[i].field.to(self.device)
 

@@ -85,6 +85,16 @@ def test_frozen_submap_moves_to_host_and_active_to_device():
     assert log == [(1, "cpu")]                               # only non-active submaps are released
 
 
+def test_a_frozen_submap_keeps_no_gradients():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    x = torch.rand(64, 3) - 0.5
+    m.field.sdf(x).square().sum().backward()
+    assert any(p.grad is not None for p in m.field.parameters())
+    m.update(torch.tensor([2.0, 0.0, 0.0]))                  # submap 0 frozen
+    assert all(p.grad is None for p in m.submaps[0].field.parameters())
+
+
 def test_covering():
     m = _manager()
     m.allocate(torch.zeros(3))

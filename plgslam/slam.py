@@ -507,11 +507,12 @@ class SLAM:
         return T
 
     def _mapping_view(self):
-        """With ``submaps.fused_mapping``: the IDW fusion of the active submap (first) and every
-        other whose box meets it, for mapping's rays to render in; else None (the active one)."""
+        """With ``submaps.fused_mapping``: the IDW fusion of the active submap (first, trusted
+        everywhere: it is what mapping trains) and every other whose box meets it, for mapping's
+        rays to render in; else None (the active one)."""
         c = self.cfg.submaps
         others = self.submaps.overlapping() if c.enabled and c.fused_mapping else []
-        return self.submaps.fused([self.submaps.active, *others]) if others else None
+        return self.submaps.fused([self.submaps.active, *others], trust_first=True) if others else None
 
     def _overlap_anchor(self):
         """(points, SDF, weight) that hold the active map to the older submaps where they overlap

@@ -32,13 +32,15 @@ class FusedField(torch.nn.Module):
     A submap's weight at a point is scaled by its trust there: 1 where it saw a surface near the
     point, ``unseen`` where its rays only crossed the point as free space, ``unseen``^2 where it
     has no observation at all (its features are untrained). So where another submap has seen
-    the point the blend is that submap's (``unseen=1``: plain IDW). Exposes the interface
-    of :class:`TriplaneField` that rendering and meshing use."""
+    the point the blend is that submap's (``unseen=1``: plain IDW). ``trust_first``: the first
+    field at full trust everywhere in its box (the one a mapping step trains through the blend:
+    what it has not observed yet it is learning now). Exposes the interface of
+    :class:`TriplaneField` that rendering and meshing use."""
 
     def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0,
-                 taper: float = 0.25, unseen: float = 1e-3):
+                 taper: float = 0.25, unseen: float = 1e-3, trust_first: bool = False):
         super().__init__()
-        self.taper, self.unseen = taper, unseen
+        self.taper, self.unseen, self.trust_first = taper, unseen, trust_first
         self.fields = torch.nn.ModuleList(fields)
         self.register_buffer("centres", torch.stack([c.float() for c in centres]))
         self.power = power
@@ -69,6 +71,8 @@ class FusedField(torch.nn.Module):
         observed = torch.stack([f.observed_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
         u = self.unseen
         trust = u * u + (u - u * u) * observed + (1 - u) * seen
+        if self.trust_first:
+            trust = torch.cat([torch.ones_like(trust[:, :1]), trust[:, 1:]], -1)
         return torch.where(to_face >= 0, d.pow(-self.power) * taper * trust, torch.zeros_like(d)), seen
 
     @torch.no_grad()
@@ -163,13 +167,13 @@ class SubmapManager:
                 out.append(i)
         return out
 
-    def fused(self, ids: list[int] | None = None) -> FusedField:
+    def fused(self, ids: list[int] | None = None, trust_first: bool = False) -> FusedField:
         """A :class:`FusedField` over submaps ``ids`` (default: all), moved to the device."""
         ids = list(range(len(self.submaps))) if ids is None else ids
         for i in ids:
             self.submaps[i].field.to(self.device)
         return FusedField([self.submaps[i].field for i in ids], [self.submaps[i].centre for i in ids],
-                          self.cfg.idw_power, unseen=self.cfg.unseen_weight)
+                          self.cfg.idw_power, unseen=self.cfg.unseen_weight, trust_first=trust_first)
 
     def overlapping(self, older: bool = False) -> list[int]:
         """Indices of the submaps other than the active one (``older``: made before it) whose box

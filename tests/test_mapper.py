@@ -200,3 +200,25 @@ def test_mapping_through_a_fused_view_trains_the_active_field_for_the_blend_and_
     assert alone < blend, errors                   # trained alone: its own zero level is at the surface
     alone, blend = errors[True]
     assert blend < alone, errors                   # trained through the blend: the blend's is
+
+
+def test_a_fused_view_trusting_the_active_field_trains_it_where_it_has_observed_nothing(setup):
+    """The mapping view trusts the field it trains: with the fusion's default trust, a fresh
+    submap that has observed nothing would weigh unseen^2 and take almost no gradient."""
+    field0, mapper, kfs, max_depth = setup
+    rgb, depth = kfs.image(1)
+    surface = backproject(depth, kfs.K, kfs.poses[1], 500, seeded(6))
+    other = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(2))
+    with torch.no_grad():
+        other.geo_decoder[-1].bias[0] = 1.0                       # wrong, and trusted: it saw the surface
+    other.mark_seen(backproject(depth, kfs.K, kfs.poses[1], 20000, seeded(7)), origin=kfs.poses[1][:3, 3])
+    centre = (field0.lo + field0.hi) / 2
+    errors = {}
+    for trust_first in (False, True):
+        field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
+        view = FusedField([field, other], [centre, centre], trust_first=trust_first)
+        mapper.run(field, rgb, depth, kfs.poses[1].clone(), 60, [0], max_depth, optimize_poses=False, view=view)
+        with torch.no_grad():
+            errors[trust_first] = float(view.sdf(surface).abs().mean())
+        mapper.forget(field)
+    assert errors[True] < 0.5 * errors[False], errors     # measured: 0.19 against 1.01

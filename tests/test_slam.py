@@ -308,7 +308,7 @@ def test_fused_mapping_renders_in_the_blend_of_the_overlapping_submaps_and_train
     later = [c for c in calls if c[1] > 1]
     assert later
     for active, n, field, view, others, before in later:
-        assert view is not None and view.fields[0] is field                  # the active one first
+        assert view is not None and view.fields[0] is field and view.trust_first   # the active one first, trusted
         want = {id(slam.submaps.submaps[i].field) for i in range(n) if i != active}   # all overlap (margin 2 m)
         assert {id(f) for f in others} == want
         for f, ps in zip(others, before):

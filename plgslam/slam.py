@@ -99,6 +99,15 @@ class _Frame:
         return f"frame {self.index}"
 
 
+def _restore_device_generator(gen: torch.Generator, state: torch.Tensor) -> None:
+    """Set ``gen`` to a saved state; a state saved from another kind of device (a CUDA run loaded
+    on the CPU, or back) cannot continue its stream, so ``gen`` is seeded from it instead."""
+    if state.numel() == gen.get_state().numel():
+        gen.set_state(state)
+    else:
+        gen.manual_seed(int.from_bytes(bytes(state.tolist()[:8]), "little") & (2**63 - 1))
+
+
 def _intrinsics_tuple(intr):
     """(fx, fy, cx, cy, width, height) from an Intrinsics or a 6-sequence."""
     if hasattr(intr, "fx"):
@@ -721,7 +730,7 @@ class SLAM:
         slam.tracker.gen.set_state(st["rng"]["tracker"])
         slam.mapper.gen.set_state(st["rng"]["mapper"])
         if st["rng"].get("mapper_rays") is not None:
-            slam.mapper.dgen.set_state(st["rng"]["mapper_rays"])
+            _restore_device_generator(slam.mapper.dgen, st["rng"]["mapper_rays"])
         slam.tracker.step, slam.mapper.step = st["steps"]
         for scale, sd in st["optim"]:
             slam.mapper._optimizer_for(slam.field, scale).load_state_dict(sd)

@@ -5,6 +5,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from plgslam.config import load_config
 from plgslam.datasets import DatasetError, SyntheticScene
@@ -105,3 +106,19 @@ def test_resumed_run_equals_an_uninterrupted_run(tmp_path, scene, extra):
         second.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
     assert len(whole.events) == len(second.events) and (not extra or len(whole.submaps) > 1)
     np.testing.assert_array_equal(second.trajectory(), whole.trajectory())
+
+
+def test_a_checkpoint_saved_on_another_device_loads_and_runs_on(tmp_path, scene):
+    """A CUDA run's ray generator state (16 bytes, not the CPU's 5056) used to stop SLAM.load
+    with a RuntimeError from torch; it now seeds the CPU generator, and the run continues."""
+    slam = SLAM(load_config(None, FAST), scene.intrinsics)
+    for i in range(3):
+        slam.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
+    slam.save(tmp_path / "ckpt.pt")
+    st = torch.load(tmp_path / "ckpt.pt", weights_only=False)
+    st["rng"]["mapper_rays"] = torch.arange(16, dtype=torch.uint8)       # the size of a CUDA generator's state
+    torch.save(st, tmp_path / "cuda.pt")
+    back = SLAM.load(tmp_path / "cuda.pt")
+    for i in range(3, 5):
+        back.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
+    assert len(back.trajectory()) == 5 and np.isfinite(back.trajectory()).all()

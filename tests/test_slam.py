@@ -299,22 +299,23 @@ def test_fused_mapping_renders_in_the_blend_of_the_overlapping_submaps_and_train
         others = [f for f in (view.fields[1:] if view is not None else [])]
         before = [[p.detach().clone() for p in f.parameters()] for f in others]
         out = run(field, *a, view=view, **k)
-        calls.append((slam.submaps.active, len(slam.submaps), field, view, others, before))
+        after = [[p.detach().clone() for p in f.parameters()] for f in others]   # before they go back to the host
+        calls.append((slam.submaps.active, len(slam.submaps), field, view, others, before, after))
         return out
     monkeypatch.setattr(slam.mapper, "run", recording)
     res = slam.run(scene, max_frames=5)
     assert len(slam.submaps) >= 3 and np.isfinite(res.poses).all()
-    assert all(v is None for _, n, _, v, _, _ in calls if n == 1)            # one submap: it alone
+    assert all(c[3] is None for c in calls if c[1] == 1)                    # one submap: it alone
     later = [c for c in calls if c[1] > 1]
     assert later
-    for active, n, field, view, others, before in later:
+    for active, n, field, view, others, before, after in later:
         assert view is not None and view.fields[0] is field and view.trust_first   # the active one first, trusted
         want = {id(slam.submaps.submaps[i].field) for i in range(n) if i != active}   # all overlap (margin 2 m)
         assert {id(f) for f in others} == want
-        for f, ps in zip(others, before):
-            for p, v in zip(f.parameters(), ps):
-                assert p.requires_grad
-                torch.testing.assert_close(p.detach(), v, rtol=0, atol=0)    # frozen submaps are not trained
+        for f, ps, qs in zip(others, before, after):
+            assert all(p.requires_grad for p in f.parameters())
+            for v, w in zip(ps, qs):
+                torch.testing.assert_close(w, v, rtol=0, atol=0)            # frozen submaps are not trained
     for i, s in enumerate(slam.submaps.submaps):
         assert s.field.lo.device.type == (device if i == slam.submaps.active else "cpu")   # back on the host
 

@@ -49,7 +49,8 @@ case "${1:-}" in
            timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames "${FRAMES:-1500}" --size 160x120 --parallel \
              --layout "${LAYOUT:-four_rooms}" \
              --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} ${SET:+--set $SET} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
-           cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"; cp $R/*/row.json $R/*/state.json "$OUT/rows/" 2>/dev/null
+           cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"
+           for d in $R/*/; do for f in row state; do cp "$d$f.json" "$OUT/rows/$(basename "$d")-$f.json" 2>/dev/null; done; done
            tail -8 "$OUT/long.log" ;;
   *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]" >&2; exit 2 ;;
 esac

@@ -105,7 +105,7 @@ def _restore_device_generator(gen: torch.Generator, state: torch.Tensor) -> None
     if state.numel() == gen.get_state().numel():
         gen.set_state(state)
     else:
-        gen.manual_seed(int.from_bytes(bytes(state.tolist()[:8]), "little") & (2**63 - 1))
+        gen.manual_seed(int.from_bytes(bytes(state[:8].tolist()), "little") & (2**63 - 1))
 
 
 def _intrinsics_tuple(intr):

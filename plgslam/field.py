@@ -239,6 +239,29 @@ class TriplaneField(nn.Module):
         return new
 
     @torch.no_grad()
+    def inherit(self, parent: "TriplaneField") -> None:
+        """Start from ``parent`` (same config): its decoders, its sharpness and, where the two
+        boxes' planes overlap, its features texel for texel (both lattices snap to the same world
+        grid). The seen and observed grids stay empty: this field has observed nothing yet."""
+        self.geo_decoder.load_state_dict(parent.geo_decoder.state_dict())
+        self.color_decoder.load_state_dict(parent.color_decoder.state_dict())
+        self.log_beta.copy_(parent.log_beta)
+        src, dst = parent.features.detach().to(self.features.device), self.features.data
+        for level, v in enumerate(self.voxels):
+            r = round(self.step / v)
+            lo_p, lo_s = [c * r for c in parent.cells[0]], [c * r for c in self.cells[0]]   # world vertex index
+            start = [max(a, b) for a, b in zip(lo_p, lo_s)]
+            stop = [min(a + n, b + m) for a, b, n, m in
+                    zip(lo_p, lo_s, parent.layout.resolutions[level], self.layout.resolutions[level])]
+            for p, (a, b) in enumerate(ops.PLANE_AXES):
+                if stop[a] <= start[a] or stop[b] <= start[b]:
+                    continue                             # the two boxes' planes do not meet
+                part = parent.layout.plane(src, level, p)[start[b] - lo_p[b]: stop[b] - lo_p[b],
+                                                         start[a] - lo_p[a]: stop[a] - lo_p[a]]
+                self.layout.plane(dst, level, p)[start[b] - lo_s[b]: stop[b] - lo_s[b],
+                                                 start[a] - lo_s[a]: stop[a] - lo_s[a]] = part
+
+    @torch.no_grad()
     def grow(self, lo, hi) -> bool:
         """Enlarge the box to cover [lo, hi]; old features are copied texel for texel (the
         lattices align), new texels are initialised like fresh ones. Returns True if it grew."""

@@ -128,12 +128,15 @@ class SubmapManager:
         return self.submaps[self.active].field
 
     def allocate(self, position: torch.Tensor) -> int:
-        """A new submap centred at ``position`` (3,); returns its index (now active)."""
+        """A new submap centred at ``position`` (3,); returns its index (now active). With
+        ``inherit`` it starts from the active one (:meth:`TriplaneField.inherit`)."""
         c = position.detach().cpu().double()
         half = self.cfg.size / 2
         ext = half + self.cfg.margin
-        f = TriplaneField(c - ext, c + ext, self.field_cfg, self.backend, generator=self.gen)
-        self.submaps.append(Submap(f.to(self.device), c, half))
+        f = TriplaneField(c - ext, c + ext, self.field_cfg, self.backend, generator=self.gen).to(self.device)
+        if self.cfg.inherit and self.active >= 0:
+            f.inherit(self.field)
+        self.submaps.append(Submap(f, c, half))
         self._activate(len(self.submaps) - 1)
         return self.active
 

@@ -68,6 +68,50 @@ def test_switches_when_leaving_and_reactivates_old_submap_on_return():
     assert m.update(torch.tensor([-0.5, 2.0, 0.0])) == "allocated" and m.active == 2 and len(m) == 3
 
 
+def _trained_like(field, gen):
+    """Give ``field`` random non-initial features, decoders and sharpness (as if trained)."""
+    with torch.no_grad():
+        for q in field.parameters():
+            q.copy_(torch.randn(q.shape, generator=gen, dtype=q.dtype))
+
+
+@pytest.mark.parametrize("grown", [False, True])
+def test_an_inheriting_field_reproduces_its_parent_where_the_boxes_overlap(grown):
+    """Tri-planes only (the one-blob box differs between fields): inside both boxes the child's
+    SDF and colour equal the parent's; its decoders are copies, its seen grids empty."""
+    cfg = FieldConfig(**{**FCFG.__dict__, "joint_encoding": False})
+    gen = seeded(3)
+    parent = TriplaneField(torch.tensor([-1.0, -1.0, -0.5]), torch.tensor([1.0, 1.5, 0.5]), cfg, "torch", generator=gen)
+    if grown:                                    # a parent grown beyond its creation box: shifted lattice
+        parent.grow(torch.tensor([-2.0, -1.0, -0.5]), torch.tensor([1.0, 1.5, 1.0]))
+    _trained_like(parent, gen)
+    parent.mark_seen(torch.zeros(1, 3))
+    child = TriplaneField(torch.tensor([0.0, 0.5, -1.0]), torch.tensor([2.5, 2.5, 1.0]), cfg, "torch", generator=gen)
+    fresh = child.features.detach().clone()
+    child.inherit(parent)
+    lo, hi = torch.maximum(parent.lo, child.lo), torch.minimum(parent.hi, child.hi)
+    x = lo + (hi - lo) * torch.rand(500, 3, generator=gen)
+    x = x.double()                               # in fp64 the two boxes' normalisations round alike
+    for got, want in zip(child.double()(x), parent.double()(x)):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert torch.equal(child.log_beta, parent.log_beta)
+    assert not child.seen.any() and not child.observed.any()
+    beyond = torch.tensor([[2.3, 2.3, 0.0]])                   # in the child's box only: not all texels copied
+    assert not torch.equal(child.features.detach(), fresh)
+    assert not torch.allclose(child.sdf(beyond.double()), parent.sdf(beyond.double()))
+
+
+def test_a_new_submap_inherits_from_the_active_one_only_when_asked():
+    for inherit in (False, True):
+        m = _manager(inherit=inherit)
+        m.allocate(torch.zeros(3))
+        _trained_like(m.field, seeded(5))
+        old = m.field
+        m.allocate(torch.tensor([1.5, 0.0, 0.0]))
+        same = [torch.equal(a, b) for a, b in zip(m.field.geo_decoder.parameters(), old.geo_decoder.parameters())]
+        assert all(same) if inherit else not any(same), inherit
+
+
 def test_frozen_submap_moves_to_host_and_active_to_device():
     m = _manager()
     m.allocate(torch.zeros(3))

@@ -303,7 +303,7 @@ def test_fused_mapping_renders_in_the_blend_of_the_overlapping_submaps_and_train
         calls.append((slam.submaps.active, len(slam.submaps), field, view, others, before, after))
         return out
     monkeypatch.setattr(slam.mapper, "run", recording)
-    res = slam.run(scene, max_frames=5)
+    res = slam.run(scene, max_frames=6)
     assert len(slam.submaps) >= 3 and np.isfinite(res.poses).all()
     assert all(c[3] is None for c in calls if c[1] == 1)                    # one submap: it alone
     later = [c for c in calls if c[1] > 1]

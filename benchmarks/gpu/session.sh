@@ -14,9 +14,12 @@
 #             (default all four) side by side, stops cleanly
 #             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
 #             frame takes minutes); SET="K=V ..": overrides for every row (e.g. backend=torch after remote.sh light)
+#   tracked   the trajectories the long rows have tracked so far (benchmarks/tracked.py; same FRAMES, LAYOUT), small
+#             enough to bring back where the checkpoints are not
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}   # the long rows: outside the repo, kept while warm
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 case "${1:-}" in
   tests)   python -m pytest -q -p no:cacheprovider tests/ "${@:2}" > "$OUT/tests.log" 2>&1; tail -30 "$OUT/tests.log" ;;
@@ -45,12 +48,13 @@ case "${1:-}" in
            done ;;
   sweep)   python -m benchmarks.budget_sweep --device cuda --teddy /root/stage/slam/tum_fr3_teddy --jobs "${JOBS:-4}" \
              --out "$OUT/budget-sweep.json" "${@:2}" > "$OUT/sweep.log" 2>&1; tail -12 "$OUT/sweep.log" ;;
-  long)    R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}   # outside the repo: kept between calls while warm
-           timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames "${FRAMES:-1500}" --size 160x120 --parallel \
+  long)    timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames "${FRAMES:-1500}" --size 160x120 --parallel \
              --layout "${LAYOUT:-four_rooms}" \
              --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} ${SET:+--set $SET} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"
            for d in $R/*/; do for f in row state; do cp "$d$f.json" "$OUT/rows/$(basename "$d")-$f.json" 2>/dev/null; done; done
            tail -8 "$OUT/long.log" ;;
-  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]" >&2; exit 2 ;;
+  tracked) python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" \
+             --out "$OUT/tracked" 2>&1 | tail -8 ;;
+  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]|tracked" >&2; exit 2 ;;
 esac

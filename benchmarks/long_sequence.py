@@ -55,7 +55,8 @@ VARIANTS = {**SETTINGS,
             "anchor": ["submaps.anchor=200"],                    # the active map held to the older ones in overlaps
             "fused_mapping": ["submaps.fused_mapping=true"],      # mapping renders in the blend of overlapping submaps
             "fused_everywhere": ["submaps.fused_mapping=true", "submaps.track_neighbours=1", "global_ba.fused=true"],
-            "inherit": ["submaps.inherit=true"],                # a new submap starts from the one it leaves
+            "inherit": ["submaps.inherit=true"],                # the default since session 23
+            "no_inherit": ["submaps.inherit=false"],            # a new submap starts from random features and decoders
             "covisible": ["global_ba.covisible=true"],
             "fused_covisible": ["submaps.track_neighbours=1", "global_ba.fused=true", "global_ba.covisible=true"],
             "no_submaps_covisible": ["submaps.enabled=false", "global_ba.covisible=true"]}

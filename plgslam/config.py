@@ -112,9 +112,11 @@ class SubmapConfig:
     init_frames: int = 8                  #: keyframes (most recent, inside the new box) it trains on; 200 x 8
                                           #: instead of 60 x 4: eight-room tour, 600 frames (CPU, 80x60, one
                                           #: seed), ATE RMSE 1.08 against 1.81 cm, one map 0.98 (benchmarks/README)
-    inherit: bool = False                 #: a new submap starts from the one the camera leaves: its decoders,
+    inherit: bool = True                  #: a new submap starts from the one the camera leaves: its decoders,
                                           #: sharpness and, where the boxes overlap, its tri-plane features
-                                          #: (False: random features and decoders)
+                                          #: (False: random ones). Eight-room tour, 600 frames (CPU, 80x60):
+                                          #: ATE RMSE 1.02 -> 0.91 cm (SLAM seed 0), 1.23 -> 0.89 cm (seed 1);
+                                          #: one map 0.98 and 0.84
     idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
     unseen_weight: float = 1e-3           #: fusion trust where a submap saw only free space (its square where it
                                           #: observed nothing; 1: plain IDW)

@@ -220,22 +220,30 @@ class TriplaneField(nn.Module):
         return ops.PlaneLayout.from_box([(b - a) * self.step for a, b in zip(*cells)], self.voxels, self.cfg.channels)
 
     @torch.no_grad()
-    def _place(self, src: torch.Tensor, src_cells, dst: torch.Tensor) -> None:
-        """Copy per-texel rows ``src`` (T_src, C) of the box ``src_cells`` (inside the current box)
-        texel for texel into ``dst`` (T, C) of the current layout (the lattices align)."""
-        src_layout = self._layout_of(src_cells)
+    def _place(self, src: torch.Tensor, src_cells, src_layout, dst: torch.Tensor) -> None:
+        """Copy per-texel rows ``src`` (T_src, C) of the box ``src_cells`` (layout ``src_layout``)
+        into ``dst`` (T, C) of the current layout, texel for texel where the two boxes' planes
+        overlap (every box snaps to the same world lattice)."""
         for level, v in enumerate(self.voxels):
-            sh = [round((a - b) * self.step / v) for a, b in zip(src_cells[0], self.cells[0])]
+            r = round(self.step / v)
+            lo_s, lo_d = [c * r for c in src_cells[0]], [c * r for c in self.cells[0]]   # world vertex index
+            start = [max(a, b) for a, b in zip(lo_s, lo_d)]
+            stop = [min(a + n, b + m) for a, b, n, m in
+                    zip(lo_s, lo_d, src_layout.resolutions[level], self.layout.resolutions[level])]
             for p, (a, b) in enumerate(ops.PLANE_AXES):
-                part = src_layout.plane(src, level, p)
-                self.layout.plane(dst, level, p)[sh[b]: sh[b] + part.shape[0], sh[a]: sh[a] + part.shape[1]] = part
+                if stop[a] <= start[a] or stop[b] <= start[b]:
+                    continue                                 # the two boxes' planes do not meet
+                part = src_layout.plane(src, level, p)[start[b] - lo_s[b]: stop[b] - lo_s[b],
+                                                       start[a] - lo_s[a]: stop[a] - lo_s[a]]
+                self.layout.plane(dst, level, p)[start[b] - lo_d[b]: stop[b] - lo_d[b],
+                                                 start[a] - lo_d[a]: stop[a] - lo_d[a]] = part
 
     @torch.no_grad()
     def regrid(self, old: torch.Tensor, old_cells) -> torch.Tensor:
         """A per-texel tensor (T_old, C) of the box ``old_cells`` (before growth) in the current
         layout (T, C): old texels where they moved, zeros on the new ones. For optimiser state."""
         new = old.new_zeros(self.layout.num_texels, old.shape[1])
-        self._place(old, old_cells, new)
+        self._place(old, old_cells, self._layout_of(old_cells), new)
         return new
 
     @torch.no_grad()
@@ -246,20 +254,8 @@ class TriplaneField(nn.Module):
         self.geo_decoder.load_state_dict(parent.geo_decoder.state_dict())
         self.color_decoder.load_state_dict(parent.color_decoder.state_dict())
         self.log_beta.copy_(parent.log_beta)
-        src, dst = parent.features.detach().to(self.features.device), self.features.data
-        for level, v in enumerate(self.voxels):
-            r = round(self.step / v)
-            lo_p, lo_s = [c * r for c in parent.cells[0]], [c * r for c in self.cells[0]]   # world vertex index
-            start = [max(a, b) for a, b in zip(lo_p, lo_s)]
-            stop = [min(a + n, b + m) for a, b, n, m in
-                    zip(lo_p, lo_s, parent.layout.resolutions[level], self.layout.resolutions[level])]
-            for p, (a, b) in enumerate(ops.PLANE_AXES):
-                if stop[a] <= start[a] or stop[b] <= start[b]:
-                    continue                             # the two boxes' planes do not meet
-                part = parent.layout.plane(src, level, p)[start[b] - lo_p[b]: stop[b] - lo_p[b],
-                                                         start[a] - lo_p[a]: stop[a] - lo_p[a]]
-                self.layout.plane(dst, level, p)[start[b] - lo_s[b]: stop[b] - lo_s[b],
-                                                 start[a] - lo_s[a]: stop[a] - lo_s[a]] = part
+        self._place(parent.features.detach().to(self.features.device), parent.cells, parent.layout,
+                    self.features.data)
 
     @torch.no_grad()
     def grow(self, lo, hi) -> bool:
@@ -274,7 +270,7 @@ class TriplaneField(nn.Module):
         old_cells, old = self.cells, self.features.data
         self._set_box((new_lo, new_hi))
         new = self._fresh_features((new_lo, new_hi)).to(device=old.device, dtype=old.dtype)
-        self._place(old, old_cells, new)
+        self._place(old, old_cells, self._layout_of(old_cells), new)
         self.features = nn.Parameter(new)
         sh = [round((a - b) * self.step / self.seen_cell) for a, b in zip(old_lo, new_lo)]
         for name in ("seen", "observed"):

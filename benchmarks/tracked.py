@@ -4,7 +4,8 @@
 loads each row's newest checkpoint under RUNS_DIR (``checkpoint.pt``: the frames tracked until it
 stopped; ``final.pt``: after the final global BA rounds), writes its
 trajectory (``ROW-traj.npy``, (N, 4, 4)) and events to DIR, and prints the ATE RMSE of its first
-150, 300, ... frames. The checkpoints hold the whole map (hundreds of MB at 1500 frames); the
+150, 300, ... frames. The JSON also holds the drift: every 25th frame's translation error relative
+to frame 0, without an alignment, which shows where along the tour the error builds up. The checkpoints hold the whole map (hundreds of MB at 1500 frames); the
 trajectories are what a GPU call can bring back.
 """
 from __future__ import annotations
@@ -20,6 +21,16 @@ from plgslam.datasets import SyntheticScene
 from plgslam.slam import SLAM
 
 MARKS = (150, 300, 450, 600, 750, 1000, 1250, 1500)
+
+
+def scores(P: np.ndarray, gt: np.ndarray) -> dict:
+    """ATE RMSE of the first 150, 300, ... frames and the drift from frame 0 [cm] of poses P (N, 4, 4)."""
+    gt = np.asarray(gt)[:len(P)]
+    ate = {m: ev.ate(P[:m], gt[:m])["rmse_cm"] for m in (*[m for m in MARKS if m < len(P)], len(P))}
+    rel_p, rel_g = np.linalg.inv(P[0]) @ P, np.linalg.inv(gt[0]) @ gt
+    drift = 100 * np.linalg.norm(rel_p[:, :3, 3] - rel_g[:, :3, 3], axis=1)
+    return {"frames": len(P), "ate_rmse_cm_first": ate,
+            "drift_from_frame0_cm_every_25": {i: round(float(drift[i]), 2) for i in range(0, len(P), 25)}}
 
 
 def main(argv=None) -> int:
@@ -42,10 +53,10 @@ def main(argv=None) -> int:
         slam = SLAM.load(ckpt, ["device=cpu"])
         P = slam.trajectory()
         np.save(a.out / f"{row}-traj.npy", P)
-        ate = {m: ev.ate(P[:m], gt_all[:m])["rmse_cm"] for m in (*[m for m in MARKS if m < len(P)], len(P))}
+        s = scores(P, gt_all)
         (a.out / f"{row}-tracked.json").write_text(json.dumps(
-            {"checkpoint": ckpt.name, "frames": len(P), "ate_rmse_cm_first": ate, "events": slam.events}, indent=1, default=str))
-        print(row, len(P), " ".join(f"{m}:{v:.3f}" for m, v in ate.items()))
+            {"checkpoint": ckpt.name, **s, "events": slam.events}, indent=1, default=str))
+        print(row, len(P), " ".join(f"{m}:{v:.3f}" for m, v in s["ate_rmse_cm_first"].items()))
     return 0
 
 

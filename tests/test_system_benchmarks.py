@@ -287,3 +287,28 @@ def test_motion_bias_recovers_a_constant_extra_turn():
     np.testing.assert_allclose(motion.mean(0)[:3], [0, -1.5, 0], atol=1e-9)
     zero, _ = motion_errors(np.array(gt), np.array(gt))
     np.testing.assert_allclose(zero, 0, atol=1e-9)
+
+
+def test_tracked_scores_the_drift_from_frame0_without_an_alignment():
+    import numpy as np
+
+    from benchmarks.tracked import scores
+    rng = np.random.default_rng(0)
+    gt = np.tile(np.eye(4), (200, 1, 1))
+    gt[:, :3, 3] = np.cumsum(rng.normal(0, 0.02, (200, 3)), 0)
+    P = gt.copy()
+    P[100:, 0, 3] += 0.05                                       # a 5 cm jump from frame 100 on
+    s = scores(_turn(0.3) @ P, gt)                              # in another world frame: drift ignores it
+    assert s["frames"] == 200 and set(s["ate_rmse_cm_first"]) == {150, 200}
+    drift = s["drift_from_frame0_cm_every_25"]
+    assert list(drift) == list(range(0, 200, 25))
+    assert max(drift[i] for i in (0, 25, 50, 75)) < 1e-6 and min(drift[i] for i in (100, 125, 175)) > 4.99
+    assert 0 < s["ate_rmse_cm_first"][200] < 5
+
+
+def _turn(angle):
+    import numpy as np
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+    T[:3, 3] = (1.0, -2.0, 0.5)
+    return T

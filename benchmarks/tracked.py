@@ -5,8 +5,9 @@ loads each row's newest checkpoint under RUNS_DIR (``checkpoint.pt``: the frames
 stopped; ``final.pt``: after the final global BA rounds), writes its
 trajectory (``ROW-traj.npy``, (N, 4, 4)) and events to DIR, and prints the ATE RMSE of its first
 150, 300, ... frames. The JSON also holds the drift: every 25th frame's translation error relative
-to frame 0, without an alignment, which shows where along the tour the error builds up. The checkpoints hold the whole map (hundreds of MB at 1500 frames); the
-trajectories are what a GPU call can bring back.
+to frame 0, without an alignment, which shows where along the tour the error builds up. The
+checkpoints hold the whole map (hundreds of MB at 1500 frames); the trajectories are what a GPU
+call can bring back.
 """
 from __future__ import annotations
 

@@ -220,10 +220,11 @@ class TriplaneField(nn.Module):
         return ops.PlaneLayout.from_box([(b - a) * self.step for a, b in zip(*cells)], self.voxels, self.cfg.channels)
 
     @torch.no_grad()
-    def _place(self, src: torch.Tensor, src_cells, src_layout, dst: torch.Tensor) -> None:
-        """Copy per-texel rows ``src`` (T_src, C) of the box ``src_cells`` (layout ``src_layout``)
-        into ``dst`` (T, C) of the current layout, texel for texel where the two boxes' planes
-        overlap (every box snaps to the same world lattice)."""
+    def _place(self, src: torch.Tensor, src_cells, dst: torch.Tensor) -> None:
+        """Copy per-texel rows ``src`` (T_src, C) of the box ``src_cells`` into ``dst`` (T, C) of the
+        current layout, texel for texel where the two boxes' planes overlap (every box snaps to the
+        same world lattice)."""
+        src_layout = self._layout_of(src_cells)
         for level, v in enumerate(self.voxels):
             r = round(self.step / v)
             lo_s, lo_d = [c * r for c in src_cells[0]], [c * r for c in self.cells[0]]   # world vertex index
@@ -243,7 +244,7 @@ class TriplaneField(nn.Module):
         """A per-texel tensor (T_old, C) of the box ``old_cells`` (before growth) in the current
         layout (T, C): old texels where they moved, zeros on the new ones. For optimiser state."""
         new = old.new_zeros(self.layout.num_texels, old.shape[1])
-        self._place(old, old_cells, self._layout_of(old_cells), new)
+        self._place(old, old_cells, new)
         return new
 
     @torch.no_grad()
@@ -254,8 +255,7 @@ class TriplaneField(nn.Module):
         self.geo_decoder.load_state_dict(parent.geo_decoder.state_dict())
         self.color_decoder.load_state_dict(parent.color_decoder.state_dict())
         self.log_beta.copy_(parent.log_beta)
-        self._place(parent.features.detach().to(self.features.device), parent.cells, parent.layout,
-                    self.features.data)
+        self._place(parent.features.detach().to(self.features.device), parent.cells, self.features.data)
 
     @torch.no_grad()
     def grow(self, lo, hi) -> bool:
@@ -270,7 +270,7 @@ class TriplaneField(nn.Module):
         old_cells, old = self.cells, self.features.data
         self._set_box((new_lo, new_hi))
         new = self._fresh_features((new_lo, new_hi)).to(device=old.device, dtype=old.dtype)
-        self._place(old, old_cells, self._layout_of(old_cells), new)
+        self._place(old, old_cells, new)
         self.features = nn.Parameter(new)
         sh = [round((a - b) * self.step / self.seen_cell) for a, b in zip(old_lo, new_lo)]
         for name in ("seen", "observed"):

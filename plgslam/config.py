@@ -107,8 +107,9 @@ class SubmapConfig:
     size: float = 4.0                     #: edge of a submap's core box around its first camera (m)
     margin: float = 1.5                   #: the field box extends this far beyond the core (overlap)
     max_margin: float = 6.0               #: the active box grows to observed points up to this far beyond the core;
-                                          #: 6 instead of 4: eight-room tour, 600 frames (CPU, 80x60, SLAM seed 0),
-                                          #: ATE RMSE 0.91 -> 0.76 cm, comp. ratio 35.0 -> 36.1 % (one map 0.98, 37.4)
+                                          #: 6 instead of 4: eight-room tour, 600 frames (CPU, 80x60), SLAM seed 0 / 1:
+                                          #: ATE RMSE 0.91 -> 0.76 / 0.89 -> 0.90 cm, comp. ratio 35.0 -> 36.1 /
+                                          #: 35.0 -> 36.0 % (one map 0.98 / 0.84 cm, 37.4 / 37.1 %)
     hysteresis: float = 0.3               #: leave the core by this much before switching
     init_iters: int = 200                 #: iterations that train a new submap on overlapping frames
     init_frames: int = 8                  #: keyframes (most recent, inside the new box) it trains on; 200 x 8

@@ -291,6 +291,7 @@ def test_motion_bias_recovers_a_constant_extra_turn():
 
 def test_tracked_scores_the_drift_from_frame0_without_an_alignment():
     import numpy as np
+    from scipy.spatial.transform import Rotation
 
     from benchmarks.tracked import scores
     rng = np.random.default_rng(0)
@@ -298,17 +299,11 @@ def test_tracked_scores_the_drift_from_frame0_without_an_alignment():
     gt[:, :3, 3] = np.cumsum(rng.normal(0, 0.02, (200, 3)), 0)
     P = gt.copy()
     P[100:, 0, 3] += 0.05                                       # a 5 cm jump from frame 100 on
-    s = scores(_turn(0.3) @ P, gt)                              # in another world frame: drift ignores it
+    world = np.eye(4)                                           # another world frame: drift ignores it
+    world[:3, :3], world[:3, 3] = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix(), (1.0, -2.0, 0.5)
+    s = scores(world @ P, gt)
     assert s["frames"] == 200 and set(s["ate_rmse_cm_first"]) == {150, 200}
     drift = s["drift_from_frame0_cm_every_25"]
     assert list(drift) == list(range(0, 200, 25))
     assert max(drift[i] for i in (0, 25, 50, 75)) < 1e-6 and min(drift[i] for i in (100, 125, 175)) > 4.99
     assert 0 < s["ate_rmse_cm_first"][200] < 5
-
-
-def _turn(angle):
-    import numpy as np
-    T = np.eye(4)
-    T[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
-    T[:3, 3] = (1.0, -2.0, 0.5)
-    return T

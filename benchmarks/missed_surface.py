@@ -5,7 +5,9 @@
 Samples the GT mesh, keeps the points the frames' depth observed (as ``mesh_observed`` does), and
 takes those farther than 5 cm from the state's mesh. For each, every frame that observed it and that
 frame's active submap (at its final box): was the point ever inside the active box when seen, how far
-(Chebyshev) from the active submap's centre, and did any submap mark it seen.
+(Chebyshev) from the active submap's centre, and did any submap mark it seen. Then, at the missed points,
+the fusion itself: its |SDF| (truncation units), the share the mesh rule masks out (surface share below
+``mesh.surface_share``), and which submap carries the largest weight (with the frame it was allocated at).
 """
 from __future__ import annotations
 
@@ -47,14 +49,26 @@ def missed_surface(slam, dataset, n_points: int = 200000, threshold: float = 0.0
         k, q = active[i], x[o]
         inside[o] |= ((q >= lo[k]) & (q <= hi[k])).all(-1)
         cheb[o] = np.minimum(cheb[o], np.abs(q - centre[k]).max(-1))
+    xt = torch.tensor(x, dtype=torch.float32)
     with torch.no_grad():
-        seen = slam.submaps.fused().is_seen(torch.tensor(x, dtype=torch.float32)).numpy()
+        fused = slam.submaps.fused()
+        seen = fused.is_seen(xt).numpy()
+        sdf = fused.sdf(xt).abs().numpy()
+        share = slam.cfg.mesh.surface_share
+        masked = (fused.surface_share(xt) < share if share > 0 else ~fused.is_observed(xt)).numpy()
+        w, inside_any = fused._weights(xt)
+        top = torch.where(inside_any, w.argmax(-1), len(subs)).numpy()      # len(subs): in no box
     slam.submaps.release()
+    born = {m: f for f, e, m in slam.events if e == "allocated"}
     return {"observed_points": len(pg), "missed_pct": 100 * len(miss) / len(pg),
             "missed_never_in_active_box_pct": 100 * float((~inside).mean()),
             "missed_never_seen_by_a_submap_pct": 100 * float((~seen).mean()),
             "missed_chebyshev_from_active_centre_m_q10_25_50_75_90": np.quantile(cheb, [.1, .25, .5, .75, .9]).round(2).tolist(),
-            "active_box_reach_m": slam.cfg.submaps.size / 2 + slam.cfg.submaps.max_margin}
+            "active_box_reach_m": slam.cfg.submaps.size / 2 + slam.cfg.submaps.max_margin,
+            "missed_fused_abs_sdf_trunc_q25_50_75": np.quantile(sdf, [.25, .5, .75]).round(3).tolist(),
+            "missed_masked_by_mesh_rule_pct": 100 * float(masked.mean()),
+            "missed_by_dominant_submap_pct_and_in_no_box": (100 * np.bincount(top, minlength=len(subs) + 1) / len(x)).round(1).tolist(),
+            "submap_allocated_at_frame": [born.get(m) for m in range(len(subs))]}
 
 
 def main(argv=None) -> int:

@@ -106,10 +106,11 @@ class SubmapConfig:
     enabled: bool = True                  #: False: one map that grows with the scene (ablation)
     size: float = 4.0                     #: edge of a submap's core box around its first camera (m)
     margin: float = 1.5                   #: the field box extends this far beyond the core (overlap)
-    max_margin: float = 6.0               #: the active box grows to observed points up to this far beyond the core;
-                                          #: 6 instead of 4: eight-room tour, 600 frames (CPU, 80x60), SLAM seed 0 / 1:
-                                          #: ATE RMSE 0.91 -> 0.76 / 0.89 -> 0.90 cm, comp. ratio 35.0 -> 36.1 /
-                                          #: 35.0 -> 36.0 % (one map 0.98 / 0.84 cm, 37.4 / 37.1 %)
+    max_margin: float = 8.0               #: the active box grows to observed points up to this far beyond the core;
+                                          #: eight-room tour, 600 frames (CPU, 80x60), SLAM seeds 0 / 1 / 2, 8 against 6:
+                                          #: ATE RMSE 0.97 / 0.79 / 0.87 against 0.76 / 0.90 / 0.98 cm, comp. ratio
+                                          #: 36.2 / 37.4 / 37.4 against 36.1 / 36.0 / 35.9 % (one map 0.98 / 0.84 /
+                                          #: 1.12 cm, 37.4 / 37.1 / 37.3 %; 4 -> 6 at seeds 0 / 1: benchmarks/README)
     hysteresis: float = 0.3               #: leave the core by this much before switching
     init_iters: int = 200                 #: iterations that train a new submap on overlapping frames
     init_frames: int = 8                  #: keyframes (most recent, inside the new box) it trains on; 200 x 8

@@ -121,9 +121,6 @@ class SubmapConfig:
                                           #: (False: random ones). Eight-room tour, 600 frames (CPU, 80x60):
                                           #: ATE RMSE 1.02 -> 0.91 cm (SLAM seed 0), 1.23 -> 0.89 cm (seed 1);
                                           #: one map 0.98 and 0.84
-    inherit_overlapping: bool = False     #: with ``inherit``, texels the left submap does not cover take the
-                                          #: features of the other submaps whose box meets the new one (nearest
-                                          #: centre first)
     idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
     unseen_weight: float = 1e-3           #: fusion trust where a submap saw only free space (its square where it
                                           #: observed nothing; 1: plain IDW)

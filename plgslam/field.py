@@ -248,16 +248,14 @@ class TriplaneField(nn.Module):
         return new
 
     @torch.no_grad()
-    def inherit(self, parent: "TriplaneField", others: list["TriplaneField"] = ()) -> None:
+    def inherit(self, parent: "TriplaneField") -> None:
         """Start from ``parent`` (same config): its decoders, its sharpness and, where the two
         boxes' planes overlap, its features texel for texel (both lattices snap to the same world
-        grid). Texels that ``parent`` does not cover take the features of the last of ``others``
-        that covers them. The seen and observed grids stay empty: this field has observed nothing yet."""
+        grid). The seen and observed grids stay empty: this field has observed nothing yet."""
         self.geo_decoder.load_state_dict(parent.geo_decoder.state_dict())
         self.color_decoder.load_state_dict(parent.color_decoder.state_dict())
         self.log_beta.copy_(parent.log_beta)
-        for f in [*others, parent]:                  # the parent last: it wins where it covers
-            self._place(f.features.detach().to(self.features.device), f.cells, self.features.data)
+        self._place(parent.features.detach().to(self.features.device), parent.cells, self.features.data)
 
     @torch.no_grad()
     def grow(self, lo, hi) -> bool:

@@ -129,27 +129,16 @@ class SubmapManager:
 
     def allocate(self, position: torch.Tensor) -> int:
         """A new submap centred at ``position`` (3,); returns its index (now active). With
-        ``inherit`` it starts from the active one (:meth:`TriplaneField.inherit`), and with
-        ``inherit_overlapping`` also from the others whose box meets it, where the active one's does not
-        (the one whose centre is nearest ``position`` first)."""
+        ``inherit`` it starts from the active one (:meth:`TriplaneField.inherit`)."""
         c = position.detach().cpu().double()
         half = self.cfg.size / 2
         ext = half + self.cfg.margin
         f = TriplaneField(c - ext, c + ext, self.field_cfg, self.backend, generator=self.gen).to(self.device)
         if self.cfg.inherit and self.active >= 0:
-            f.inherit(self.field, self._meeting(f, c) if self.cfg.inherit_overlapping else [])
+            f.inherit(self.field)
         self.submaps.append(Submap(f, c, half))
         self._activate(len(self.submaps) - 1)
         return self.active
-
-    def _meeting(self, f: TriplaneField, c: torch.Tensor) -> list[TriplaneField]:
-        """The fields of the submaps other than the active one whose box meets ``f``'s, the one
-        whose centre is nearest ``c`` (3,) last."""
-        lo, hi = f.lo.cpu(), f.hi.cpu()
-        near = [i for i, s in enumerate(self.submaps) if i != self.active
-                and bool(((s.field.lo.cpu() < hi) & (s.field.hi.cpu() > lo)).all())]
-        near.sort(key=lambda i: -float((self.submaps[i].centre - c).norm()))
-        return [self.submaps[i].field for i in near]
 
     def _activate(self, i: int):
         if self.active >= 0 and self.active != i:

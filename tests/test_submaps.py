@@ -392,27 +392,3 @@ def test_anchor_points_lie_near_surfaces_other_submaps_saw_in_the_active_box():
     assert m.update(torch.zeros(3)) == "reactivated" and m.active == 0
     assert m.overlapping() == [1] and m.overlapping(older=True) == []
     assert m.anchor_points(100) is None                          # the first submap is held to no later one
-
-
-
-def test_a_new_submap_also_inherits_from_older_overlapping_ones_where_the_left_one_is_absent():
-    """The new submap 2 meets submap 0 and the active submap 1: its tri-plane samples equal 1's
-    where 1's planes cover the point, and 0's where only 0's do (fresh ones without
-    ``inherit_overlapping``)."""
-    from plgslam import ops
-    for overlapping in (False, True):
-        m = _manager(inherit=True, inherit_overlapping=overlapping)
-        m.allocate(torch.zeros(3))
-        _trained_like(m.field, seeded(5))
-        m.allocate(torch.full((3,), 1.5))
-        _trained_like(m.field, seeded(6))
-        m.allocate(torch.full((3,), 0.75))
-        f0, f1, f2 = (s.field.double() for s in m.submaps)
-        only0 = torch.full((1, 3), -0.5, dtype=torch.float64)   # below 1's box on every axis: none of its planes
-        both = torch.full((1, 3), 1.2, dtype=torch.float64)
-        assert all(bool(f.contains(only0)) for f in (f0, f2)) and not bool(f1.contains(only0))
-
-        def planes(f, x):
-            return ops.triplane_sample(f.normalise(x), f.features, f.layout, backend="torch")
-        assert torch.allclose(planes(f2, only0), planes(f0, only0)) == overlapping, overlapping
-        torch.testing.assert_close(planes(f2, both), planes(f1, both))

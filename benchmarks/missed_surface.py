@@ -7,7 +7,8 @@ takes those farther than 5 cm from the state's mesh. For each, every frame that 
 frame's active submap (at its final box): was the point ever inside the active box when seen, how far
 (Chebyshev) from the active submap's centre, and did any submap mark it seen. Then, at the missed points,
 the fusion itself: its |SDF| (truncation units), the share the mesh rule masks out (surface share below
-``mesh.surface_share``), and which submap carries the largest weight (with the frame it was allocated at).
+``mesh.surface_share``), which submap carries the largest weight (with the frame it was allocated at), and
+the share each submap saw as surface (seen weight above 1/2).
 """
 from __future__ import annotations
 
@@ -58,6 +59,7 @@ def missed_surface(slam, dataset, n_points: int = 200000, threshold: float = 0.0
         masked = (fused.surface_share(xt) < share if share > 0 else ~fused.is_observed(xt)).numpy()
         w, inside_any = fused._weights(xt)
         top = torch.where(inside_any, w.argmax(-1), len(subs)).numpy()      # len(subs): in no box
+        seen_by = [float((f.seen_weight(xt) > 0.5).float().mean()) for f in fused.fields]
     slam.submaps.release()
     born = {m: f for f, e, m in slam.events if e == "allocated"}
     return {"observed_points": len(pg), "missed_pct": 100 * len(miss) / len(pg),
@@ -68,7 +70,8 @@ def missed_surface(slam, dataset, n_points: int = 200000, threshold: float = 0.0
             "missed_fused_abs_sdf_trunc_q25_50_75": np.quantile(sdf, [.25, .5, .75]).round(3).tolist(),
             "missed_masked_by_mesh_rule_pct": 100 * float(masked.mean()),
             "missed_by_dominant_submap_pct_and_in_no_box": (100 * np.bincount(top, minlength=len(subs) + 1) / len(x)).round(1).tolist(),
-            "submap_allocated_at_frame": [born.get(m) for m in range(len(subs))]}
+            "submap_allocated_at_frame": [born.get(m) for m in range(len(subs))],
+            "missed_seen_by_each_submap_pct": [round(100 * v, 1) for v in seen_by]}
 
 
 def main(argv=None) -> int:

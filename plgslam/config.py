@@ -94,10 +94,17 @@ class MappingConfig:
     optimize_poses: bool = True           #: local BA (poses with the map)
     bounds_margin: float = 1.0            #: metres added around observed points
     grow_slack: float = 0.5               #: a growing side of the box goes this much further (m)
+    final_iters: int = 0                  #: after the last frame, the active map trained this many more
+                                          #: iterations (``iters`` a window) on windows of its own keyframes,
+                                          #: poses fixed. Eight-room tour, 600 frames (CPU, 80x60), 300 at seeds
+                                          #: 0 / 1: comp. ratio 36.24 -> 36.58 / 37.41 -> 37.71 %, ATE RMSE 0.97 ->
+                                          #: 0.96 / 0.79 -> 0.77 cm; not yet run with one map (benchmarks/README)
 
     def __post_init__(self):
         if self.grow_slack < 0:
             raise ConfigError(f"mapping.grow_slack must be >= 0 metres, got {self.grow_slack}")
+        if self.final_iters < 0:
+            raise ConfigError(f"mapping.final_iters must be >= 0, got {self.final_iters}")
 
 
 @dataclass(frozen=True)

@@ -617,6 +617,7 @@ class SLAM:
             return
         t0 = time.perf_counter()
         with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+            self._final_mapping()
             for _ in range(g.final_rounds):
                 self.global_ba()
             if self._mapping is not None:          # threaded: tracking goes on from the refined map
@@ -625,6 +626,21 @@ class SLAM:
                     self._publish_poses()
         self._finished_at = n
         self.timings["final_ba"] = self.timings.get("final_ba", 0.0) + time.perf_counter() - t0
+
+    def _final_mapping(self) -> None:
+        """``mapping.final_iters`` iterations of the active map, poses fixed, ``mapping.iters`` a
+        window of up to ``mapping.window`` keyframes drawn at random among its own: the youngest
+        submap has had the fewest iterations when the run ends."""
+        mc = self.cfg.mapping
+        own = [k for k, f in enumerate(self.keyframes.frames) if f.submap == self.submaps.active]
+        if mc.final_iters <= 0 or not own:
+            return
+        for done in range(0, mc.final_iters, mc.iters):
+            pick = torch.randperm(len(own), generator=self.gen)[:mc.window].tolist()
+            last, *window = [own[j] for j in pick]
+            rgb, depth = self.keyframes.image(last)
+            self.mapper.run(self.field, rgb, depth, self.keyframes.poses[last], min(mc.iters, mc.final_iters - done),
+                            sorted(window), self.max_depth, optimize_poses=False)
 
     # ---- outputs -------------------------------------------------------------------------
     def mesh(self, voxel: float | None = None, submap: int | None = None):

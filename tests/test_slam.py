@@ -432,6 +432,22 @@ def test_finish_does_nothing_without_global_ba(scene):
     assert "final_ba" not in slam.timings
 
 
+def test_final_mapping_trains_the_active_map_with_the_poses_fixed(scene):
+    slam = SLAM(_cfg("submaps.enabled=false", "mapping.keyframe_every=2", "global_ba.final_rounds=1",
+                     "global_ba.iters=0", "mapping.final_iters=60"), scene.intrinsics)
+    for i in range(8):
+        slam.track(scene[i].rgb, scene[i].depth)
+    slam.flush()
+    state, poses = [p.detach().clone() for p in slam.field.parameters()], slam.keyframes.poses.clone()
+    slam.finish()
+    # on this 8-frame scene the extra iterations do not lower the surface error reliably (mean |SDF| at the
+    # keyframes' points, seed 0 here: 0.27 -> 0.35; 100 iterations at mapping.iters=10, seeds 0-2: 0.28 -> 0.32,
+    # 0.25 -> 0.27, 0.30 -> 0.20), so only what it does is checked
+    assert not all(torch.equal(a, b) for a, b in zip(state, slam.field.parameters()))   # the map trained
+    torch.testing.assert_close(slam.keyframes.poses, poses)                # poses fixed (no BA iterations)
+    slam.close()
+
+
 def test_final_rounds_must_not_be_negative():
     with pytest.raises(ConfigError, match="final_rounds"):
         load_config(None, ["global_ba.final_rounds=-1"])

@@ -96,7 +96,8 @@ class MappingConfig:
     grow_slack: float = 0.5               #: a growing side of the box goes this much further (m)
     final_iters: int = 0                  #: after the last frame, the active map trained this many more
                                           #: iterations (``iters`` a window) on windows of its own keyframes,
-                                          #: poses fixed. Eight-room tour, 600 frames (CPU, 80x60), 300 at seeds
+                                          #: poses fixed (in SLAM.finish, before the final global BA rounds;
+                                          #: skipped where those do not run). Eight-room tour, 600 frames (CPU, 80x60), 300 at seeds
                                           #: 0 / 1: comp. ratio 36.24 -> 36.58 / 37.41 -> 37.71 %, ATE RMSE 0.97 ->
                                           #: 0.96 / 0.79 -> 0.77 cm; not yet run with one map (benchmarks/README)
 

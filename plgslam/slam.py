@@ -630,10 +630,13 @@ class SLAM:
     def _final_mapping(self) -> None:
         """``mapping.final_iters`` iterations of the active map, poses fixed, ``mapping.iters`` a
         window of up to ``mapping.window`` keyframes drawn at random among its own: the youngest
-        submap has had the fewest iterations when the run ends."""
+        submap has had the fewest iterations when the run ends. Part of :meth:`finish` (so only
+        where the final global BA runs; its time counts in ``timings["final_ba"]``)."""
         mc = self.cfg.mapping
+        if mc.final_iters <= 0:
+            return
         own = [k for k, f in enumerate(self.keyframes.frames) if f.submap == self.submaps.active]
-        if mc.final_iters <= 0 or not own:
+        if not own:
             return
         for done in range(0, mc.final_iters, mc.iters):
             pick = torch.randperm(len(own), generator=self.gen)[:mc.window].tolist()

@@ -39,6 +39,7 @@ from benchmarks.slam_runs import (
     read_json,
     write_json,
 )
+from plgslam.config import load_config
 
 ROWS = ["full", "no_submaps", "no_global_ba", "no_joint_encoding"]
 #: the ablation's settings and variants of the full system tried against them
@@ -234,6 +235,7 @@ def main(argv=None) -> int:
     if args.resume:
         results.update(_finished_rows(args))
     record = {"frames": args.frames, "size": args.size, "resize": args.resize, "seed": args.seed, "layout": args.layout,
+              "slam_seed": load_config(overrides=args.set).seed,      # "seed" is the scene's
               "overrides": args.set, "machine": machine(torch.device(args.device))}
     todo = [name for name in args.only if not (args.resume and _finished(results.get(name, {})))]
     start = time.perf_counter()

@@ -189,9 +189,11 @@ def test_long_sequence_resume_keeps_a_row_finished_after_its_parent_stopped(tmp_
             return 0
     monkeypatch.setattr(L, "_start_worker", lambda name, *a: Finished(name))
     out = tmp_path / "results.json"
-    L.main(["--device", "cpu", "--runs", str(tmp_path), "--out", str(out), "--resume", "--only", "full", "no_submaps"])
-    results = json.loads(out.read_text())["results"]
-    assert started == ["full"]
+    L.main(["--device", "cpu", "--runs", str(tmp_path), "--out", str(out), "--resume", "--only", "full", "no_submaps",
+            "--set", "seed=3"])
+    record = json.loads(out.read_text())
+    results = record["results"]
+    assert started == ["full"] and (record["seed"], record["slam_seed"]) == (0, 3)     # the scene's, the SLAM's
     assert results["no_submaps"]["ate"]["rmse_cm"] == 0.8 and results["full"]["ate"]["rmse_cm"] == 1.2
 
 

@@ -43,8 +43,9 @@ def by_stretch(P: np.ndarray, gt: np.ndarray, events: list, step: int = 25) -> l
     """
     gt = np.asarray(gt)[:len(P)]
     err = ev.ate(P, gt)["errors_cm"]
-    rel = lambda T: np.linalg.inv(T[:-step]) @ T[step:]                       # noqa: E731
-    local = 100 * np.linalg.norm(rel(P)[:, :3, 3] - rel(gt)[:, :3, 3], axis=1) if len(P) > step else np.zeros(0)
+    def motion(T):                                                            # T_i^-1 T_(i+step)
+        return np.linalg.inv(T[:-step]) @ T[step:]
+    local = 100 * np.linalg.norm(motion(P)[:, :3, 3] - motion(gt)[:, :3, 3], axis=1) if len(P) > step else np.zeros(0)
     starts = [int(e[0]) for e in events if e[0] < len(P)]
     out = []
     for (f, kind, submap), end in zip(events, [*starts[1:], len(P)]):

@@ -28,21 +28,24 @@ def stretches(events: list, n: int) -> list[tuple[int, int, int]]:
     return [(f, e, s) for (f, s), e in zip(starts, ends) if e > f]
 
 
-def frame_motion_errors_cm(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """(N-1,) translation error of each frame-to-frame motion T_i^-1 T_i+1 (cm)."""
-    rel = lambda T: np.linalg.inv(T[:-1]) @ T[1:]
+def frame_motion_errors_cm(est: np.ndarray, gt: np.ndarray, step: int = 1) -> np.ndarray:
+    """(N-step,) translation error of each motion T_i^-1 T_i+step over ``step`` frames (cm)."""
+    rel = lambda T: np.linalg.inv(T[:-step]) @ T[step:]
     return np.linalg.norm(rel(est)[:, :3, 3] - rel(gt)[:, :3, 3], axis=1) * 100.0
 
 
-def analyse(est: np.ndarray, gt: np.ndarray, events: list, top: int = 8) -> dict:
+def analyse(est: np.ndarray, gt: np.ndarray, events: list, top: int = 8, step: int = 25) -> dict:
+    """Per stretch: ATE RMSE under the whole run's and its own alignment, and the mean error of the
+    motions over ``step`` frames that start in it (local drift); the worst frame-to-frame motions."""
     from plgslam.eval.ate import ate
     whole = ate(est, gt)
-    err = whole["errors_cm"]
+    err, local = whole["errors_cm"], frame_motion_errors_cm(est, gt, step) if len(est) > step else np.zeros(0)
     rows = []
     for a, b, s in stretches(events, len(est)):
         own = ate(est[a:b], gt[a:b])["rmse_cm"] if b - a > 2 else float("nan")
         rows.append({"frames": [a, b], "submap": s, "rmse_whole_alignment_cm": float(np.sqrt(np.mean(err[a:b] ** 2))),
-                     "rmse_own_alignment_cm": own})
+                     "rmse_own_alignment_cm": own,
+                     f"motion_error_over_{step}_cm": float(local[a:b].mean()) if len(local[a:b]) else None})
     motion = frame_motion_errors_cm(est, gt)
     event_frames = np.array([f for f, _, _ in events])
     worst = np.argsort(motion)[::-1][:top] + 1                 # the frame that ends the motion

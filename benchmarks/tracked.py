@@ -5,8 +5,7 @@ loads each row's newest checkpoint under RUNS_DIR (``checkpoint.pt``: the frames
 stopped; ``final.pt``: after the final global BA rounds), writes its
 trajectory (``ROW-traj.npy``, (N, 4, 4)) and events to DIR, and prints the ATE RMSE of its first
 150, 300, ... frames. The JSON also holds the drift: every 25th frame's translation error relative
-to frame 0, without an alignment, which shows where along the tour the error builds up, and the
-error by submap stretch (between two switches): its share of the aligned ATE and its local drift. The
+to frame 0, without an alignment, which shows where along the tour the error builds up. The
 checkpoints hold the whole map (hundreds of MB at 1500 frames); the trajectories are what a GPU
 call can bring back.
 """
@@ -35,29 +34,6 @@ def scores(P: np.ndarray, gt: np.ndarray) -> dict:
             "drift_from_frame0_cm_every_25": {i: round(float(drift[i]), 2) for i in range(0, len(P), 25)}}
 
 
-def by_stretch(P: np.ndarray, gt: np.ndarray, events: list, step: int = 25) -> list[dict]:
-    """The frames between submap switches: each stretch's ATE RMSE under the whole run's alignment
-    and its mean translation error over ``step`` frames (relative, no alignment) [cm].
-
-    ``events``: ``SLAM.events`` ([frame, 'allocated' | 'reactivated', submap], ...) of poses P (N, 4, 4).
-    """
-    gt = np.asarray(gt)[:len(P)]
-    err = ev.ate(P, gt)["errors_cm"]
-    def motion(T):                                                            # T_i^-1 T_(i+step)
-        return np.linalg.inv(T[:-step]) @ T[step:]
-    local = 100 * np.linalg.norm(motion(P)[:, :3, 3] - motion(gt)[:, :3, 3], axis=1) if len(P) > step else np.zeros(0)
-    starts = [int(e[0]) for e in events if e[0] < len(P)]
-    out = []
-    for (f, kind, submap), end in zip(events, [*starts[1:], len(P)]):
-        if f >= len(P):
-            break
-        d = local[f:max(min(end, len(local)), f)]
-        out.append({"frames": [int(f), int(end)], "event": kind, "submap": int(submap),
-                    "ate_rmse_cm": round(float(np.sqrt(np.mean(err[f:end] ** 2))), 3),
-                    f"drift_over_{step}_cm": round(float(d.mean()), 3) if len(d) else None})
-    return out
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", type=Path)
@@ -78,7 +54,7 @@ def main(argv=None) -> int:
         slam = SLAM.load(ckpt, ["device=cpu"])
         P = slam.trajectory()
         np.save(a.out / f"{row}-traj.npy", P)
-        s = {**scores(P, gt_all), "stretches": by_stretch(P, gt_all, slam.events)}
+        s = scores(P, gt_all)
         (a.out / f"{row}-tracked.json").write_text(json.dumps(
             {"checkpoint": ckpt.name, **s, "events": slam.events}, indent=1, default=str))
         print(row, len(P), " ".join(f"{m}:{v:.3f}" for m, v in s["ate_rmse_cm_first"].items()))

@@ -311,15 +311,15 @@ def test_tracked_scores_the_drift_from_frame0_without_an_alignment():
     assert 0 < s["ate_rmse_cm_first"][200] < 5
 
 
-def test_tracked_splits_the_error_at_submap_switches():
+def test_submap_drift_gives_each_stretch_its_local_drift():
     import numpy as np
 
-    from benchmarks.tracked import by_stretch
+    from benchmarks.submap_drift import analyse
     gt = np.tile(np.eye(4), (120, 1, 1))
     gt[:, 0, 3] = np.linspace(0, 3, 120)
     P = gt.copy()
     P[60:, 1, 3] += 0.04 * np.arange(60) / 59                   # drifts by up to 4 cm after the switch
-    out = by_stretch(P, gt, [[0, "allocated", 0], [60, "allocated", 1]], step=10)
+    out = analyse(P, gt, [[0, "allocated", 0], [60, "allocated", 1]], step=10)["stretches"]
     assert [s["frames"] for s in out] == [[0, 60], [60, 120]] and [s["submap"] for s in out] == [0, 1]
-    assert out[0]["drift_over_10_cm"] < 0.2 < out[1]["drift_over_10_cm"]
-    assert out[1]["ate_rmse_cm"] > out[0]["ate_rmse_cm"] > 0
+    assert out[0]["motion_error_over_10_cm"] < 0.2 < out[1]["motion_error_over_10_cm"]
+    assert out[1]["rmse_whole_alignment_cm"] > out[0]["rmse_whole_alignment_cm"] > 0

@@ -239,6 +239,32 @@ def test_loop_correction_finds_loops_and_moves_a_pose_part_of_the_way():
     assert np.isclose(angle(half[:3, :3] @ A[:3, :3].T), angle(B[:3, :3] @ A[:3, :3].T) / 2)
 
 
+def test_reentry_relocalises_at_a_reactivation_and_the_run_goes_on_as_it_would_have():
+    import numpy as np
+
+    from benchmarks.reentry import watch_reactivations
+    from plgslam.datasets import SyntheticScene
+    from plgslam.slam import SLAM
+    sys.path.insert(0, str(ROOT / "tests"))
+    from _common import FAST_SLAM
+    ds = SyntheticScene(width=40, height=30, n_frames=6)
+    gt = np.asarray(ds.gt_poses())
+    runs = []
+    for hooked in (False, True):
+        slam = SLAM(overrides=FAST_SLAM)
+        slam.run(ds, max_frames=3)
+        slam.submaps.update = lambda p, s=slam: "reactivated" if len(s.refs) == 4 else None   # a scripted loop at frame 4
+        found = []
+        if hooked:
+            watch_reactivations(slam, ds, gt, iters=20, found=found)
+        slam.run(ds)
+        runs.append((slam.trajectory(), found))
+    (plain, _), (traj, found) = runs
+    assert [f["frame"] for f in found] == [4] and np.isfinite(found[0]["drift_relocalised_cm"])
+    assert found[0]["correction_cm"] >= 0 and found[0]["drift_tracked_cm"] >= 0
+    np.testing.assert_array_equal(traj, plain)          # the relocalisation left the run untouched
+
+
 def test_final_rounds_from_a_saved_room_state(tmp_path):
     import json
 

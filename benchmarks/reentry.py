@@ -1,0 +1,87 @@
+"""Issue #8: when a loop closes, does the re-activated submap know where the camera is?
+
+Continues a progressive run on the synthetic tour from a checkpoint taken before a re-activation,
+frame by frame. At each re-activation it re-tracks that frame against the re-activated submap as it
+is then (before mapping has seen the frame), from the tracked pose, with up to ``--iters`` tracking
+iterations, and puts the tracker's random state back, so the run goes on as it would have. The
+ground truth serves the report only: the drift from frame 0 of the tracked and the relocalised pose.
+If the relocalised pose is much closer, a loop closure at re-activation has a measurement to use.
+
+    python -m benchmarks.reentry runs/full/checkpoint.pt --to 900 --frames 1500 --size 80x60 \\
+        --layout eight_rooms --out benchmarks/results/reentry.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from dataclasses import replace
+
+import numpy as np
+
+
+def relocalise_frame(slam, rgb_u8: np.ndarray, depth: np.ndarray, T, iters: int):
+    """(4, 4) torch pose of the frame re-tracked against the active submap from ``T`` (up to
+    ``iters`` iterations), or None where tracking fails; the tracker's random state is kept."""
+    tr = slam.tracker
+    gen, step, cfg = tr.gen.get_state(), tr.step, tr.cfg
+    rgb, d = slam._check_frame(rgb_u8, depth)
+    tr.cfg = replace(cfg, max_iters=iters)
+    try:
+        res = tr.track(slam.field, rgb.float() / 255.0, d, T.clone(), slam.max_depth)
+    finally:
+        tr.gen.set_state(gen)
+        tr.step, tr.cfg = step, cfg
+    return None if res.failed else res.pose.detach()
+
+
+def watch_reactivations(slam, dataset, gt: np.ndarray, iters: int, found: list) -> None:
+    """Hook ``slam`` so that each re-activation appends its figures to ``found``."""
+    update = slam._update_submaps
+
+    def hooked(depth, T, i):
+        event = update(depth, T, i)
+        if event == "reactivated":
+            f = dataset[i]
+            A = relocalise_frame(slam, f.rgb, f.depth, T, iters)
+            cm = lambda P: float(np.linalg.norm(P.cpu().double().numpy()[:3, 3] - gt[i][:3, 3]) * 100)
+            found.append({"frame": i, "submap": slam.submaps.active, "drift_tracked_cm": cm(T),
+                          "drift_relocalised_cm": None if A is None else cm(A),
+                          "correction_cm": None if A is None else float((A[:3, 3] - T[:3, 3]).norm() * 100)})
+            print(f"frame {i}: submap {slam.submaps.active} re-activated; drift from frame 0 {found[-1]['drift_tracked_cm']:.2f} cm"
+                  f" tracked, {found[-1]['drift_relocalised_cm']} relocalised", flush=True)
+        return event
+
+    slam._update_submaps = hooked
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", help="SLAM checkpoint of a progressive run on the synthetic tour")
+    p.add_argument("--to", type=int, required=True, help="continue up to this frame (exclusive)")
+    p.add_argument("--frames", type=int, default=1500, help="the run's sequence length")
+    p.add_argument("--size", default="80x60", help="the run's image size WxH")
+    p.add_argument("--layout", default="eight_rooms", help="the run's SyntheticScene layout")
+    p.add_argument("--iters", type=int, default=200, help="most tracking iterations of a relocalisation")
+    p.add_argument("--out", help="JSON with the figures")
+    args = p.parse_args(argv)
+    from plgslam.datasets import SyntheticScene
+    from plgslam.slam import SLAM
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    dataset = SyntheticScene(seed=0, layout=args.layout, width=w, height=h, n_frames=args.frames)
+    gt = np.asarray(dataset.gt_poses())
+    slam = SLAM.load(args.checkpoint, ["device=cpu"])
+    start, found = len(slam.refs), []
+    watch_reactivations(slam, dataset, gt, args.iters, found)
+    for i in range(start, min(args.to, len(dataset))):
+        f = dataset[i]
+        slam.track(f.rgb, f.depth, f.timestamp)
+    out = {"checkpoint": str(args.checkpoint), "from": start, "to": args.to, "iters": args.iters, "reactivations": found}
+    if args.out:
+        pathlib.Path(args.out).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

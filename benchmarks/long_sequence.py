@@ -58,6 +58,7 @@ VARIANTS = {**SETTINGS,
             "fused_everywhere": ["submaps.fused_mapping=true", "submaps.track_neighbours=1", "global_ba.fused=true"],
             "inherit": ["submaps.inherit=true"],                # the default since session 23
             "no_inherit": ["submaps.inherit=false"],            # a new submap starts from random features and decoders
+            "loop_closure": ["submaps.relocalise_iters=200"],  # re-activation re-tracks and closes the loop
             "covisible": ["global_ba.covisible=true"],
             "fused_covisible": ["submaps.track_neighbours=1", "global_ba.fused=true", "global_ba.covisible=true"],
             "no_submaps_covisible": ["submaps.enabled=false", "global_ba.covisible=true"]}

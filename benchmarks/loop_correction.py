@@ -22,40 +22,8 @@ import argparse
 import json
 import pathlib
 import sys
-from dataclasses import replace
 
 import numpy as np
-
-
-def rotvec_matrix(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of the rotation vector ``w`` (3,) (Rodrigues)."""
-    a = float(np.linalg.norm(w))
-    if a < 1e-12:
-        return np.eye(3)
-    k = w / a
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
-
-
-def matrix_rotvec(R: np.ndarray) -> np.ndarray:
-    """(3,) rotation vector of the rotation ``R`` (3, 3); angles below pi."""
-    a = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
-    if a < 1e-12:
-        return np.zeros(3)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return v * a / (2 * np.sin(a))
-
-
-def partial_correction(T_from: np.ndarray, T_to: np.ndarray, share: float) -> np.ndarray:
-    """(4, 4) world-frame correction that moves the pose ``T_from`` a ``share`` in [0, 1] of the way
-    to ``T_to``: rotation about T_from's camera centre by that share of the angle, translation by
-    that share of the offset. share 1 maps T_from onto T_to exactly."""
-    dR = T_to[:3, :3] @ T_from[:3, :3].T
-    R = rotvec_matrix(share * matrix_rotvec(dR))
-    p, q = T_from[:3, 3], T_to[:3, 3]
-    C = np.eye(4)
-    C[:3, :3], C[:3, 3] = R, p + share * (q - p) - R @ p
-    return C
 
 
 def loops(events: list, n: int) -> list[dict]:
@@ -72,26 +40,24 @@ def loops(events: list, n: int) -> list[dict]:
 
 def relocalise(slam, kf: int, submap: int, T_init: np.ndarray, iters: int):
     """The pose of keyframe ``kf`` re-tracked against ``submap`` alone from ``T_init`` (4, 4), with
-    up to ``iters`` iterations; (4, 4) numpy, or None where tracking fails."""
+    up to ``iters`` iterations (:meth:`SLAM.relocalise`); (4, 4) numpy, or None where tracking fails."""
     import torch
+
     from plgslam.keyframes import _decode_depth
     k = slam.keyframes.frames[kf]
     field = slam.submaps.submaps[submap].field.to(slam.device)
-    cfg = slam.tracker.cfg
-    slam.tracker.cfg = replace(cfg, max_iters=iters)
-    try:
-        rgb = k.rgb.to(slam.device).float() / 255.0
-        depth = _decode_depth(k.depth_mm.to(slam.device))
-        T0 = torch.as_tensor(T_init, dtype=slam.keyframes.poses.dtype, device=slam.device)
-        res = slam.tracker.track(field, rgb, depth, T0, slam.max_depth)
-    finally:
-        slam.tracker.cfg = cfg
+    rgb = k.rgb.to(slam.device).float() / 255.0
+    T0 = torch.as_tensor(T_init, dtype=slam.keyframes.poses.dtype, device=slam.device)
+    res = slam.relocalise(field, rgb, _decode_depth(k.depth_mm.to(slam.device)), T0, iters, seed=kf)
     return None if res.failed else res.pose.detach().cpu().double().numpy()
 
 
 def corrected_keyframes(slam, iters: int) -> tuple[np.ndarray, list[dict]]:
     """((K, 4, 4) keyframe poses after every loop's correction, per loop what was done). A loop's
     share of the correction starts where the last one's relocalised keyframes end (nested loops)."""
+    import torch
+
+    from plgslam.geometry import partial_correction
     poses = slam.keyframes.poses.detach().cpu().double().numpy().copy()
     frames = np.array([k.frame for k in slam.keyframes.frames])
     report, anchored = [], 0
@@ -107,7 +73,8 @@ def corrected_keyframes(slam, iters: int) -> tuple[np.ndarray, list[dict]]:
             if not moved:                                           # the loop's keyframes share the first
                 span = max(frames[kf] - start, 1)
                 for k in inside:
-                    poses[k] = partial_correction(poses[kf], A, (frames[k] - start) / span) @ poses[k]
+                    C = partial_correction(torch.from_numpy(poses[kf]), torch.from_numpy(A), (frames[k] - start) / span)
+                    poses[k] = C.numpy() @ poses[k]
             moved.append(float(np.linalg.norm(A[:3, 3] - poses[kf][:3, 3]) * 100))
             poses[kf], anchored = A, int(frames[kf])
         report.append({**lp, "loop_from": start, "relocalised": len(moved), "keyframes_in_loop": int(len(inside)),

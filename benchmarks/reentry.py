@@ -3,7 +3,7 @@
 Continues a progressive run on the synthetic tour from a checkpoint taken before a re-activation,
 frame by frame. At each re-activation it re-tracks that frame against the re-activated submap as it
 is then (before mapping has seen the frame), from the tracked pose, with up to ``--iters`` tracking
-iterations, and puts the tracker's random state back, so the run goes on as it would have. The
+iterations, by a tracker of its own, so the run goes on as it would have. The
 ground truth serves the report only: the drift from frame 0 of the tracked and the relocalised pose.
 If the relocalised pose is much closer, a loop closure at re-activation has a measurement to use.
 
@@ -16,23 +16,14 @@ import argparse
 import json
 import pathlib
 import sys
-from dataclasses import replace
-
 import numpy as np
 
 
-def relocalise_frame(slam, rgb_u8: np.ndarray, depth: np.ndarray, T, iters: int):
+def relocalise_frame(slam, rgb_u8: np.ndarray, depth: np.ndarray, T, iters: int, seed: int):
     """(4, 4) torch pose of the frame re-tracked against the active submap from ``T`` (up to
-    ``iters`` iterations), or None where tracking fails; the tracker's random state is kept."""
-    tr = slam.tracker
-    gen, step, cfg = tr.gen.get_state(), tr.step, tr.cfg
+    ``iters`` iterations; :meth:`SLAM.relocalise`), or None where tracking fails."""
     rgb, d = slam._check_frame(rgb_u8, depth)
-    tr.cfg = replace(cfg, max_iters=iters)
-    try:
-        res = tr.track(slam.field, rgb.float() / 255.0, d, T.clone(), slam.max_depth)
-    finally:
-        tr.gen.set_state(gen)
-        tr.step, tr.cfg = step, cfg
+    res = slam.relocalise(slam.field, rgb.float() / 255.0, d, T, iters, seed)
     return None if res.failed else res.pose.detach()
 
 
@@ -44,7 +35,7 @@ def watch_reactivations(slam, dataset, gt: np.ndarray, iters: int, found: list) 
         event = update(depth, T, i)
         if event == "reactivated":
             f = dataset[i]
-            A = relocalise_frame(slam, f.rgb, f.depth, T, iters)
+            A = relocalise_frame(slam, f.rgb, f.depth, T, iters, seed=i)
             cm = lambda P: float(np.linalg.norm(P.cpu().double().numpy()[:3, 3] - gt[i][:3, 3]) * 100)
             found.append({"frame": i, "submap": slam.submaps.active, "drift_tracked_cm": cm(T),
                           "drift_relocalised_cm": None if A is None else cm(A),

@@ -146,6 +146,11 @@ class SubmapConfig:
                                           #: the active submap and every other whose box meets it (PLGSLAM
                                           #: Sec. 3.1: IDW fusion of the overlapping representations at each
                                           #: supervising frame); only the active one is optimised
+    relocalise_iters: int = 0             #: re-activating an older submap closes a loop: the frame is re-tracked
+                                          #: against that submap alone with up to this many iterations, and the
+                                          #: keyframes since the camera left it take a growing share of the
+                                          #: correction (a chain pose graph's answer; the maps stay; 0: off)
+    loop_min: float = 0.02                #: a smaller correction (m) is taken for tracking noise: no loop closed
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:
@@ -155,6 +160,9 @@ class SubmapConfig:
                               f"got {self.anchor} and {self.anchor_points}")
         if self.track_neighbours < 0:
             raise ConfigError(f"submaps.track_neighbours must be >= 0, got {self.track_neighbours}")
+        if self.relocalise_iters < 0 or self.loop_min < 0:
+            raise ConfigError(f"submaps.relocalise_iters and submaps.loop_min must be >= 0, "
+                              f"got {self.relocalise_iters} and {self.loop_min}")
 
 
 @dataclass(frozen=True)

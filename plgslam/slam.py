@@ -25,7 +25,7 @@ import torch
 from .config import SLAMConfig, load_config
 from .features import match_pair, sift_features
 from .field import TriplaneField
-from .geometry import invert, orthonormalize
+from .geometry import invert, orthonormalize, partial_correction
 from .keyframes import KeyframeDatabase, backproject
 from .mapper import Mapper
 from .mesh import extract_mesh, seen_mask
@@ -282,6 +282,8 @@ class SLAM:
         if not frame.starts_map:
             t0 = time.perf_counter()
             event = self._update_submaps(frame.depth, frame.pose, i)
+            if event == "reactivated" and self.cfg.submaps.relocalise_iters > 0:
+                frame.pose = self._close_loop(frame)
             self.timings["map"] += time.perf_counter() - t0
         T = self._map(i, frame.rgb_u8, frame.rgb, frame.depth, frame.pose, event, frame.max_depth)
         return self._record(frame, T)
@@ -434,6 +436,42 @@ class SLAM:
                 self.events.append((i, event, self.submaps.active))
         self._grow_active(depth, T)
         return event
+
+    def _close_loop(self, frame: _Frame) -> torch.Tensor:
+        """The camera is back in the older submap just re-activated: re-track ``frame`` against it
+        alone from the tracked pose (up to ``submaps.relocalise_iters`` iterations, a tracker of its
+        own). A correction above ``submaps.loop_min`` closes the loop: each keyframe taken since the
+        camera left that submap (or since the last loop closed) moves the share of the correction its
+        place along the loop gives, and the frames follow their keyframes. Returns the frame's pose."""
+        c, i, T = self.cfg, frame.index, frame.pose
+        res = self.relocalise(self.field, frame.rgb, frame.depth, T, c.submaps.relocalise_iters, seed=i)
+        moved = float((res.pose[:3, 3] - T[:3, 3]).norm())
+        if res.failed or moved <= c.submaps.loop_min:
+            return T
+        start = self._loop_start(self.submaps.active, i)
+        for k, kf in enumerate(self.keyframes.frames):
+            if kf.frame >= start:
+                C = partial_correction(T, res.pose, (kf.frame - start) / max(i - start, 1))
+                self.keyframes.poses[k] = orthonormalize(C @ self.keyframes.poses[k])
+        self.events.append((i, f"loop closed: {100 * moved:.1f} cm over frames {start}-{i}", self.submaps.active))
+        return res.pose
+
+    def relocalise(self, field, rgb: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, iters: int, seed: int = 0):
+        """A TrackResult: the frame (rgb (H, W, 3) in [0, 1], depth (H, W) metres) tracked against
+        ``field`` from ``T`` (4, 4) with up to ``iters`` iterations, by a tracker of its own (seeded
+        by ``seed``), so that the run's tracker and its random state are left as they are."""
+        c = self.cfg
+        tracker = Tracker(replace(c.tracking, max_iters=iters), c.loss, c.render, c.field.truncation, self.K,
+                          seed=c.seed * 1_000_003 + seed)
+        return tracker.track(field, rgb, depth, T, self.max_depth)
+
+    def _loop_start(self, submap: int, i: int) -> int:
+        """The frame at which the camera last left ``submap`` before frame ``i``, or the last loop
+        closure after it (what came before is already tied to an older map)."""
+        switches = [(f, s) for f, e, s in self.events if f < i and e in ("allocated", "reactivated")]
+        start = next((f2 for (f1, s1), (f2, _) in zip(switches[::-1][1:], switches[::-1]) if s1 == submap), i)
+        closed = [f for f, e, _ in self.events if f < i and e.startswith("loop closed")]
+        return max([start, *closed])
 
     def _grow_active(self, depth, T) -> None:
         bounds = self._bounds_of(depth, T)

@@ -451,3 +451,44 @@ def test_final_mapping_trains_the_active_map_with_the_poses_fixed(scene):
 def test_final_rounds_must_not_be_negative():
     with pytest.raises(ConfigError, match="final_rounds"):
         load_config(None, ["global_ba.final_rounds=-1"])
+
+
+def test_loop_start_is_where_the_camera_last_left_the_submap_or_the_last_loop_closed():
+    slam = SLAM(_cfg())
+    slam.events = [(0, "allocated", 0), (5, "allocated", 1), (7, "tracking failed: x", 1), (9, "allocated", 2),
+                   (12, "reactivated", 0)]
+    assert slam._loop_start(0, 12) == 5 and slam._loop_start(1, 14) == 9
+    slam.events.append((12, "loop closed: 3.0 cm over frames 5-12", 0))
+    assert slam._loop_start(1, 14) == 12                  # the part before is tied to submap 0 already
+    with pytest.raises(ConfigError, match="submaps.relocalise_iters"):
+        _cfg("submaps.relocalise_iters=-1")
+
+
+def test_closing_a_loop_moves_the_frame_to_the_relocalised_pose_and_shares_the_correction_along_the_loop(monkeypatch):
+    from plgslam.tracker import Tracker, TrackResult
+    scene = SyntheticScene(width=W, height=H, n_frames=8)
+    slam = SLAM(_cfg("mapping.keyframe_every=2", "submaps.relocalise_iters=50"))
+    slam.run(scene, max_frames=7)
+    f = scene[7]
+    frame = slam._new_frame(f.rgb, f.depth, f.timestamp)
+    frame.pose = slam.trajectory_tensors(last=1)[0].clone()
+    target = frame.pose.clone()
+    target[:3, 3] += torch.tensor([0.03, -0.02, 0.0])                   # where the re-activated map puts it
+    answer = {"pose": target, "failed": False}
+    monkeypatch.setattr(Tracker, "track", lambda self, *a: TrackResult(answer["pose"], 0.0, answer["failed"]))
+    before = slam.keyframes.poses.clone()
+    slam.events += [(3, "allocated", 1), (7, "reactivated", 0)]         # the camera left submap 0 at frame 3
+    pose = slam._close_loop(frame)
+    torch.testing.assert_close(pose, target)
+    assert slam.events[-1][1] == "loop closed: 3.6 cm over frames 3-7"
+    shift = slam.keyframes.poses[:, :3, 3] - before[:, :3, 3]
+    for k, kf in enumerate(slam.keyframes.frames):                      # frames 0, 2 before the loop; 4, 6 in it
+        share = max(kf.frame - 3, 0) / 4                                # no rotation: a pure share of the offset
+        torch.testing.assert_close(shift[k], share * (target[:3, 3] - frame.pose[:3, 3]), atol=1e-6, rtol=0)
+    n_events, poses = len(slam.events), slam.keyframes.poses.clone()
+    for small, failed in ((True, False), (False, True)):                # tracking noise, or a failed re-track
+        answer["pose"] = frame.pose.clone()
+        answer["pose"][0, 3] += 0.01 if small else 0.05
+        answer["failed"] = failed
+        assert slam._close_loop(frame) is frame.pose
+    assert len(slam.events) == n_events and torch.equal(slam.keyframes.poses, poses)

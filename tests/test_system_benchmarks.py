@@ -220,23 +220,12 @@ def test_submap_drift_names_each_state_even_where_two_files_share_a_name():
     assert run_names(["runs/a/final.pt", "runs/b/final.pt", "x/one.pt"]) == ["a/final", "b/final", "one"]
 
 
-def test_loop_correction_finds_loops_and_moves_a_pose_part_of_the_way():
-    import numpy as np
-
-    from benchmarks.loop_correction import loops, partial_correction, rotvec_matrix
+def test_loop_correction_takes_each_reactivation_as_a_loop_from_where_the_camera_left_that_submap():
+    from benchmarks.loop_correction import loops
     events = [(0, "allocated", 0), (5, "allocated", 1), (9, "allocated", 2), (12, "reactivated", 0),
               (14, "reactivated", 1)]
     assert [(lp["submap"], lp["left"], lp["reactivated"], lp["end"]) for lp in loops(events, 16)] == \
         [(0, 5, 12, 14), (1, 9, 14, 16)]
-    rng = np.random.default_rng(0)
-    A, B = np.eye(4), np.eye(4)
-    A[:3, :3], A[:3, 3] = rotvec_matrix(rng.normal(size=3) * 0.3), rng.normal(size=3)
-    B[:3, :3], B[:3, 3] = rotvec_matrix(rng.normal(size=3) * 0.3), rng.normal(size=3)
-    assert np.allclose(partial_correction(A, B, 1.0) @ A, B) and np.allclose(partial_correction(A, B, 0.0), np.eye(4))
-    half = partial_correction(A, B, 0.5) @ A
-    assert np.allclose(half[:3, 3], (A[:3, 3] + B[:3, 3]) / 2)         # the camera centre half way
-    angle = lambda R: np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))
-    assert np.isclose(angle(half[:3, :3] @ A[:3, :3].T), angle(B[:3, :3] @ A[:3, :3].T) / 2)
 
 
 def test_reentry_relocalises_at_a_reactivation_and_the_run_goes_on_as_it_would_have():

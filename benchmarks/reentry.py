@@ -6,6 +6,9 @@ is then (before mapping has seen the frame), from the tracked pose, with up to `
 iterations, by a tracker of its own, so the run goes on as it would have. The
 ground truth serves the report only: the drift from frame 0 of the tracked and the relocalised pose.
 If the relocalised pose is much closer, a loop closure at re-activation has a measurement to use.
+``--set`` changes the continued run (e.g. ``submaps.relocalise_iters=200``: close the loops), and the
+report gives the drift from frame 0 of every frame of the trajectory at the end, to compare two
+continuations of one checkpoint.
 
     python -m benchmarks.reentry runs/full/checkpoint.pt --to 900 --frames 1500 --size 80x60 \\
         --layout eight_rooms --out benchmarks/results/reentry.json
@@ -55,6 +58,8 @@ def main(argv=None) -> int:
     p.add_argument("--size", default="80x60", help="the run's image size WxH")
     p.add_argument("--layout", default="eight_rooms", help="the run's SyntheticScene layout")
     p.add_argument("--iters", type=int, default=200, help="most tracking iterations of a relocalisation")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for the continued run")
+    p.add_argument("--save", help="write the state at the end here")
     p.add_argument("--out", help="JSON with the figures")
     args = p.parse_args(argv)
     from plgslam.datasets import SyntheticScene
@@ -62,13 +67,19 @@ def main(argv=None) -> int:
     w, h = (int(v) for v in args.size.lower().split("x"))
     dataset = SyntheticScene(seed=0, layout=args.layout, width=w, height=h, n_frames=args.frames)
     gt = np.asarray(dataset.gt_poses())
-    slam = SLAM.load(args.checkpoint, ["device=cpu"])
+    slam = SLAM.load(args.checkpoint, ["device=cpu", *args.set])
     start, found = len(slam.refs), []
     watch_reactivations(slam, dataset, gt, args.iters, found)
     for i in range(start, min(args.to, len(dataset))):
         f = dataset[i]
         slam.track(f.rgb, f.depth, f.timestamp)
-    out = {"checkpoint": str(args.checkpoint), "from": start, "to": args.to, "iters": args.iters, "reactivations": found}
+    est = slam.trajectory()
+    drift = np.linalg.norm(est[:, :3, 3] - gt[:len(est), :3, 3], axis=1) * 100
+    out = {"checkpoint": str(args.checkpoint), "from": start, "to": args.to, "iters": args.iters, "set": args.set,
+           "reactivations": found, "events": [e for e in slam.events if e[0] >= start],
+           "drift_from_frame0_cm": [round(float(v), 3) for v in drift]}
+    if args.save:
+        slam.save(args.save)
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(out, indent=2))
     return 0

@@ -60,6 +60,7 @@ class TriplaneField(nn.Module):
                 raise ValueError(f"field voxel sizes must divide the coarsest one ({self.step} m); "
                                  f"{v} m does not (geo_voxels={cfg.geo_voxels}, app_voxels={cfg.app_voxels})")
         self.cells = snap_box(lo, hi, self.step)           # integer box in units of step
+        self.register_buffer("offset", torch.zeros(3, dtype=torch.float64))   # the lattice's shift (:meth:`shift`)
         self.register_buffer("lo", torch.zeros(3))
         self.register_buffer("hi", torch.zeros(3))
         self._set_box(self.cells)
@@ -153,9 +154,31 @@ class TriplaneField(nn.Module):
 
     def _set_box(self, cells):
         self.cells = (list(cells[0]), list(cells[1]))
-        self.lo.copy_(torch.tensor(cells[0], dtype=torch.float64) * self.step)
-        self.hi.copy_(torch.tensor(cells[1], dtype=torch.float64) * self.step)
+        lo, hi = self._box_of(cells)
+        self.lo.copy_(lo)
+        self.hi.copy_(hi)
         self.layout = self._layout_of(cells)
+
+    def _box_of(self, cells) -> tuple[torch.Tensor, torch.Tensor]:
+        """The corners (3,) (CPU float64) of the integer box ``cells``, on the shifted lattice."""
+        off = self.offset.cpu()
+        return tuple(torch.tensor(c, dtype=torch.float64) * self.step + off for c in cells)
+
+    @property
+    def box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The box corners (3,) exactly (CPU float64; :attr:`lo`, :attr:`hi` are float32)."""
+        return self._box_of(self.cells)
+
+    @torch.no_grad()
+    def shift(self, d: torch.Tensor) -> None:
+        """Move the whole field rigidly by ``d`` (3,) metres (a loop closure moving a frozen submap):
+        afterwards it gives at x + d what it gave at x. Its lattice moves with it; a field that
+        inherits from it copies texels by index, so it starts off by the shift (under one texel's
+        worth of error for shifts below the finest voxel)."""
+        d = torch.as_tensor(d, dtype=torch.float64).cpu()
+        self.offset += d.to(self.offset.device)
+        for name in ("lo", "hi", "enc_lo", "enc_hi"):
+            getattr(self, name).add_(d.to(getattr(self, name)))
 
     @property
     def beta(self) -> torch.Tensor:
@@ -204,6 +227,8 @@ class TriplaneField(nn.Module):
         f.seen = torch.zeros_like(state["seen"])
         if "observed" not in state:           # a checkpoint from before the observed grid: its surfaces only
             state = {**state, "observed": state["seen"]}
+        if "offset" not in state:             # ... from before fields could be shifted
+            state = {**state, "offset": torch.zeros(3, dtype=torch.float64)}
         f.observed = torch.zeros_like(state["observed"])
         f.load_state_dict(state)
         return f
@@ -261,7 +286,9 @@ class TriplaneField(nn.Module):
     def grow(self, lo, hi) -> bool:
         """Enlarge the box to cover [lo, hi]; old features are copied texel for texel (the
         lattices align), new texels are initialised like fresh ones. Returns True if it grew."""
-        want_lo, want_hi = snap_box(lo, hi, self.step)
+        off = self.offset.cpu()
+        want_lo, want_hi = snap_box(torch.as_tensor(lo, dtype=torch.float64) - off,
+                                    torch.as_tensor(hi, dtype=torch.float64) - off, self.step)
         old_lo, old_hi = self.cells
         new_lo = [min(a, b) for a, b in zip(old_lo, want_lo)]
         new_hi = [max(a, b) for a, b in zip(old_hi, want_hi)]

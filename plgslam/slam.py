@@ -442,19 +442,33 @@ class SLAM:
         alone from the tracked pose (up to ``submaps.relocalise_iters`` iterations, a tracker of its
         own). A correction above ``submaps.loop_min`` closes the loop: each keyframe taken since the
         camera left that submap (or since the last loop closed) moves the share of the correction its
-        place along the loop gives, and the frames follow their keyframes. Returns the frame's pose."""
+        place along the loop gives, the frames follow their keyframes and the submaps built in the
+        loop their keyframes (:meth:`_shift_loop_submaps`). Returns the frame's pose."""
         c, i, T = self.cfg, frame.index, frame.pose
         res = self.relocalise(self.field, frame.rgb, frame.depth, T, c.submaps.relocalise_iters, seed=i)
         moved = float((res.pose[:3, 3] - T[:3, 3]).norm())
         if res.failed or moved <= c.submaps.loop_min:
             return T
         start = self._loop_start(self.submaps.active, i)
+        before = self.keyframes.poses[:, :3, 3].detach().cpu().double()
         for k, kf in enumerate(self.keyframes.frames):
             if kf.frame >= start:
                 C = partial_correction(T, res.pose, (kf.frame - start) / max(i - start, 1))
                 self.keyframes.poses[k] = orthonormalize(C @ self.keyframes.poses[k])
+        self._shift_loop_submaps(start, self.keyframes.poses[:, :3, 3].detach().cpu().double() - before)
         self.events.append((i, f"loop closed: {100 * moved:.1f} cm over frames {start}-{i}", self.submaps.active))
         return res.pose
+
+    def _shift_loop_submaps(self, start: int, moved: torch.Tensor) -> None:
+        """Move each submap built within the loop (every keyframe of it taken at frame ``start`` or
+        later) by the mean shift of its keyframes' camera centres (``moved`` (K, 3)), so that the
+        keyframes and the map they were mapped into stay together (translation only)."""
+        for s, sub in enumerate(self.submaps.submaps):
+            ks = [k for k, kf in enumerate(self.keyframes.frames) if kf.submap == s]
+            if s != self.submaps.active and ks and all(self.keyframes.frames[k].frame >= start for k in ks):
+                d = moved[ks].mean(0)
+                sub.field.shift(d)
+                sub.centre = sub.centre + d
 
     def relocalise(self, field, rgb: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, iters: int, seed: int = 0):
         """A TrackResult: the frame (rgb (H, W, 3) in [0, 1], depth (H, W) metres) tracked against
@@ -492,9 +506,8 @@ class SLAM:
         leaves the box goes ``mapping.grow_slack`` further, so that the box grows in few, larger
         steps (each growth re-creates the planes and the tracker's CUDA graph); within ``reach``
         of ``centre`` when given."""
-        step, slack = field.step, self.cfg.mapping.grow_slack
-        cur_lo = torch.tensor(field.cells[0], dtype=torch.float64) * step
-        cur_hi = torch.tensor(field.cells[1], dtype=torch.float64) * step
+        slack = self.cfg.mapping.grow_slack
+        cur_lo, cur_hi = field.box
         lo, hi = torch.where(lo < cur_lo, lo - slack, lo), torch.where(hi > cur_hi, hi + slack, hi)
         if reach is not None:
             lo, hi = torch.maximum(lo, centre - reach), torch.minimum(hi, centre + reach)

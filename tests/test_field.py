@@ -138,6 +138,32 @@ def test_grow_with_non_dividing_voxels_is_refused_or_exact():
     torch.testing.assert_close(f.sdf(x), before, atol=1e-6, rtol=0)
 
 
+def test_shift_moves_the_field_rigidly_and_growth_and_a_reload_keep_the_shift():
+    f = _field()
+    with torch.no_grad():
+        f.features.normal_(0, 0.5, generator=seeded(3))
+    x = _inside(f, 400, seeded(4))
+    p = torch.tensor([[0.1, 0.1, 0.5]])
+    f.mark_seen(p)
+    sdf, rgb = (t.detach().clone() for t in f(x))
+    d = torch.tensor([0.037, -0.121, 0.05], dtype=torch.float64)        # not a multiple of any voxel
+    f.shift(d)
+    xs = x + d.float()
+    for got, want in zip(f(xs), (sdf, rgb)):
+        torch.testing.assert_close(got, want, atol=2e-5, rtol=0)       # float32 round-off of x + d: 5e-6 measured
+    assert f.is_seen(p + d.float()).all() and f.contains(xs).all()
+    lo, hi = f.box
+    torch.testing.assert_close(lo, torch.tensor(f.cells[0], dtype=torch.float64) * f.step + d)
+    assert f.grow(lo - 1.0, hi) is True                                 # grows on the shifted lattice
+    for got, want in zip(f(xs), (sdf, rgb)):
+        torch.testing.assert_close(got, want, atol=2e-5, rtol=0)
+    g = TriplaneField.from_state(f.cells, f.state_dict(), CFG, backend="torch")
+    torch.testing.assert_close(g(xs)[0], f(xs)[0], atol=0, rtol=0)
+    old = {k: v for k, v in f.state_dict().items() if k != "offset"}   # a checkpoint from before shifts
+    h = TriplaneField.from_state(f.cells, old, CFG, backend="torch")
+    assert h.offset.abs().sum() == 0
+
+
 def test_mark_seen_is_seen_and_grow_keeps_it():
     f = _field()
     p = torch.tensor([[0.1, 0.1, 0.5]])

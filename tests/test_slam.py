@@ -9,7 +9,8 @@ from plgslam import eval as ev
 from plgslam.config import ConfigError, load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
-from plgslam.slam import SLAM
+from plgslam.slam import SLAM, frozen_copy
+from plgslam.submaps import Submap
 
 from _common import DEVICES, FAST_SLAM
 
@@ -478,6 +479,12 @@ def test_closing_a_loop_moves_the_frame_to_the_relocalised_pose_and_shares_the_c
     monkeypatch.setattr(Tracker, "track", lambda self, *a: TrackResult(answer["pose"], 0.0, answer["failed"]))
     before = slam.keyframes.poses.clone()
     slam.events += [(3, "allocated", 1), (7, "reactivated", 0)]         # the camera left submap 0 at frame 3
+    s0 = slam.submaps.submaps[0]                                        # submap 1: frames 4 and 6's, built in the loop
+    slam.submaps.submaps.append(Submap(frozen_copy(s0.field), s0.centre.clone(), s0.half))
+    for kf in slam.keyframes.frames:
+        kf.submap = int(kf.frame >= 4)
+    probe = s0.field.lo + 0.3 * (s0.field.hi - s0.field.lo)
+    sdf_before = slam.submaps.submaps[1].field.sdf(probe[None]).detach()
     pose = slam._close_loop(frame)
     torch.testing.assert_close(pose, target)
     assert slam.events[-1][1] == "loop closed: 3.6 cm over frames 3-7"
@@ -485,6 +492,11 @@ def test_closing_a_loop_moves_the_frame_to_the_relocalised_pose_and_shares_the_c
     for k, kf in enumerate(slam.keyframes.frames):                      # frames 0, 2 before the loop; 4, 6 in it
         share = max(kf.frame - 3, 0) / 4                                # no rotation: a pure share of the offset
         torch.testing.assert_close(shift[k], share * (target[:3, 3] - frame.pose[:3, 3]), atol=1e-6, rtol=0)
+    d = 0.5 * (target[:3, 3] - frame.pose[:3, 3]).double()                # the mean of its keyframes' shares 1/4, 3/4
+    moved_map = slam.submaps.submaps[1]
+    torch.testing.assert_close(moved_map.centre, s0.centre + d)
+    torch.testing.assert_close(moved_map.field.sdf(probe[None] + d.float()).detach(), sdf_before, atol=2e-5, rtol=0)
+    assert s0.field.offset.abs().sum() == 0                             # the re-activated one holds the world frame
     n_events, poses = len(slam.events), slam.keyframes.poses.clone()
     for small, failed in ((True, False), (False, True)):                # tracking noise, or a failed re-track
         answer["pose"] = frame.pose.clone()

@@ -63,10 +63,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", help="JSON with the figures")
     args = p.parse_args(argv)
     from plgslam.datasets import SyntheticScene
+    from plgslam.eval.ate import ate
     from plgslam.slam import SLAM
     w, h = (int(v) for v in args.size.lower().split("x"))
     dataset = SyntheticScene(seed=0, layout=args.layout, width=w, height=h, n_frames=args.frames)
     gt = np.asarray(dataset.gt_poses())
+    gt = np.linalg.inv(gt[0]) @ gt                     # in the frame of the first camera, as the SLAM's world
     slam = SLAM.load(args.checkpoint, ["device=cpu", *args.set])
     start, found = len(slam.refs), []
     watch_reactivations(slam, dataset, gt, args.iters, found)
@@ -74,10 +76,13 @@ def main(argv=None) -> int:
         f = dataset[i]
         slam.track(f.rgb, f.depth, f.timestamp)
     est = slam.trajectory()
+    est = np.linalg.inv(est[0]) @ est                  # keyframe 0 is fixed: the identity, up to round-off
     drift = np.linalg.norm(est[:, :3, 3] - gt[:len(est), :3, 3], axis=1) * 100
     out = {"checkpoint": str(args.checkpoint), "from": start, "to": args.to, "iters": args.iters, "set": args.set,
+           "frames_done": len(est), "ate_rmse_cm": ate(est, gt[:len(est)])["rmse_cm"],
            "reactivations": found, "events": [e for e in slam.events if e[0] >= start],
            "drift_from_frame0_cm": [round(float(v), 3) for v in drift]}
+    print(f"frames 0-{len(est) - 1}: ATE RMSE {out['ate_rmse_cm']:.3f} cm; events since frame {start}: {out['events']}")
     if args.save:
         slam.save(args.save)
     if args.out:

@@ -14,7 +14,10 @@ iterations: their relocalised poses (no ground truth enters). The trajectory is 
 The maps are not moved, so this is the trajectory a loop closure would report, not a rerun.
 
     python -m benchmarks.loop_correction /tmp/s28/runs-full/full/final.pt --frames 1500 \\
-        --size 80x60 --layout eight_rooms --out benchmarks/results/loop-correction.json
+        --size 80x60 --layout eight_rooms --basin 0 --out benchmarks/results/loop-correction.json
+
+``--basin S`` also moves submap S's own keyframes (those of its first stretch) 3 and 7 cm off
+and relocalises them: how far a relocalisation pulls a pose back with that map.
 """
 from __future__ import annotations
 
@@ -82,6 +85,31 @@ def corrected_keyframes(slam, iters: int) -> tuple[np.ndarray, list[dict]]:
     return poses, report
 
 
+def basin(slam, submap: int, iters: int, every: int = 3, offsets=(0.03, 0.07), seed: int = 0) -> list[dict]:
+    """How far a relocalisation pulls back: every ``every``-th keyframe taken while ``submap`` was
+    first active (its own views), moved by each of ``offsets`` (m, random directions) and re-tracked
+    against it; the distance left to its estimate [cm]."""
+    poses = slam.keyframes.poses.detach().cpu().double().numpy()
+    end = loops_end(slam, submap)
+    own = [k for k, kf in enumerate(slam.keyframes.frames) if kf.submap == submap and kf.frame < end]
+    rng, out = np.random.default_rng(seed), []
+    for k in own[1::every]:
+        for mag in offsets:
+            d = rng.normal(size=3)
+            T0 = poses[k].copy()
+            T0[:3, 3] += d / np.linalg.norm(d) * mag
+            A = relocalise(slam, k, submap, T0, iters)
+            out.append({"frame": slam.keyframes.frames[k].frame, "offset_cm": 100 * mag,
+                        "left_cm": None if A is None else float(np.linalg.norm(A[:3, 3] - poses[k][:3, 3]) * 100)})
+    return out
+
+
+def loops_end(slam, submap: int) -> int:
+    """The frame at which the camera first left ``submap``."""
+    from benchmarks.submap_drift import stretches
+    return next(b for a, b, s in stretches(slam.events, len(slam.refs)) if s == submap)
+
+
 def trajectory(slam, kf_poses: np.ndarray) -> np.ndarray:
     """(N, 4, 4) every frame's pose from ``kf_poses`` and its pose relative to its keyframe."""
     return np.stack([kf_poses[k] @ rel.detach().cpu().double().numpy() for k, rel in slam.refs])
@@ -94,6 +122,8 @@ def main(argv=None) -> int:
     p.add_argument("--size", default="80x60", help="the run's image size WxH")
     p.add_argument("--layout", default="eight_rooms", help="the run's SyntheticScene layout")
     p.add_argument("--iters", type=int, default=200, help="most tracking iterations of a relocalisation")
+    p.add_argument("--basin", type=int, metavar="SUBMAP",
+                   help="also: how far relocalising against SUBMAP pulls its own keyframes back from 3 and 7 cm off")
     p.add_argument("--out", help="JSON with the figures")
     args = p.parse_args(argv)
     from benchmarks.submap_drift import analyse
@@ -113,6 +143,12 @@ def main(argv=None) -> int:
         out[name] = {"ate_rmse_cm": a["rmse_cm"], "ate_mean_cm": a["mean_cm"],
                      "stretches": analyse(est, gt, slam.events)["stretches"]}
         print(f"{name}: ATE RMSE {a['rmse_cm']:.3f} cm, mean {a['mean_cm']:.3f} cm")
+    if args.basin is not None:
+        out["basin"] = basin(slam, args.basin, args.iters)
+        for off in sorted({b["offset_cm"] for b in out["basin"]}):
+            left = [b["left_cm"] for b in out["basin"] if b["offset_cm"] == off and b["left_cm"] is not None]
+            print(f"basin of submap {args.basin}: {off:.0f} cm off -> {np.mean(left):.2f} cm left on average "
+                  f"(max {np.max(left):.2f}, {len(left)} keyframes)")
     for lp in report:
         print(f"loop to submap {lp['submap']} (frames {lp['left']}-{lp['reactivated']}, re-entry to {lp['end']}): "
               f"{lp['relocalised']} keyframes relocalised, moved " + ", ".join(f"{m:.1f}" for m in lp["moved_cm"][:8])

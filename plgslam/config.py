@@ -149,7 +149,8 @@ class SubmapConfig:
     relocalise_iters: int = 0             #: re-activating an older submap closes a loop: the frame is re-tracked
                                           #: against that submap alone with up to this many iterations, and the
                                           #: keyframes since the camera left it take a growing share of the
-                                          #: correction (a chain pose graph's answer; the maps stay; 0: off)
+                                          #: correction (a chain pose graph's answer), the submaps built
+                                          #: meanwhile move with them (0: off; not yet run on the tour)
     loop_min: float = 0.02                #: a smaller correction (m) is taken for tracking noise: no loop closed
 
     def __post_init__(self):

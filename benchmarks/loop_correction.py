@@ -36,7 +36,7 @@ def loops(events: list, n: int) -> list[dict]:
     runs, out = stretches(events, n), []
     for j, (a, b, s) in enumerate(runs):
         before = [r for r in runs[:j] if r[2] == s]
-        if before and a > before[-1][1] - 1:
+        if before:
             out.append({"submap": s, "left": before[-1][1], "reactivated": a, "end": b})
     return out
 
@@ -90,7 +90,7 @@ def basin(slam, submap: int, iters: int, every: int = 3, offsets=(0.03, 0.07), s
     first active (its own views), moved by each of ``offsets`` (m, random directions) and re-tracked
     against it; the distance left to its estimate [cm]."""
     poses = slam.keyframes.poses.detach().cpu().double().numpy()
-    end = loops_end(slam, submap)
+    end = first_left(slam, submap)
     own = [k for k, kf in enumerate(slam.keyframes.frames) if kf.submap == submap and kf.frame < end]
     rng, out = np.random.default_rng(seed), []
     for k in own[1::every]:
@@ -104,7 +104,7 @@ def basin(slam, submap: int, iters: int, every: int = 3, offsets=(0.03, 0.07), s
     return out
 
 
-def loops_end(slam, submap: int) -> int:
+def first_left(slam, submap: int) -> int:
     """The frame at which the camera first left ``submap``."""
     from benchmarks.submap_drift import stretches
     return next(b for a, b, s in stretches(slam.events, len(slam.refs)) if s == submap)

@@ -8,7 +8,10 @@ ground truth serves the report only: the drift from frame 0 of the tracked and t
 If the relocalised pose is much closer, a loop closure at re-activation has a measurement to use.
 ``--set`` changes the continued run (e.g. ``submaps.relocalise_iters=200``: close the loops), and the
 report gives the drift from frame 0 of every frame of the trajectory at the end, to compare two
-continuations of one checkpoint.
+continuations of one checkpoint. ``--probe K`` also re-tracks each of the K frames from a
+re-activation on against a copy of the submap as it was re-activated, once from the tracked pose
+and once from the true one, with the share of the frame's surface points that submap had seen: where
+along the re-entry the older map holds the camera, and where its optimum lies.
 
     python -m benchmarks.reentry runs/full/checkpoint.pt --to 900 --frames 1500 --size 80x60 \\
         --layout eight_rooms --out benchmarks/results/reentry.json
@@ -30,12 +33,37 @@ def relocalise_frame(slam, rgb_u8: np.ndarray, depth: np.ndarray, T, iters: int,
     return None if res.failed else res.pose.detach()
 
 
-def watch_reactivations(slam, dataset, gt: np.ndarray, iters: int, found: list) -> None:
-    """Hook ``slam`` so that each re-activation appends its figures to ``found``."""
-    update = slam._update_submaps
+def probe_frame(slam, field, f, T, truth: np.ndarray, iters: int, i: int) -> dict:
+    """Frame ``f`` (tracked pose ``T``) re-tracked against ``field`` from ``T`` and from the true
+    pose ``truth`` (4, 4): the drift from frame 0 [cm] of each result and the share of the frame's
+    surface points (at ``T``) in cells ``field`` saw."""
+    import torch
+    from plgslam.keyframes import backproject
+    rgb, d = slam._check_frame(f.rgb, f.depth)
+    gen = torch.Generator().manual_seed(i)
+    seen = float(field.is_seen(backproject(d, slam.K, T, 4000, gen)).float().mean())
+    cm = lambda P: None if P is None else float(np.linalg.norm(P.cpu().double().numpy()[:3, 3] - truth[:3, 3]) * 100)
+    out = {"frame": i, "seen_fraction": round(seen, 3), "drift_tracked_cm": cm(T)}
+    for name, start in (("from_tracked", T), ("from_truth", torch.as_tensor(truth, dtype=T.dtype))):
+        res = slam.relocalise(field, rgb.float() / 255.0, d, start, iters, seed=i)
+        out[f"drift_relocalised_{name}_cm"] = None if res.failed else cm(res.pose.detach())
+    return out
+
+
+def watch_reactivations(slam, dataset, gt: np.ndarray, iters: int, found: list, probe: int = 0,
+                        probed: list | None = None) -> None:
+    """Hook ``slam`` so that each re-activation appends its figures to ``found``, and (``probe`` > 0)
+    each of the ``probe`` frames from it on its :func:`probe_frame` figures to ``probed``."""
+    from plgslam.slam import frozen_copy
+    update, held = slam._update_submaps, {}
 
     def hooked(depth, T, i):
         event = update(depth, T, i)
+        if event == "reactivated" and probe > 0:
+            held.update(field=frozen_copy(slam.field), until=i + probe, submap=slam.submaps.active)
+        if held and i < held["until"]:
+            probed.append({"submap": held["submap"], **probe_frame(slam, held["field"], dataset[i], T, gt[i], iters, i)})
+            print(f"probe {probed[-1]}", flush=True)
         if event == "reactivated":
             f = dataset[i]
             A = relocalise_frame(slam, f.rgb, f.depth, T, iters, seed=i)
@@ -59,6 +87,8 @@ def main(argv=None) -> int:
     p.add_argument("--layout", default="eight_rooms", help="the run's SyntheticScene layout")
     p.add_argument("--iters", type=int, default=200, help="most tracking iterations of a relocalisation")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for the continued run")
+    p.add_argument("--probe", type=int, default=0, metavar="K",
+                   help="re-track the K frames from each re-activation against the submap as re-activated")
     p.add_argument("--save", help="write the state at the end here")
     p.add_argument("--out", help="JSON with the figures")
     args = p.parse_args(argv)
@@ -70,8 +100,8 @@ def main(argv=None) -> int:
     gt = np.asarray(dataset.gt_poses())
     gt = np.linalg.inv(gt[0]) @ gt                     # in the frame of the first camera, as the SLAM's world
     slam = SLAM.load(args.checkpoint, ["device=cpu", *args.set])
-    start, found = len(slam.refs), []
-    watch_reactivations(slam, dataset, gt, args.iters, found)
+    start, found, probed = len(slam.refs), [], []
+    watch_reactivations(slam, dataset, gt, args.iters, found, args.probe, probed)
     for i in range(start, min(args.to, len(dataset))):
         f = dataset[i]
         slam.track(f.rgb, f.depth, f.timestamp)
@@ -80,7 +110,7 @@ def main(argv=None) -> int:
     drift = np.linalg.norm(est[:, :3, 3] - gt[:len(est), :3, 3], axis=1) * 100
     out = {"checkpoint": str(args.checkpoint), "from": start, "to": args.to, "iters": args.iters, "set": args.set,
            "frames_done": len(est), "ate_rmse_cm": ate(est, gt[:len(est)])["rmse_cm"],
-           "reactivations": found, "events": [e for e in slam.events if e[0] >= start],
+           "reactivations": found, "probe": probed, "events": [e for e in slam.events if e[0] >= start],
            "drift_from_frame0_cm": [round(float(v), 3) for v in drift]}
     print(f"frames 0-{len(est) - 1}: ATE RMSE {out['ate_rmse_cm']:.3f} cm; events since frame {start}: {out['events']}")
     if args.save:

@@ -238,20 +238,26 @@ def test_reentry_relocalises_at_a_reactivation_and_the_run_goes_on_as_it_would_h
     from _common import FAST_SLAM
     ds = SyntheticScene(width=40, height=30, n_frames=6)
     gt = np.asarray(ds.gt_poses())
+    gt = np.linalg.inv(gt[0]) @ gt                      # in the SLAM's world, the first camera's
     runs = []
     for hooked in (False, True):
         slam = SLAM(overrides=FAST_SLAM)
         slam.run(ds, max_frames=3)
         slam.submaps.update = lambda p, s=slam: "reactivated" if len(s.refs) == 4 else None   # a scripted loop at frame 4
-        found = []
+        found, probed = [], []
         if hooked:
-            watch_reactivations(slam, ds, gt, iters=20, found=found)
+            watch_reactivations(slam, ds, gt, iters=20, found=found, probe=2, probed=probed)
         slam.run(ds)
-        runs.append((slam.trajectory(), found))
-    (plain, _), (traj, found) = runs
+        runs.append((slam.trajectory(), found, probed))
+    (plain, _, _), (traj, found, probed) = runs
     assert [f["frame"] for f in found] == [4] and np.isfinite(found[0]["drift_relocalised_cm"])
     assert found[0]["correction_cm"] >= 0 and found[0]["drift_tracked_cm"] >= 0
-    np.testing.assert_array_equal(traj, plain)          # the relocalisation left the run untouched
+    assert [p["frame"] for p in probed] == [4, 5]       # the two frames from the re-activation on
+    assert probed[0]["drift_tracked_cm"] == pytest.approx(found[0]["drift_tracked_cm"])   # the same tracked pose
+    for p in probed:
+        assert 0 <= p["seen_fraction"] <= 1
+        assert np.isfinite(p["drift_relocalised_from_tracked_cm"]) and np.isfinite(p["drift_relocalised_from_truth_cm"])
+    np.testing.assert_array_equal(traj, plain)          # the relocalisation and the probes left the run untouched
 
 
 def test_final_rounds_from_a_saved_room_state(tmp_path):

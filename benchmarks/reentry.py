@@ -38,10 +38,8 @@ def probe_frame(slam, field, f, T, truth: np.ndarray, iters: int, i: int) -> dic
     pose ``truth`` (4, 4): the drift from frame 0 [cm] of each result and the share of the frame's
     surface points (at ``T``) in cells ``field`` saw."""
     import torch
-    from plgslam.keyframes import backproject
     rgb, d = slam._check_frame(f.rgb, f.depth)
-    gen = torch.Generator().manual_seed(i)
-    seen = float(field.is_seen(backproject(d, slam.K, T, 4000, gen)).float().mean())
+    seen = slam.seen_share(field, d, T, seed=i)
     cm = lambda P: None if P is None else float(np.linalg.norm(P.cpu().double().numpy()[:3, 3] - truth[:3, 3]) * 100)
     out = {"frame": i, "seen_fraction": round(seen, 3), "drift_tracked_cm": cm(T)}
     for name, start in (("from_tracked", T), ("from_truth", torch.as_tensor(truth, dtype=T.dtype))):

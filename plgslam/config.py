@@ -150,8 +150,12 @@ class SubmapConfig:
                                           #: against that submap alone with up to this many iterations, and the
                                           #: keyframes since the camera left it take a growing share of the
                                           #: correction (a chain pose graph's answer), the submaps built
-                                          #: meanwhile move with them (0: off; not yet run on the tour)
+                                          #: meanwhile move with them (0: off). Eight-room tour, seed 1, CPU
+                                          #: 80x60, frames 850-899 continued with 200: ATE RMSE 1.60 against 1.18 cm
+                                          #: off (that re-activated map had seen 7 % of the view; benchmarks/README)
     loop_min: float = 0.02                #: a smaller correction (m) is taken for tracking noise: no loop closed
+    loop_seen: float = 0.5                #: close a loop only where the re-activated submap has seen at least this
+                                          #: share of the frame's surface points (a view it knows)
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:
@@ -164,6 +168,8 @@ class SubmapConfig:
         if self.relocalise_iters < 0 or self.loop_min < 0:
             raise ConfigError(f"submaps.relocalise_iters and submaps.loop_min must be >= 0, "
                               f"got {self.relocalise_iters} and {self.loop_min}")
+        if not 0 <= self.loop_seen <= 1:
+            raise ConfigError(f"submaps.loop_seen must be in [0, 1], got {self.loop_seen}")
 
 
 @dataclass(frozen=True)

@@ -440,11 +440,16 @@ class SLAM:
     def _close_loop(self, frame: _Frame) -> torch.Tensor:
         """The camera is back in the older submap just re-activated: re-track ``frame`` against it
         alone from the tracked pose (up to ``submaps.relocalise_iters`` iterations, a tracker of its
-        own). A correction above ``submaps.loop_min`` closes the loop: each keyframe taken since the
+        own), if that submap has seen ``submaps.loop_seen`` of the view (else an event says why not).
+        A correction above ``submaps.loop_min`` closes the loop: each keyframe taken since the
         camera left that submap (or since the last loop closed) moves the share of the correction its
         place along the loop gives, the frames follow their keyframes and the submaps built in the
         loop their keyframes (:meth:`_shift_loop_submaps`). Returns the frame's pose."""
         c, i, T = self.cfg, frame.index, frame.pose
+        seen = self.seen_share(self.field, frame.depth, T, seed=i)
+        if seen < c.submaps.loop_seen:
+            self.events.append((i, f"loop not closed: the submap saw {100 * seen:.0f} % of the view", self.submaps.active))
+            return T
         res = self.relocalise(self.field, frame.rgb, frame.depth, T, c.submaps.relocalise_iters, seed=i)
         moved = float((res.pose[:3, 3] - T[:3, 3]).norm())
         if res.failed or moved <= c.submaps.loop_min:
@@ -469,6 +474,12 @@ class SLAM:
                 d = moved[ks].mean(0)
                 sub.field.shift(d)
                 sub.centre = sub.centre + d
+
+    def seen_share(self, field, depth: torch.Tensor, T: torch.Tensor, n: int = 4000, seed: int = 0) -> float:
+        """The share of ``n`` random surface points of the view (depth (H, W) metres, pose T (4, 4))
+        that lie where ``field`` has seen a surface (0 for a view with no valid depth)."""
+        x = backproject(depth, self.K, T, n, torch.Generator().manual_seed(seed))
+        return float(field.is_seen(x).float().mean()) if len(x) else 0.0
 
     def relocalise(self, field, rgb: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, iters: int, seed: int = 0):
         """A TrackResult: the frame (rgb (H, W, 3) in [0, 1], depth (H, W) metres) tracked against

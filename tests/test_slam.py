@@ -463,6 +463,8 @@ def test_loop_start_is_where_the_camera_last_left_the_submap_or_the_last_loop_cl
     assert slam._loop_start(1, 14) == 12                  # the part before is tied to submap 0 already
     with pytest.raises(ConfigError, match="submaps.relocalise_iters"):
         _cfg("submaps.relocalise_iters=-1")
+    with pytest.raises(ConfigError, match=r"submaps.loop_seen must be in \[0, 1\], got 1.5"):
+        _cfg("submaps.loop_seen=1.5")
 
 
 def test_closing_a_loop_moves_the_frame_to_the_relocalised_pose_and_shares_the_correction_along_the_loop(monkeypatch):
@@ -504,3 +506,22 @@ def test_closing_a_loop_moves_the_frame_to_the_relocalised_pose_and_shares_the_c
         answer["failed"] = failed
         assert slam._close_loop(frame) is frame.pose
     assert len(slam.events) == n_events and torch.equal(slam.keyframes.poses, poses)
+    answer["pose"], answer["failed"] = target, False                    # a large correction, but from a view
+    monkeypatch.setattr(slam, "seen_share", lambda *a, **k: 0.3)         # the re-activated map mostly never saw
+    assert slam._close_loop(frame) is frame.pose
+    assert slam.events[-1][1] == "loop not closed: the submap saw 30 % of the view"
+    assert torch.equal(slam.keyframes.poses, poses)
+
+
+def test_seen_share_is_the_part_of_the_view_a_submap_saw():
+    scene = SyntheticScene(width=W, height=H, n_frames=4)
+    slam = SLAM(_cfg())
+    slam.run(scene, max_frames=3)
+    f = scene[2]
+    T, depth = slam.trajectory_tensors(last=1)[0], torch.as_tensor(f.depth, dtype=torch.float32)
+    # the view it mapped: 0.79 measured, not 1, because mark_view draws its rays with replacement
+    # (1200 draws of 1200 pixels mark 777 of them); above the gate's default of 1/2
+    assert slam.seen_share(slam.field, depth, T) > slam.cfg.submaps.loop_seen
+    fresh = TriplaneField(slam.field.lo, slam.field.hi, slam.cfg.field, slam.cfg.backend)
+    assert slam.seen_share(fresh, depth, T) == 0.0                      # a map that saw nothing
+    assert slam.seen_share(slam.field, torch.zeros_like(depth), T) == 0.0   # no valid depth

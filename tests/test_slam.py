@@ -519,8 +519,8 @@ def test_seen_share_is_the_part_of_the_view_a_submap_saw():
     slam.run(scene, max_frames=3)
     f = scene[2]
     T, depth = slam.trajectory_tensors(last=1)[0], torch.as_tensor(f.depth, dtype=torch.float32)
-    # the view it mapped: 0.79 measured, not 1, because mark_view draws its rays with replacement
-    # (1200 draws of 1200 pixels mark 777 of them); above the gate's default of 1/2
+    # next to the one view it mapped (frame 0): 0.79 measured, not 1, as the far wall lay outside the box
+    # when frame 0 was marked (the box grew to it later); above the gate's default of 1/2
     assert slam.seen_share(slam.field, depth, T) > slam.cfg.submaps.loop_seen
     fresh = TriplaneField(slam.field.lo, slam.field.hi, slam.cfg.field, slam.cfg.backend)
     assert slam.seen_share(fresh, depth, T) == 0.0                      # a map that saw nothing

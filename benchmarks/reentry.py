@@ -25,12 +25,17 @@ import sys
 import numpy as np
 
 
-def relocalise_frame(slam, rgb_u8: np.ndarray, depth: np.ndarray, T, iters: int, seed: int):
-    """(4, 4) torch pose of the frame re-tracked against the active submap from ``T`` (up to
-    ``iters`` iterations; :meth:`SLAM.relocalise`), or None where tracking fails."""
+def relocalise_frame(slam, field, rgb_u8: np.ndarray, depth: np.ndarray, T, iters: int, seed: int):
+    """(4, 4) torch pose of the frame re-tracked against ``field`` from ``T`` (up to ``iters``
+    iterations; :meth:`SLAM.relocalise`), or None where tracking fails."""
     rgb, d = slam._check_frame(rgb_u8, depth)
-    res = slam.relocalise(slam.field, rgb.float() / 255.0, d, T, iters, seed)
+    res = slam.relocalise(field, rgb.float() / 255.0, d, T, iters, seed)
     return None if res.failed else res.pose.detach()
+
+
+def drift_cm(P, truth: np.ndarray) -> float | None:
+    """Distance [cm] of the camera of pose ``P`` (4, 4 torch; None passes through) from ``truth``'s."""
+    return None if P is None else float(np.linalg.norm(P.cpu().double().numpy()[:3, 3] - truth[:3, 3]) * 100)
 
 
 def probe_frame(slam, field, f, T, truth: np.ndarray, iters: int, i: int) -> dict:
@@ -38,13 +43,10 @@ def probe_frame(slam, field, f, T, truth: np.ndarray, iters: int, i: int) -> dic
     pose ``truth`` (4, 4): the drift from frame 0 [cm] of each result and the share of the frame's
     surface points (at ``T``) in cells ``field`` saw."""
     import torch
-    rgb, d = slam._check_frame(f.rgb, f.depth)
-    seen = slam.seen_share(field, d, T, seed=i)
-    cm = lambda P: None if P is None else float(np.linalg.norm(P.cpu().double().numpy()[:3, 3] - truth[:3, 3]) * 100)
-    out = {"frame": i, "seen_fraction": round(seen, 3), "drift_tracked_cm": cm(T)}
+    seen = slam.seen_share(field, slam._check_frame(f.rgb, f.depth)[1], T, seed=i)
+    out = {"frame": i, "seen_fraction": round(seen, 3), "drift_tracked_cm": drift_cm(T, truth)}
     for name, start in (("from_tracked", T), ("from_truth", torch.as_tensor(truth, dtype=T.dtype))):
-        res = slam.relocalise(field, rgb.float() / 255.0, d, start, iters, seed=i)
-        out[f"drift_relocalised_{name}_cm"] = None if res.failed else cm(res.pose.detach())
+        out[f"drift_relocalised_{name}_cm"] = drift_cm(relocalise_frame(slam, field, f.rgb, f.depth, start, iters, i), truth)
     return out
 
 
@@ -64,10 +66,9 @@ def watch_reactivations(slam, dataset, gt: np.ndarray, iters: int, found: list, 
             print(f"probe {probed[-1]}", flush=True)
         if event == "reactivated":
             f = dataset[i]
-            A = relocalise_frame(slam, f.rgb, f.depth, T, iters, seed=i)
-            cm = lambda P: float(np.linalg.norm(P.cpu().double().numpy()[:3, 3] - gt[i][:3, 3]) * 100)
-            found.append({"frame": i, "submap": slam.submaps.active, "drift_tracked_cm": cm(T),
-                          "drift_relocalised_cm": None if A is None else cm(A),
+            A = relocalise_frame(slam, slam.field, f.rgb, f.depth, T, iters, seed=i)
+            found.append({"frame": i, "submap": slam.submaps.active, "drift_tracked_cm": drift_cm(T, gt[i]),
+                          "drift_relocalised_cm": drift_cm(A, gt[i]),
                           "correction_cm": None if A is None else float((A[:3, 3] - T[:3, 3]).norm() * 100)})
             print(f"frame {i}: submap {slam.submaps.active} re-activated; drift from frame 0 {found[-1]['drift_tracked_cm']:.2f} cm"
                   f" tracked, {found[-1]['drift_relocalised_cm']} relocalised", flush=True)

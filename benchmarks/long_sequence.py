@@ -61,7 +61,8 @@ VARIANTS = {**SETTINGS,
             "loop_closure": ["submaps.relocalise_iters=200"],  # re-activation re-tracks and closes the loop
             "covisible": ["global_ba.covisible=true"],
             "fused_covisible": ["submaps.track_neighbours=1", "global_ba.fused=true", "global_ba.covisible=true"],
-            "no_submaps_covisible": ["submaps.enabled=false", "global_ba.covisible=true"]}
+            "no_submaps_covisible": ["submaps.enabled=false", "global_ba.covisible=true"],
+            "spill": ["submaps.spill=true"]}                   # frozen submaps not in use live in files
 FRACTIONS = (0.25, 0.5, 1.0)
 
 
@@ -172,6 +173,11 @@ def run_setting(name: str, args) -> dict:
                    device_name=torch.cuda.get_device_name(slam.device) if slam.device.type == "cuda" else "cpu",
                    trajectory_finite=bool(np.isfinite(result.poses).all()))
     metrics["events"] = dict(Counter(e for _, e, _ in slam.events))
+    sm = slam.submaps
+    if sm.cfg.spill:
+        metrics["spill"] = {"writes": sm.spilled, "write_s": sm.spill_s, "reads": sum(s.reads for s in sm.submaps),
+                            "read_s": sum(s.read_s for s in sm.submaps),
+                            "counted_from_frame": (state["resumed_at"] or [0])[-1]}   # this process only
     write_json(folder / "row.json", metrics)
     ckpt.replace(folder / "final.pt")         # the state after the last frame, for benchmarks.submap_drift
     state_path.unlink(missing_ok=True)

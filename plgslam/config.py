@@ -156,6 +156,9 @@ class SubmapConfig:
     loop_min: float = 0.02                #: a smaller correction (m) is taken for tracking noise: no loop closed
     loop_seen: float = 0.5                #: close a loop only where the re-activated submap has seen at least this
                                           #: share of the frame's surface points (a view it knows)
+    spill: bool = False                   #: a frozen submap not in use lives in a file, not in host memory, and is
+                                          #: read back when used: process memory stays flat as submaps accumulate
+    spill_dir: str = ""                   #: where the run's spill folder goes ("": the system's temporary folder)
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:

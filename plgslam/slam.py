@@ -474,6 +474,7 @@ class SLAM:
                 d = moved[ks].mean(0)
                 sub.field.shift(d)
                 sub.centre = sub.centre + d
+        self.submaps.release()
 
     def seen_share(self, field, depth: torch.Tensor, T: torch.Tensor, n: int = 4000, seed: int = 0) -> float:
         """The share of ``n`` random surface points of the view (depth (H, W) metres, pose T (4, 4))
@@ -750,8 +751,7 @@ class SLAM:
                      if k[:2] == (id(active), id(active.features))]    # not those of planes since grown
         return {
             "version": 1, "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
-            "submaps": [{"cells": s.field.cells, "centre": s.centre, "half": s.half,
-                         "state": {k: cpu(v) for k, v in s.field.state_dict().items()}} for s in self.submaps.submaps],
+            "submaps": [{**s.saved_state(), "centre": s.centre, "half": s.half} for s in self.submaps.submaps],
             "active": self.submaps.active,
             "keyframes": [(k.frame, cpu(k.rgb), cpu(k.depth_mm), k.submap) for k in self.keyframes.frames]
             if self.keyframes is not None else [],
@@ -795,8 +795,8 @@ class SLAM:
             f = TriplaneField.from_state(sm["cells"], sm["state"], cfg.field, cfg.backend)
             slam.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
         slam.submaps.active = st["active"]
-        for i, s in enumerate(slam.submaps.submaps):
-            s.field.to(slam.device if i == st["active"] else "cpu")
+        slam.submaps.field.to(slam.device)
+        slam.submaps.release()                    # the others to host memory, or with submaps.spill to files
         kfs = slam.keyframes
         from .keyframes import Keyframe
         kfs.frames = [Keyframe(fr, rgb.to(slam.device), d.to(slam.device), sub) for fr, rgb, d, sub in st["keyframes"]]

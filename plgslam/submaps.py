@@ -4,11 +4,17 @@ Each submap is a :class:`TriplaneField` over its own box: a core cube of edge ``
 centred on the camera position at its creation, extended by ``margin`` on every side, so
 neighbouring submaps overlap. When the tracked camera leaves the active core (by more than
 ``hysteresis``), the active submap is frozen (moved to host memory, no optimiser state) and
-a submap whose core contains the camera is re-activated, or a new one is allocated.
+a submap whose core contains the camera is re-activated, or a new one is allocated. With
+``spill``, a frozen submap that is not in use lives in a file instead of host memory, and is
+read back whenever it is used (fusion, global BA, re-activation, meshing).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import pathlib
+import shutil
+import tempfile
+import time
+import weakref
 
 import torch
 
@@ -16,14 +22,70 @@ from .config import FieldConfig, SubmapConfig
 from .field import TriplaneField
 
 
-@dataclass
 class Submap:
-    field: TriplaneField
-    centre: torch.Tensor       #: (3,) core centre (CPU, float64)
-    half: float                #: half edge of the core
+    """A submap: its field, its core centre (3,) (CPU, float64) and the half edge of its core.
+    :meth:`spill` moves the field to a file; :attr:`field` reads it back on first use."""
+
+    def __init__(self, field: TriplaneField, centre: torch.Tensor, half: float):
+        self._field: TriplaneField | None = field
+        self.centre, self.half = centre, half
+        self.path: pathlib.Path | None = None      #: the spill file, once written
+        self._box = (field.lo.detach().cpu(), field.hi.detach().cpu())
+        self._rebuild = (field.cfg, field.backend)
+        self.reads, self.read_s = 0, 0.0            #: times the field was read back, seconds it took
 
     def core_contains(self, p: torch.Tensor, slack: float = 0.0) -> bool:
         return bool(((p.cpu().double() - self.centre).abs() <= self.half + slack).all())
+
+    @property
+    def in_memory(self) -> bool:
+        return self._field is not None
+
+    @property
+    def field(self) -> TriplaneField:
+        """The field, read back from its spill file (on the CPU) if it is not in memory."""
+        if self._field is None:
+            t0 = time.perf_counter()
+            with torch.random.fork_rng(devices=[]):          # building the field draws; the run's RNG stays
+                saved = self._read()
+                self._field = TriplaneField.from_state(saved["cells"], saved["state"], *self._rebuild)
+            self.reads, self.read_s = self.reads + 1, self.read_s + time.perf_counter() - t0
+        return self._field
+
+    @property
+    def lo(self) -> torch.Tensor:
+        """(3,) CPU float32 corner of the field box (known without reading a spilled field)."""
+        return self._field.lo.detach().cpu() if self._field is not None else self._box[0]
+
+    @property
+    def hi(self) -> torch.Tensor:
+        return self._field.hi.detach().cpu() if self._field is not None else self._box[1]
+
+    def saved_state(self) -> dict:
+        """{"cells", "state"}: the field's integer box and CPU state dict (from the file if spilled)."""
+        if self._field is None:
+            return self._read()
+        return {"cells": self._field.cells, "state": {k: v.detach().cpu() for k, v in self._field.state_dict().items()}}
+
+    def spill(self, path: pathlib.Path) -> None:
+        """Write the field to ``path`` (atomically) and drop it from memory; a no-op if it is not in memory."""
+        if self._field is None:
+            return
+        tmp = path.with_suffix(".tmp")
+        try:
+            torch.save(self.saved_state(), tmp)
+            tmp.replace(path)
+        except OSError as e:
+            raise OSError(f"submaps.spill: cannot write {path} ({e}); set submaps.spill_dir to a "
+                          f"writable folder with room, or submaps.spill=false") from None
+        self._box = (self.lo, self.hi)
+        self._field, self.path = None, path
+
+    def _read(self) -> dict:
+        try:
+            return torch.load(self.path, map_location="cpu", weights_only=False)
+        except (OSError, RuntimeError) as e:
+            raise OSError(f"submaps.spill: cannot read the spilled submap {self.path} ({e})") from None
 
 
 class FusedField(torch.nn.Module):
@@ -119,6 +181,8 @@ class SubmapManager:
         self.submaps: list[Submap] = []
         self.active = -1
         self.resident: set[int] = set()      #: frozen submaps kept on the device for tracking
+        self.spill_dir: pathlib.Path | None = None   #: with ``spill``: this run's folder of spill files
+        self.spilled, self.spill_s = 0, 0.0  #: spill files written, seconds it took
 
     def __len__(self) -> int:
         return len(self.submaps)
@@ -137,7 +201,11 @@ class SubmapManager:
         if self.cfg.inherit and self.active >= 0:
             f.inherit(self.field)
         self.submaps.append(Submap(f, c, half))
-        self._activate(len(self.submaps) - 1)
+        try:
+            self._activate(len(self.submaps) - 1)
+        except OSError:                                        # the frozen one could not be spilled
+            self.submaps.pop()
+            raise
         return self.active
 
     def _activate(self, i: int):
@@ -145,7 +213,7 @@ class SubmapManager:
             frozen = self.submaps[self.active].field
             for p in frozen.parameters():
                 p.grad = None                                  # no stale gradients kept with it
-            frozen.to("cpu")                                   # frozen: off the device
+            self._put_away(self.active)                        # frozen: off the device
         self.active = i
         self.submaps[i].field.to(self.device)
 
@@ -165,7 +233,7 @@ class SubmapManager:
         """Indices of submaps whose field box contains any of ``points`` (M, 3)."""
         out = []
         for i, s in enumerate(self.submaps):
-            lo, hi = s.field.lo.to(points.device), s.field.hi.to(points.device)
+            lo, hi = s.lo.to(points.device), s.hi.to(points.device)
             if bool(((points >= lo) & (points <= hi)).all(-1).any()):
                 out.append(i)
         return out
@@ -184,7 +252,7 @@ class SubmapManager:
         f = self.field
         lo, hi = f.lo.cpu(), f.hi.cpu()
         return [i for i, s in enumerate(self.submaps[:self.active] if older else self.submaps) if i != self.active
-                and bool(((s.field.lo.cpu() < hi) & (s.field.hi.cpu() > lo)).all())]
+                and bool(((s.lo < hi) & (s.hi > lo)).all())]
 
     @torch.no_grad()
     def anchor_points(self, n: int, generator: torch.Generator | None = None, oversample: int = 16):
@@ -225,8 +293,32 @@ class SubmapManager:
         return self.fused([self.active, *near]) if near else self.field
 
     def release(self, keep: list[int] | None = None):
-        """Move every submap except the active one, the resident ones (and ``keep``) back to host memory."""
+        """Put every submap except the active one, the resident ones (and ``keep``) away: back to
+        host memory, or with ``spill`` to its file."""
         keep = set(keep or ()) | {self.active} | self.resident
-        for i, s in enumerate(self.submaps):
+        for i in range(len(self.submaps)):
             if i not in keep:
-                s.field.to("cpu")
+                self._put_away(i)
+
+    def _put_away(self, i: int) -> None:
+        s = self.submaps[i]
+        if not self.cfg.spill:
+            s.field.to("cpu")
+        elif s.in_memory:
+            t0 = time.perf_counter()
+            s.spill(self._spill_folder() / f"submap-{i:04d}.pt")
+            self.spilled, self.spill_s = self.spilled + 1, self.spill_s + time.perf_counter() - t0
+
+    def _spill_folder(self) -> pathlib.Path:
+        """This run's own folder under ``spill_dir`` (default: the system's temporary folder),
+        removed when the manager is garbage-collected or the interpreter exits."""
+        if self.spill_dir is None:
+            parent = self.cfg.spill_dir or None
+            try:
+                if parent:
+                    pathlib.Path(parent).mkdir(parents=True, exist_ok=True)
+                self.spill_dir = pathlib.Path(tempfile.mkdtemp(prefix="plgslam-submaps-", dir=parent))
+            except OSError as e:
+                raise OSError(f"submaps.spill_dir: cannot make a folder in {parent or tempfile.gettempdir()} ({e})") from None
+            weakref.finalize(self, shutil.rmtree, self.spill_dir, ignore_errors=True)
+        return self.spill_dir

@@ -525,3 +525,28 @@ def test_seen_share_is_the_part_of_the_view_a_submap_saw():
     fresh = TriplaneField(slam.field.lo, slam.field.hi, slam.cfg.field, slam.cfg.backend)
     assert slam.seen_share(fresh, depth, T) == 0.0                      # a map that saw nothing
     assert slam.seen_share(slam.field, torch.zeros_like(depth), T) == 0.0   # no valid depth
+
+
+def test_spilling_frozen_submaps_changes_where_they_live_not_the_run(scene, tmp_path):
+    # the switching run of test_submap_switching_runs_global_ba (submaps re-activated, global BA
+    # training frozen ones), once with the frozen submaps in host memory and once in files
+    small = ["submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"]
+    runs = {}
+    for spill in (False, True):
+        slam = SLAM(_cfg(*small, f"submaps.spill={str(spill).lower()}", f"submaps.spill_dir={tmp_path}"))
+        runs[spill] = slam, slam.run(scene, max_frames=7)
+    (a, ra), (b, rb) = runs[False], runs[True]
+    assert len(b.submaps) >= 2 and b.submaps.spilled >= len(b.submaps) - 1
+    assert all(s.in_memory == (i == b.submaps.active) for i, s in enumerate(b.submaps.submaps))
+    assert np.array_equal(ra.poses, rb.poses) and a.events == b.events
+    assert torch.equal(a.keyframes.poses, b.keyframes.poses)
+    assert np.array_equal(ra.mesh.vertices, rb.mesh.vertices)
+    sa, sb = a.state_dict()["submaps"], b.state_dict()["submaps"]
+    assert [s["cells"] for s in sa] == [s["cells"] for s in sb]
+    assert all(torch.equal(x["state"][k], y["state"][k]) for x, y in zip(sa, sb) for k in x["state"])
+    b.save(tmp_path / "ckpt.pt")                          # a checkpoint holds the spilled submaps too
+    c = SLAM.load(tmp_path / "ckpt.pt")
+    assert len(c.submaps) == len(b.submaps)
+    assert all(s.in_memory == (i == c.submaps.active) for i, s in enumerate(c.submaps.submaps))
+    assert all(torch.equal(c.submaps.submaps[i].field.features, a.submaps.submaps[i].field.features)
+               for i in range(len(a.submaps)))

@@ -1,4 +1,6 @@
-"""Progressive submaps: allocation, the switching rule with hysteresis, freezing, and IDW fusion."""
+"""Progressive submaps: allocation, the switching rule with hysteresis, freezing, spilling, and IDW fusion."""
+import gc
+
 import pytest
 import torch
 
@@ -6,7 +8,7 @@ from plgslam.config import FieldConfig, SubmapConfig
 from plgslam.field import TriplaneField
 from plgslam.submaps import FusedField, SubmapManager
 
-from _common import seeded
+from _common import DEVICES, seeded
 
 FCFG = FieldConfig(geo_voxels=(0.5, 0.25), app_voxels=(0.5, 0.25), channels=4, hidden=16, oneblob_bins=4)
 SCFG = SubmapConfig(size=2.0, margin=0.5, hysteresis=0.3)
@@ -392,3 +394,77 @@ def test_anchor_points_lie_near_surfaces_other_submaps_saw_in_the_active_box():
     assert m.update(torch.zeros(3)) == "reactivated" and m.active == 0
     assert m.overlapping() == [1] and m.overlapping(older=True) == []
     assert m.anchor_points(100) is None                          # the first submap is held to no later one
+
+
+def _state(field):
+    return {k: v.detach().cpu().clone() for k, v in field.state_dict().items()}
+
+
+def _same_state(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_spilled_submap_leaves_memory_and_comes_back_exactly(tmp_path, device):
+    m = SubmapManager(SubmapConfig(**{**SCFG.__dict__, "spill": True, "spill_dir": str(tmp_path)}),
+                      FCFG, "torch", device, generator=seeded(0))
+    m.allocate(torch.zeros(3))
+    with torch.no_grad():
+        m.field.features.add_(torch.randn(m.field.features.shape, generator=seeded(1)).to(device))
+        m.field.seen[:2] = True
+    before, box = _state(m.field), (m.field.lo.cpu(), m.field.hi.cpu())
+    assert m.update(torch.tensor([2.0, 0.0, 0.0])) == "allocated"
+    rng = torch.get_rng_state()
+    s0 = m.submaps[0]
+    assert not s0.in_memory and s0.path.is_file() and s0.path.parent.parent == tmp_path
+    assert torch.equal(s0.lo, box[0]) and torch.equal(s0.hi, box[1])     # its box is known without reading it
+    assert m.covering(torch.tensor([[1.0, 0.0, 0.0]])) == [0, 1] and m.overlapping() == [0]
+    assert m.update(torch.tensor([0.0, 0.0, 0.0])) == "reactivated"
+    assert s0.in_memory and m.field.features.device.type == device and not m.submaps[1].in_memory
+    assert _same_state(_state(m.field), before)
+    assert torch.equal(torch.get_rng_state(), rng)          # reading a field back draws nothing from the run's RNG
+
+
+def test_a_spilled_submap_keeps_what_changed_while_it_was_read_back(tmp_path):
+    m = _manager(spill=True, spill_dir=str(tmp_path))
+    m.allocate(torch.zeros(3))
+    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    fields = {0: m.submaps[0].field}                         # e.g. global BA trains a frozen submap
+    with torch.no_grad():
+        fields[0].features.mul_(2.0).add_(0.5)
+        fields[0].shift(torch.tensor([0.1, 0.0, 0.0]))
+    changed = _state(fields[0])
+    m.release()
+    assert not m.submaps[0].in_memory and m.spilled == 2
+    assert torch.allclose(m.submaps[0].lo, changed["lo"])
+    assert _same_state(_state(m.submaps[0].field), changed)
+    assert _same_state(m.submaps[0].saved_state()["state"], changed)
+
+
+def test_without_spill_frozen_submaps_stay_in_memory():
+    m = _manager()
+    m.allocate(torch.zeros(3))
+    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    m.release()
+    assert m.submaps[0].in_memory and m.submaps[0].path is None and m.spill_dir is None
+
+
+def test_the_spill_folder_goes_with_the_manager(tmp_path):
+    m = _manager(spill=True, spill_dir=str(tmp_path))
+    m.allocate(torch.zeros(3))
+    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    folder = m.spill_dir
+    assert folder.is_dir() and len(list(folder.iterdir())) == 1
+    del m
+    gc.collect()
+    assert not folder.exists() and tmp_path.is_dir()        # the run's folder only, not the one it was given
+
+
+def test_an_unwritable_spill_dir_is_named_in_the_error(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    m = _manager(spill=True, spill_dir=str(blocker / "spill"))
+    m.allocate(torch.zeros(3))
+    with pytest.raises(OSError, match="submaps.spill_dir"):
+        m.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    assert len(m) == 1 and m.active == 0 and m.submaps[0].in_memory   # nothing lost, nothing half-made

@@ -17,6 +17,7 @@ import threading
 import time
 import warnings
 import weakref
+import zipfile
 from dataclasses import dataclass, field as dc_field, replace
 
 import numpy as np
@@ -116,6 +117,28 @@ def _intrinsics_tuple(intr):
     if len(vals) != 6:
         raise ValueError(f"intrinsics must be an Intrinsics or (fx, fy, cx, cy, width, height), got {intr!r}")
     return (*map(float, vals[:4]), int(vals[4]), int(vals[5]))
+
+
+_STATE = "state.pt"                   #: the run's state in a checkpoint; the fields are submap-NNNN.pt
+
+
+def _submap_member(i: int) -> str:
+    return f"submap-{i:04d}.pt"
+
+
+def _read_checkpoint(path: pathlib.Path):
+    """(state, field_of): the run's state of a checkpoint, and i -> submap i's {"cells", "state"},
+    read when asked for. Also reads the single-file checkpoints written before session 32."""
+    with zipfile.ZipFile(path) as z:
+        names = set(z.namelist())
+    if _STATE not in names:                                   # torch.save of the whole state
+        st = torch.load(path, map_location="cpu", weights_only=False)
+        return st, lambda i: st["submaps"][i]
+
+    def member(name):
+        with zipfile.ZipFile(path) as z, z.open(name) as f:
+            return torch.load(f, map_location="cpu", weights_only=False)
+    return member(_STATE), lambda i: member(_submap_member(i))
 
 
 class SLAM:
@@ -738,8 +761,9 @@ class SLAM:
         return ok
 
     # ---- checkpoints -----------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        """Everything needed to continue the run exactly (CPU tensors, numpy, plain Python).
+    def state_dict(self, fields: bool = True) -> dict:
+        """Everything needed to continue the run exactly (CPU tensors, numpy, plain Python);
+        ``fields=False``: without the submaps' fields (:meth:`save` writes them one by one).
         In threaded mode it first waits for the mapping thread to map the queued frames."""
         from .config import to_dict
         self._wait_idle()
@@ -751,7 +775,8 @@ class SLAM:
                      if k[:2] == (id(active), id(active.features))]    # not those of planes since grown
         return {
             "version": 1, "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
-            "submaps": [{**s.saved_state(), "centre": s.centre, "half": s.half} for s in self.submaps.submaps],
+            "submaps": [{**(s.saved_state() if fields else {}), "centre": s.centre, "half": s.half}
+                        for s in self.submaps.submaps],
             "active": self.submaps.active,
             "keyframes": [(k.frame, cpu(k.rgb), cpu(k.depth_mm), k.submap) for k in self.keyframes.frames]
             if self.keyframes is not None else [],
@@ -769,10 +794,20 @@ class SLAM:
         }
 
     def save(self, path) -> None:
-        """Write a checkpoint atomically (a crash while saving keeps the previous one)."""
+        """Write a checkpoint atomically (a crash while saving keeps the previous one): a zip of the
+        run's state and of each submap's field, written one after the other (a spilled one copied
+        from its file), so that saving holds no more in memory than the run itself."""
         path = pathlib.Path(path)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.state_dict(), tmp)
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+            with z.open(_STATE, "w", force_zip64=True) as f:
+                torch.save(self.state_dict(fields=False), f)
+            for i, s in enumerate(self.submaps.submaps):
+                if s.in_memory:
+                    with z.open(_submap_member(i), "w", force_zip64=True) as f:
+                        torch.save(s.saved_state(), f)
+                else:
+                    z.write(s.path, _submap_member(i))
         tmp.replace(path)
 
     @classmethod
@@ -783,7 +818,7 @@ class SLAM:
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint {path} does not exist")
         try:
-            st = torch.load(path, map_location="cpu", weights_only=False)
+            st, field_of = _read_checkpoint(path)
         except Exception as e:  # noqa: BLE001 - a truncated or foreign file
             raise ValueError(f"checkpoint {path} cannot be read: {e}") from None
         cfg = load_config(None, overrides, base=merge(SLAMConfig(), st["config"]))
@@ -791,12 +826,13 @@ class SLAM:
         if st["intrinsics"] is None:
             return slam
         slam._setup(st["intrinsics"])
-        for sm in st["submaps"]:
-            f = TriplaneField.from_state(sm["cells"], sm["state"], cfg.field, cfg.backend)
-            slam.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
         slam.submaps.active = st["active"]
+        for i, sm in enumerate(st["submaps"]):
+            saved = field_of(i)
+            f = TriplaneField.from_state(saved["cells"], saved["state"], cfg.field, cfg.backend)
+            slam.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
+            slam.submaps.release()                # one at a time to host memory, or with submaps.spill to its file
         slam.submaps.field.to(slam.device)
-        slam.submaps.release()                    # the others to host memory, or with submaps.spill to files
         kfs = slam.keyframes
         from .keyframes import Keyframe
         kfs.frames = [Keyframe(fr, rgb.to(slam.device), d.to(slam.device), sub) for fr, rgb, d, sub in st["keyframes"]]

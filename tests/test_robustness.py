@@ -114,8 +114,7 @@ def test_a_checkpoint_saved_on_another_device_loads_and_runs_on(tmp_path, scene)
     slam = SLAM(load_config(None, FAST), scene.intrinsics)
     for i in range(3):
         slam.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
-    slam.save(tmp_path / "ckpt.pt")
-    st = torch.load(tmp_path / "ckpt.pt", weights_only=False)
+    st = slam.state_dict()                               # saved whole, as checkpoints were before session 32
     st["rng"]["mapper_rays"] = torch.arange(16, dtype=torch.uint8)       # the size of a CUDA generator's state
     torch.save(st, tmp_path / "cuda.pt")
     back = SLAM.load(tmp_path / "cuda.pt")

@@ -157,8 +157,12 @@ class SubmapConfig:
     loop_seen: float = 0.5                #: close a loop only where the re-activated submap has seen at least this
                                           #: share of the frame's surface points (a view it knows)
     spill: bool = False                   #: a frozen submap not in use lives in a file, not in host memory, and is
-                                          #: read back when used: process memory stays flat as submaps accumulate
-    spill_dir: str = ""                   #: where the run's spill folder goes ("": the system's temporary folder)
+                                          #: read back when used; the run is bit-identical. Eight-room tour, 1500
+                                          #: frames (CPU 80x60, few iterations): RSS peak at 25 / 50 / 100 %
+                                          #: 1703 / 1840 / 1914 MiB against 1729 / 2140 / 2499; the files took
+                                          #: 2.5 % of the time (136 writes, 128 reads, 60 s; benchmarks/README)
+    spill_dir: str = ""                   #: where the run's spill folder goes ("": the system's temporary folder;
+                                          #: a disk, not a RAM disk such as tmpfs, or nothing is saved)
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:

@@ -544,8 +544,8 @@ def test_spilling_frozen_submaps_changes_where_they_live_not_the_run(scene, tmp_
     sa, sb = a.state_dict()["submaps"], b.state_dict()["submaps"]
     assert [s["cells"] for s in sa] == [s["cells"] for s in sb]
     assert all(torch.equal(x["state"][k], y["state"][k]) for x, y in zip(sa, sb) for k in x["state"])
-    b.save(tmp_path / "ckpt.pt")                          # a checkpoint holds the spilled submaps too,
-    assert all(s.in_memory == (i == b.submaps.active) for i, s in enumerate(b.submaps.submaps))   # copied from file
+    b.save(tmp_path / "ckpt.pt")              # the spilled submaps are copied in from their files, not read back
+    assert all(s.in_memory == (i == b.submaps.active) for i, s in enumerate(b.submaps.submaps))
     c = SLAM.load(tmp_path / "ckpt.pt")
     assert len(c.submaps) == len(b.submaps)
     assert all(s.in_memory == (i == c.submaps.active) for i, s in enumerate(c.submaps.submaps))

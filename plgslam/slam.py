@@ -832,7 +832,8 @@ class SLAM:
             saved = field_of(i)
             f = TriplaneField.from_state(saved["cells"], saved["state"], cfg.field, cfg.backend)
             slam.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
-            slam.submaps.release()                # one at a time to host memory, or with submaps.spill to its file
+            if i != st["active"]:
+                slam.submaps.put_away(i)          # one at a time to host memory, or with submaps.spill to its file
         slam.submaps.field.to(slam.device)
         kfs = slam.keyframes
         from .keyframes import Keyframe

@@ -30,7 +30,7 @@ class Submap:
         self._field: TriplaneField | None = field
         self.centre, self.half = centre, half
         self.path: pathlib.Path | None = None      #: the spill file, once written
-        self._box = (field.lo.detach().cpu(), field.hi.detach().cpu())
+        self._box: tuple | None = None             #: the box (lo, hi) while spilled
         self._rebuild = (field.cfg, field.backend)
         self.reads, self.read_s = 0, 0.0            #: times the field was read back, seconds it took
 
@@ -213,7 +213,7 @@ class SubmapManager:
             frozen = self.submaps[self.active].field
             for p in frozen.parameters():
                 p.grad = None                                  # no stale gradients kept with it
-            self._put_away(self.active)                        # frozen: off the device
+            self.put_away(self.active)                         # frozen: off the device
         self.active = i
         self.submaps[i].field.to(self.device)
 
@@ -298,9 +298,10 @@ class SubmapManager:
         keep = set(keep or ()) | {self.active} | self.resident
         for i in range(len(self.submaps)):
             if i not in keep:
-                self._put_away(i)
+                self.put_away(i)
 
-    def _put_away(self, i: int) -> None:
+    def put_away(self, i: int) -> None:
+        """Submap ``i`` off the device: to host memory, or with ``spill`` to its file."""
         s = self.submaps[i]
         if not self.cfg.spill:
             s.field.to("cpu")

@@ -18,8 +18,10 @@ def lattice(lo: torch.Tensor, hi: torch.Tensor, voxel: float):
 
 
 @torch.no_grad()
-def evaluate(fn, points: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
-    """``fn`` (M, 3) -> (M, ...) over ``points`` (M >= 1) in chunks, on the CPU."""
+def evaluate(fn, points: torch.Tensor, chunk: int | None = 65536) -> torch.Tensor:
+    """``fn`` (M, 3) -> (M, ...) over ``points`` (M >= 1) in chunks (None: all at once), on the CPU."""
+    if chunk is None:
+        return fn(points).cpu()
     return torch.cat([fn(points[i:i + chunk]).cpu() for i in range(0, points.shape[0], chunk)])
 
 
@@ -53,22 +55,23 @@ def seen_mask(points: torch.Tensor, keyframes, truncation: float, stride: int = 
 
 @torch.no_grad()
 def extract_mesh(sdf_fn, color_fn, lo: torch.Tensor, hi: torch.Tensor, voxel: float,
-                 mask_fn=None) -> trimesh.Trimesh:
+                 mask_fn=None, chunk: int | None = 65536) -> trimesh.Trimesh:
     """Zero level set of ``sdf_fn`` over [lo, hi]; ``mask_fn`` (M, 3) -> bool limits it to
     observed space. Vertex colours (uint8) come from ``color_fn`` (M, 3) -> (M, 3) in [0, 1].
     With a mask, ``sdf_fn`` is evaluated only at the corners of the cubes marching cubes visits
-    (the mask dilated by one voxel); the mesh is the same as with it evaluated everywhere."""
+    (the mask dilated by one voxel); the mesh is the same as with it evaluated everywhere.
+    The functions see ``chunk`` points at a time (None: all of them in one call)."""
     grid, axes = lattice(lo, hi, voxel)
     shape = [len(a) for a in axes]
     if mask_fn is None:
-        sdf, mask = evaluate(sdf_fn, grid).reshape(shape), None
+        sdf, mask = evaluate(sdf_fn, grid, chunk).reshape(shape), None
     else:
-        mask = evaluate(mask_fn, grid).reshape(shape).bool()
+        mask = evaluate(mask_fn, grid, chunk).reshape(shape).bool()
         if not mask.any():
             return trimesh.Trimesh()
         corners = torch.nn.functional.max_pool3d(mask[None, None].float(), 3, 1, 1)[0, 0] > 0
         sdf = torch.ones(shape)                        # outside: no cube visited reads it
-        sdf[corners] = evaluate(sdf_fn, grid[corners.reshape(-1).to(grid.device)]).float()
+        sdf[corners] = evaluate(sdf_fn, grid[corners.reshape(-1).to(grid.device)], chunk).float()
         mask = mask.numpy()
     vol = sdf.numpy().astype(np.float32)
     if not (vol.min() < 0 < vol.max()):
@@ -79,7 +82,7 @@ def extract_mesh(sdf_fn, color_fn, lo: torch.Tensor, hi: torch.Tensor, voxel: fl
         return trimesh.Trimesh()
     verts = verts + np.array([a[0] for a in axes])
     v = torch.from_numpy(verts).float().to(lo.device)
-    colors = evaluate(color_fn, v) if len(v) else v
+    colors = evaluate(color_fn, v, chunk) if len(v) else v
     rgba = np.concatenate([(colors.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8),
                            np.full((len(verts), 1), 255, np.uint8)], 1)
     return trimesh.Trimesh(verts, faces, vertex_colors=rgba, process=False)

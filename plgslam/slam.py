@@ -30,9 +30,9 @@ from .field import TriplaneField
 from .geometry import invert, orthonormalize, partial_correction
 from .keyframes import KeyframeDatabase, backproject
 from .mapper import Mapper
-from .mesh import extract_mesh, seen_mask
+from .mesh import evaluate, extract_mesh, seen_mask
 from .streams import Handoff, field_tensors
-from .submaps import Submap, SubmapManager
+from .submaps import StreamedBlend, Submap, SubmapManager
 from .threads import MappingThread
 from .tracker import Tracker, graph_backend, predict_pose
 
@@ -121,6 +121,7 @@ def _intrinsics_tuple(intr):
 
 
 _STATE = "state.pt"                   #: the run's state in a checkpoint; the fields are submap-NNNN.pt
+_SEEN_CHUNK = 1 << 18                 #: points per keyframe-visibility test when meshing
 
 
 def _submap_member(i: int) -> str:
@@ -736,18 +737,25 @@ class SLAM:
     def mesh(self, voxel: float | None = None, submap: int | None = None):
         """Mesh (trimesh) of all submaps fused by IDW (or of one ``submap``), limited to
         space seen by a keyframe and observed by a submap (an untrained field's zero level
-        set is no surface)."""
+        set is no surface). Several submaps are blended one at a time (:class:`StreamedBlend`),
+        so meshing holds one of them in memory, not all."""
         import trimesh
         self.flush()
         if self.field is None:
             return trimesh.Trimesh()
+        ids = list(range(len(self.submaps))) if submap is None else [submap]
+        lo = torch.stack([self.submaps.submaps[i].lo for i in ids]).min(0).values
+        hi = torch.stack([self.submaps.submaps[i].hi for i in ids]).max(0).values
         with torch.no_grad():
-            f = self.submaps.fused(None if submap is None else [submap])
-            lo = torch.stack([m.lo for m in f.fields]).min(0).values
-            hi = torch.stack([m.hi for m in f.fields]).max(0).values
+            if len(ids) == 1:                  # on the device, in chunks
+                f, chunk, lo, hi = self.submaps.fused(ids), 65536, lo.to(self.device), hi.to(self.device)
+                rgb = lambda p: f(p)[1]        # noqa: E731
+            else:                              # on the CPU, all points at once, one submap at a time
+                f, chunk = StreamedBlend(self.submaps, ids), None
+                rgb = f.rgb
             tr = self.cfg.field.truncation
             mask_fn = (lambda p: self._visible(f, p, tr)) if self.cfg.mesh.visibility else None
-            mesh = extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, voxel or self.cfg.mesh.voxel, mask_fn)
+            mesh = extract_mesh(f.sdf, rgb, lo, hi, voxel or self.cfg.mesh.voxel, mask_fn, chunk)
         self.submaps.release()
         return mesh
 
@@ -758,7 +766,10 @@ class SLAM:
         that was only crossed by rays, or at the edge of what a submap saw, is no observed surface."""
         share = self.cfg.mesh.surface_share
         ok = fused.surface_share(p) >= share if share > 0 else fused.is_observed(p)
-        ok[ok.clone()] = seen_mask(p[ok], self.keyframes, truncation)
+        ok = ok.to(p.device)
+        if bool(ok.any()):
+            ok[ok.clone()] = evaluate(lambda q: seen_mask(q.to(self.device), self.keyframes, truncation),
+                                      p[ok], _SEEN_CHUNK).to(p.device)
         return ok
 
     # ---- checkpoints -----------------------------------------------------------------------

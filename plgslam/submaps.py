@@ -88,6 +88,18 @@ class Submap:
             raise OSError(f"submaps.spill: cannot read the spilled submap {self.path} ({e})") from None
 
 
+def _idw_terms(f: TriplaneField, x: torch.Tensor, taper: float, unseen: float):
+    """The per-submap factors of the IDW fusion's weight of field ``f`` at ``x`` (N, 3), each (N,):
+    the distance to the nearest face of its box (< 0 outside), the taper (0 at a face to 1 at
+    ``taper`` metres inside), the trust (``unseen``^2 not observed, ``unseen`` free space, 1 surface
+    seen) and the seen weight."""
+    to_face = torch.minimum(x - f.lo, f.hi - x).min(-1).values
+    seen = f.seen_weight(x.detach()).to(to_face.dtype)
+    observed = f.observed_weight(x.detach()).to(to_face.dtype)
+    trust = unseen * unseen + (unseen - unseen * unseen) * observed + (1 - unseen) * seen
+    return to_face, (to_face / taper).clamp(0, 1), trust, seen
+
+
 class FusedField(torch.nn.Module):
     """Several submaps seen as one field: at each point the SDF and colour of every submap
     whose box contains it, blended with weights 1 / |x - centre|^p (PLGSLAM's IDW fusion).
@@ -127,12 +139,8 @@ class FusedField(torch.nn.Module):
     def _raw_weights(self, x):
         """((N, S) unnormalised weights of :meth:`_weights`, (N, S) each submap's seen weight)."""
         d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
-        to_face = torch.stack([torch.minimum(x - f.lo, f.hi - x).min(-1).values for f in self.fields], -1)
-        taper = (to_face / self.taper).clamp(0, 1)
-        seen = torch.stack([f.seen_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
-        observed = torch.stack([f.observed_weight(x.detach()) for f in self.fields], -1).to(d.dtype)
-        u = self.unseen
-        trust = u * u + (u - u * u) * observed + (1 - u) * seen
+        to_face, taper, trust, seen = (torch.stack(t, -1) for t in
+                                       zip(*[_idw_terms(f, x, self.taper, self.unseen) for f in self.fields]))
         if self.trust_first:
             trust = torch.cat([torch.ones_like(trust[:, :1]), trust[:, 1:]], -1)
         return torch.where(to_face >= 0, d.pow(-self.power) * taper * trust, torch.zeros_like(d)), seen
@@ -169,6 +177,80 @@ class FusedField(torch.nn.Module):
     def is_observed(self, x):
         """(M,) bool: points that some submap has observed (see :meth:`TriplaneField.is_observed`)."""
         return torch.stack([f.is_observed(x) for f in self.fields], -1).any(-1)
+
+
+def _per_point(a: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """(M,) ``a`` viewed to broadcast over the trailing dimensions of ``like`` (M, ...)."""
+    return a.view(-1, *[1] * (like.dim() - 1))
+
+
+class StreamedBlend:
+    """:class:`FusedField`'s blend of submaps ``ids`` of ``manager``, made one submap at a time, for
+    meshing: each method takes all its points (M, 3) at once and makes one pass over the submaps,
+    reading each (with ``spill``, from its file) and putting it away before the next, so one submap
+    is in memory, not all. A submap is evaluated only at the points its weight reaches. Values
+    equal FusedField's up to rounding (the weights are normalised after the sum). Results on the CPU."""
+
+    def __init__(self, manager: "SubmapManager", ids: list[int], chunk: int = 65536, taper: float = 0.25):
+        self.m, self.ids, self.chunk, self.taper = manager, list(ids), chunk, taper
+
+    def _submaps(self):
+        """(field on the device, centre) of each submap in turn, put away after use (not the
+        active or resident ones)."""
+        m = self.m
+        for i in self.ids:
+            s = m.submaps[i]
+            yield s.field.to(m.device), s.centre
+            if i != m.active and i not in m.resident:
+                m.put_away(i)
+
+    def _weight(self, f: TriplaneField, centre: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(N,) :class:`FusedField`'s unnormalised weight of field ``f`` at ``x`` (N, 3)."""
+        to_face, taper, trust, _ = _idw_terms(f, x, self.taper, self.m.cfg.unseen_weight)
+        d = torch.cdist(x, centre.float()[None].to(x.device))[:, 0].clamp_min(1e-3)
+        return torch.where(to_face >= 0, d.pow(-self.m.cfg.idw_power) * taper * trust, torch.zeros_like(d))
+
+    def _in_box(self, f: TriplaneField, x: torch.Tensor) -> torch.Tensor:
+        """Indices of the points of ``x`` (M, 3) in the box of ``f``, in chunks."""
+        return torch.nonzero(((x >= f.lo.cpu()) & (x <= f.hi.cpu())).all(-1))[:, 0].split(self.chunk)
+
+    @torch.no_grad()
+    def _blend(self, x: torch.Tensor, value, fill: float, *dims: int) -> torch.Tensor:
+        """(M, *dims): sum_i w_i(x) value(f_i, x) / sum_i w_i(x), ``fill`` where no weight reaches x."""
+        num, total = torch.zeros(len(x), *dims), torch.zeros(len(x))
+        for f, centre in self._submaps():
+            for part in self._in_box(f, x):
+                xc = x[part].to(self.m.device)
+                w = self._weight(f, centre, xc)
+                reach = w > 0
+                if not bool(reach.any()):
+                    continue
+                v = value(f, xc[reach])
+                num.index_add_(0, part[reach.cpu()], (_per_point(w[reach], v) * v).float().cpu())
+                total.index_add_(0, part, w.float().cpu())
+        out = num / _per_point(total.clamp_min(1e-30), num)
+        return torch.where(_per_point(total > 0, num), out, torch.full_like(out, fill))
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """(M,) blended SDF in truncation units, 1 outside every box."""
+        return self._blend(x, lambda f, p: f.sdf(p), 1.0)
+
+    def rgb(self, x: torch.Tensor) -> torch.Tensor:
+        """(M, 3) blended colour in [0, 1]."""
+        return self._blend(x, lambda f, p: f(p)[1], 0.0, 3)
+
+    def surface_share(self, x: torch.Tensor) -> torch.Tensor:
+        """(M,) :meth:`FusedField.surface_share`."""
+        return self._blend(x, lambda f, p: f.seen_weight(p), 0.0)
+
+    @torch.no_grad()
+    def is_observed(self, x: torch.Tensor) -> torch.Tensor:
+        """(M,) bool: :meth:`FusedField.is_observed`."""
+        out = torch.zeros(len(x), dtype=torch.bool)
+        for f, _ in self._submaps():
+            for part in self._in_box(f, x):
+                out[part] |= f.is_observed(x[part].to(self.m.device)).cpu()
+        return out
 
 
 class SubmapManager:

@@ -9,8 +9,9 @@ from plgslam import eval as ev
 from plgslam.config import ConfigError, load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
+from plgslam.mesh import extract_mesh
 from plgslam.slam import SLAM, frozen_copy
-from plgslam.submaps import Submap
+from plgslam.submaps import StreamedBlend, Submap
 
 from _common import DEVICES, FAST_SLAM
 
@@ -525,6 +526,33 @@ def test_seen_share_is_the_part_of_the_view_a_submap_saw():
     fresh = TriplaneField(slam.field.lo, slam.field.hi, slam.cfg.field, slam.cfg.backend)
     assert slam.seen_share(fresh, depth, T) == 0.0                      # a map that saw nothing
     assert slam.seen_share(slam.field, torch.zeros_like(depth), T) == 0.0   # no valid depth
+
+
+def test_meshing_several_submaps_one_at_a_time_gives_the_fused_mesh(scene, tmp_path, monkeypatch):
+    # the switching run of the test below, with spill: meshing reads each frozen submap back once
+    # per pass and holds at most one of them; the mesh is the all-at-once fusion's
+    small = ["submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"]
+    slam = SLAM(_cfg(*small, "submaps.spill=true", f"submaps.spill_dir={tmp_path}"))
+    slam.run(scene, max_frames=7)
+    sm = slam.submaps
+    assert len(sm) >= 3
+    held, walk = [], StreamedBlend._submaps
+
+    def counting(self):
+        for out in walk(self):
+            held.append(sum(s.in_memory and i != sm.active for i, s in enumerate(sm.submaps)))
+            yield out
+    monkeypatch.setattr(StreamedBlend, "_submaps", counting)
+    mesh = slam.mesh()
+    assert len(mesh.faces) > 0 and held and max(held) == 1
+    with torch.no_grad():                                    # the fusion of every submap at once
+        f = sm.fused()
+        lo = torch.stack([m.lo for m in f.fields]).min(0).values
+        hi = torch.stack([m.hi for m in f.fields]).max(0).values
+        tr = slam.cfg.field.truncation
+        ref = extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, slam.cfg.mesh.voxel, lambda p: slam._visible(f, p, tr))
+    assert np.array_equal(mesh.faces, ref.faces)
+    np.testing.assert_allclose(mesh.vertices, ref.vertices, atol=1e-5)   # rounding (see test_submaps)
 
 
 def test_spilling_frozen_submaps_changes_where_they_live_not_the_run(scene, tmp_path):

@@ -6,7 +6,7 @@ import torch
 
 from plgslam.config import FieldConfig, SubmapConfig
 from plgslam.field import TriplaneField
-from plgslam.submaps import FusedField, SubmapManager
+from plgslam.submaps import FusedField, StreamedBlend, SubmapManager
 
 from _common import DEVICES, seeded
 
@@ -468,3 +468,45 @@ def test_an_unwritable_spill_dir_is_named_in_the_error(tmp_path):
     with pytest.raises(OSError, match="submaps.spill_dir"):
         m.allocate(torch.tensor([2.0, 0.0, 0.0]))
     assert len(m) == 1 and m.active == 0 and m.submaps[0].in_memory   # nothing lost, nothing half-made
+
+
+def _three_trained_submaps(**kw):
+    """A manager with three overlapping submaps of random (trained-like) fields, each of which saw
+    a surface on part of its box; the third is active."""
+    m = _manager(**kw)
+    gen = seeded(3)
+    for c in ([0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [1.0, 1.5, 0.0]):
+        m.allocate(torch.tensor(c))
+        _trained_like(m.field, gen)
+        m.field.mark_seen(torch.tensor(c) + 0.8 * torch.rand(200, 3, generator=gen) - 0.4)
+    m.field.log_beta.data.fill_(0.0)
+    return m
+
+
+def test_the_blend_one_submap_at_a_time_equals_the_fused_field(tmp_path):
+    m = _three_trained_submaps(spill=True, spill_dir=str(tmp_path))
+    x = torch.rand(3000, 3, generator=seeded(4)) * torch.tensor([5.0, 4.5, 3.0]) - torch.tensor([1.5, 1.5, 1.5])
+    with torch.no_grad():
+        fused = m.fused()
+        sdf, rgb = fused(x)
+        share, observed = fused.surface_share(x), fused.is_observed(x)
+    m.release()
+    blend = StreamedBlend(m, [0, 1, 2], chunk=700)
+    inside = fused._weights(x)[1]
+    assert 0 < int(inside.sum()) < len(x)                    # points in one, in several and in no box
+    # the weights are normalised after the sum, not before: the same up to rounding (measured worst:
+    # 1.5e-5 on |sdf| up to 209, i.e. 7e-8 relative; 1.2e-7 on colour; 0 on the share)
+    torch.testing.assert_close(blend.sdf(x), sdf, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(blend.rgb(x), rgb, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(blend.surface_share(x), share, rtol=1e-5, atol=1e-6)
+    assert torch.equal(blend.is_observed(x), observed)
+    assert torch.equal(blend.sdf(x)[~inside], torch.ones(int((~inside).sum())))
+
+
+def test_the_blend_holds_one_frozen_submap_at_a_time(tmp_path):
+    m = _three_trained_submaps(spill=True, spill_dir=str(tmp_path))
+    held = []
+    for _ in StreamedBlend(m, [0, 1, 2])._submaps():
+        held.append([i for i, s in enumerate(m.submaps) if s.in_memory and i != m.active])
+    assert held == [[0], [1], []]                           # the active one (2) stays; each frozen one goes back
+    assert not m.submaps[0].in_memory and not m.submaps[1].in_memory and m.submaps[2].in_memory

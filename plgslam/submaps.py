@@ -228,8 +228,9 @@ class StreamedBlend:
                 v = value(f, xc[reach])
                 num.index_add_(0, part[reach.cpu()], (_per_point(w[reach], v) * v).float().cpu())
                 total.index_add_(0, part, w.float().cpu())
-        out = num / _per_point(total.clamp_min(1e-30), num)
-        return torch.where(_per_point(total > 0, num), out, torch.full_like(out, fill))
+        reached = _per_point(total > 0, num).expand_as(num)
+        num /= _per_point(total.clamp_min_(1e-30), num)        # in place: these are lattice-sized
+        return num.masked_fill_(~reached, fill)
 
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) blended SDF in truncation units, 1 outside every box."""

@@ -9,10 +9,13 @@ from skimage import measure
 from .geometry import invert, transform
 
 
-def lattice(lo: torch.Tensor, hi: torch.Tensor, voxel: float):
+def lattice(lo: torch.Tensor, hi: torch.Tensor, voxel: float, within=None):
     """The points (M, 3) of the lattice of spacing ``voxel`` over [lo, hi] (on ``lo``'s device),
-    and its axes (list of 1-D np arrays)."""
+    and its axes (list of 1-D np arrays). ``within`` ((3,), (3,)): only its points in that box,
+    which are the same points as without it."""
     axes = [torch.arange(float(a), float(b) + 1e-6, voxel) for a, b in zip(lo.tolist(), hi.tolist())]
+    if within is not None:
+        axes = [a[(a >= float(w0)) & (a <= float(w1))] for a, w0, w1 in zip(axes, *(w.tolist() for w in within))]
     grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).to(lo.device)
     return grid, [a.numpy() for a in axes]
 
@@ -54,14 +57,42 @@ def seen_mask(points: torch.Tensor, keyframes, truncation: float, stride: int = 
 
 
 @torch.no_grad()
+def seen_bounds(keyframes, truncation: float, margin: float):
+    """((3,), (3,)) CPU box holding every point :func:`seen_mask` can pass: the keyframes' camera
+    centres and their pixels' rays out to the observed depth + ``truncation``, widened by a pixel's
+    footprint at the farthest such depth and by ``margin``; None without keyframes or valid depth."""
+    lo = hi = None
+    K, far = keyframes.K, 0.0
+    for i in range(len(keyframes)):
+        _, depth = keyframes.image(i)
+        v, u = torch.nonzero(depth > 0, as_tuple=True)
+        if not len(u):
+            continue
+        z = depth[v, u] + truncation
+        pc = torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+        T = keyframes.poses[i]
+        pts = torch.cat([transform(T, pc), T[:3, 3][None]])
+        lo = pts.min(0).values if lo is None else torch.minimum(lo, pts.min(0).values)
+        hi = pts.max(0).values if hi is None else torch.maximum(hi, pts.max(0).values)
+        far = max(far, float(z.max()))
+    if lo is None:
+        return None
+    pad = far / float(min(K[0, 0], K[1, 1])) + margin        # a pixel's width at the farthest depth
+    return (lo.cpu() - pad, hi.cpu() + pad)
+
+
+@torch.no_grad()
 def extract_mesh(sdf_fn, color_fn, lo: torch.Tensor, hi: torch.Tensor, voxel: float,
-                 mask_fn=None, chunk: int | None = 65536) -> trimesh.Trimesh:
+                 mask_fn=None, chunk: int | None = 65536, within=None) -> trimesh.Trimesh:
     """Zero level set of ``sdf_fn`` over [lo, hi]; ``mask_fn`` (M, 3) -> bool limits it to
     observed space. Vertex colours (uint8) come from ``color_fn`` (M, 3) -> (M, 3) in [0, 1].
     With a mask, ``sdf_fn`` is evaluated only at the corners of the cubes marching cubes visits
     (the mask dilated by one voxel); the mesh is the same as with it evaluated everywhere.
-    The functions see ``chunk`` points at a time (None: all of them in one call)."""
-    grid, axes = lattice(lo, hi, voxel)
+    The functions see ``chunk`` points at a time (None: all of them in one call). ``within``: a box
+    outside which the mask holds nowhere (e.g. :func:`seen_bounds`); only the lattice inside it is made."""
+    grid, axes = lattice(lo, hi, voxel, within)
+    if not grid.shape[0]:
+        return trimesh.Trimesh()
     shape = [len(a) for a in axes]
     if mask_fn is None:
         sdf, mask = evaluate(sdf_fn, grid, chunk).reshape(shape), None

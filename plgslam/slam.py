@@ -30,7 +30,7 @@ from .field import TriplaneField
 from .geometry import invert, orthonormalize, partial_correction
 from .keyframes import KeyframeDatabase, backproject
 from .mapper import Mapper
-from .mesh import evaluate, extract_mesh, seen_mask
+from .mesh import evaluate, extract_mesh, seen_bounds, seen_mask
 from .streams import Handoff, field_tensors
 from .submaps import StreamedBlend, Submap, SubmapManager
 from .threads import MappingThread
@@ -753,9 +753,11 @@ class SLAM:
             else:                              # on the CPU, all points at once, one submap at a time
                 f, chunk = StreamedBlend(self.submaps, ids), None
                 rgb = f.rgb
-            tr = self.cfg.field.truncation
-            mask_fn = (lambda p: self._visible(f, p, tr)) if self.cfg.mesh.visibility else None
-            mesh = extract_mesh(f.sdf, rgb, lo, hi, voxel or self.cfg.mesh.voxel, mask_fn, chunk)
+            tr, voxel = self.cfg.field.truncation, voxel or self.cfg.mesh.voxel
+            mask_fn, within = None, None
+            if self.cfg.mesh.visibility:         # the lattice only where a keyframe saw
+                mask_fn, within = (lambda p: self._visible(f, p, tr)), seen_bounds(self.keyframes, tr, 2 * voxel)
+            mesh = extract_mesh(f.sdf, rgb, lo, hi, voxel, mask_fn, chunk, within)
         self.submaps.release()
         return mesh
 

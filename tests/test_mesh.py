@@ -2,7 +2,9 @@
 import numpy as np
 import torch
 
-from plgslam.mesh import extract_mesh, query_grid
+from plgslam.datasets import SyntheticScene
+from plgslam.keyframes import KeyframeDatabase
+from plgslam.mesh import extract_mesh, lattice, query_grid, seen_bounds, seen_mask
 
 
 def _bumpy_sphere(x):
@@ -53,3 +55,29 @@ def test_empty_mask_or_no_crossing_gives_an_empty_mesh():
     lo, hi = torch.full((3,), -1.0), torch.full((3,), 1.0)
     assert len(extract_mesh(_bumpy_sphere, _grey, lo, hi, 0.1, lambda x: torch.zeros(len(x), dtype=torch.bool)).faces) == 0
     assert len(extract_mesh(lambda x: x.norm(dim=-1) + 1, _grey, lo, hi, 0.1).faces) == 0
+
+
+def test_seen_bounds_hold_every_point_a_keyframe_saw():
+    scene = SyntheticScene(width=32, height=24, n_frames=6)
+    K = torch.tensor(scene.intrinsics.K, dtype=torch.float32)
+    db = KeyframeDatabase(K, 24, 32, "cpu")
+    for i in (0, 5):
+        f = scene[i]
+        db.add(i, torch.from_numpy(f.rgb), torch.from_numpy(f.depth), torch.from_numpy(f.pose))
+    lo, hi = seen_bounds(db, 0.1, 0.0)
+    x = torch.rand(400000, 3, generator=torch.Generator().manual_seed(0)) * 16 - 8     # a 16 m cube
+    seen = seen_mask(x, db, 0.1)
+    inside = ((x >= lo) & (x <= hi)).all(-1)
+    assert seen.sum() > 1000 and not (seen & ~inside).any()    # all seen points inside the bounds
+    assert inside.float().mean() < 0.5                          # which are much smaller than the cube
+    lo2, hi2 = seen_bounds(db, 0.1, 0.3)
+    torch.testing.assert_close((lo - lo2, hi2 - hi), (torch.full((3,), 0.3), torch.full((3,), 0.3)))
+    assert seen_bounds(KeyframeDatabase(K, 24, 32, "cpu"), 0.1, 0.0) is None
+
+
+def test_a_lattice_within_a_box_is_the_same_points():
+    lo, hi = torch.tensor([-1.0, -0.5, 0.0]), torch.tensor([1.0, 0.5, 0.7])
+    full, _ = lattice(lo, hi, 0.1)
+    part, axes = lattice(lo, hi, 0.1, within=(torch.tensor([-0.33, -2.0, 0.2]), torch.tensor([0.41, 0.2, 0.5])))
+    keep = ((full >= torch.tensor([-0.33, -2.0, 0.2])) & (full <= torch.tensor([0.41, 0.2, 0.5]))).all(-1)
+    assert torch.equal(part, full[keep]) and [len(a) for a in axes] == [8, 8, 4]

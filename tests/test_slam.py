@@ -9,9 +9,10 @@ from plgslam import eval as ev
 from plgslam.config import ConfigError, load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
-from plgslam.mesh import extract_mesh
 from plgslam.slam import SLAM, frozen_copy
 from plgslam.submaps import StreamedBlend, Submap
+
+from benchmarks.mesh_memory import mesh_at_once
 
 from _common import DEVICES, FAST_SLAM
 
@@ -545,12 +546,7 @@ def test_meshing_several_submaps_one_at_a_time_gives_the_fused_mesh(scene, tmp_p
     monkeypatch.setattr(StreamedBlend, "_submaps", counting)
     mesh = slam.mesh()
     assert len(mesh.faces) > 0 and held and max(held) == 1
-    with torch.no_grad():                                    # the fusion of every submap at once
-        f = sm.fused()
-        lo = torch.stack([m.lo for m in f.fields]).min(0).values
-        hi = torch.stack([m.hi for m in f.fields]).max(0).values
-        tr = slam.cfg.field.truncation
-        ref = extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, slam.cfg.mesh.voxel, lambda p: slam._visible(f, p, tr))
+    ref = mesh_at_once(slam)                                 # the fusion of every submap at once
     assert np.array_equal(mesh.faces, ref.faces)
     np.testing.assert_allclose(mesh.vertices, ref.vertices, atol=1e-5)   # rounding (see test_submaps)
 

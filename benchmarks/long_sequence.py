@@ -107,6 +107,12 @@ def segment_ends(n: int) -> dict[int, float]:
     return {max(1, math.ceil(f * n)): f for f in FRACTIONS}
 
 
+def spill_counts(sm) -> dict:
+    """The spill files written and read back so far in this process, and the seconds each took."""
+    return {"writes": sm.spilled, "write_s": sm.spill_s, "reads": sum(s.reads for s in sm.submaps),
+            "read_s": sum(s.read_s for s in sm.submaps)}
+
+
 # ---- one setting, in its own process ---------------------------------------------------------
 
 def run_setting(name: str, args) -> dict:
@@ -149,7 +155,8 @@ def run_setting(name: str, args) -> dict:
         if i + 1 in ends:
             rec = {"frames": i + 1, "fraction": ends[i + 1], **peaks(),
                    "wall_s": state["wall_s"] + time.perf_counter() - t0,
-                   "ate_rmse_cm_so_far": ev.ate(s.trajectory(), gt[:i + 1])["rmse_cm"] if i > 0 else 0.0}
+                   "ate_rmse_cm_so_far": ev.ate(s.trajectory(), gt[:i + 1])["rmse_cm"] if i > 0 else 0.0,
+                   **({"spill": spill_counts(slam.submaps)} if slam.submaps.cfg.spill else {})}
             state["segments"].append(rec)
             state["partial"] = {}
             meter.reset()
@@ -175,9 +182,7 @@ def run_setting(name: str, args) -> dict:
     metrics["events"] = dict(Counter(e for _, e, _ in slam.events))
     sm = slam.submaps
     if sm.cfg.spill:
-        metrics["spill"] = {"writes": sm.spilled, "write_s": sm.spill_s, "reads": sum(s.reads for s in sm.submaps),
-                            "read_s": sum(s.read_s for s in sm.submaps),
-                            "counted_from_frame": (state["resumed_at"] or [0])[-1]}   # this process only
+        metrics["spill"] = {**spill_counts(sm), "counted_from_frame": (state["resumed_at"] or [0])[-1]}
     write_json(folder / "row.json", metrics)
     ckpt.replace(folder / "final.pt")         # the state after the last frame, for benchmarks.submap_drift
     state_path.unlink(missing_ok=True)

@@ -170,6 +170,28 @@ def test_budget_sweep_summary_over_seeds():
     assert summary({"map2": {0: {"error": "boom"}}})["map2"]["mean_rmse_cm"] is None
 
 
+def test_long_sequence_segments_carry_the_spill_counts_so_far(tmp_path, monkeypatch):
+    """With spill, each memory segment holds the spill files written and read so far, so a run whose
+    evaluation never finishes still reports the spill's cost; without spill, no such entry."""
+    import benchmarks.long_sequence as L
+    from _common import FAST_SLAM
+
+    monkeypatch.setattr(L, "evaluate_run", lambda result, dataset, slam: {"frames": len(slam.refs)})
+    argv = ["--device", "cpu", "--frames", "4", "--size", "40x30", "--runs", str(tmp_path),
+            "--set", *[o for o in FAST_SLAM if not o.startswith("device=")], "submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"]
+    for name in ("spill", "full"):
+        row = L.run_setting(name, L.build_parser().parse_args(argv))
+        frames = [s for s in row["memory"] if s["fraction"] != "mesh"]
+        assert [s["frames"] for s in frames] == [1, 2, 4]
+        if name == "full":
+            assert not any("spill" in s for s in frames) and "spill" not in row
+            continue
+        writes = [s["spill"]["writes"] for s in frames]
+        # small boxes: switches; the row's count also holds the writes after the last frame's segment
+        assert writes == sorted(writes) and 0 < writes[-1] <= row["spill"]["writes"]
+        assert all(s["spill"]["write_s"] >= 0 and s["spill"]["reads"] >= 0 for s in frames)
+
+
 def test_long_sequence_resume_keeps_a_row_finished_after_its_parent_stopped(tmp_path, monkeypatch):
     """A worker that wrote its row after the parent was killed is not run again on --resume."""
     import json

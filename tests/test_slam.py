@@ -529,11 +529,12 @@ def test_seen_share_is_the_part_of_the_view_a_submap_saw():
     assert slam.seen_share(slam.field, torch.zeros_like(depth), T) == 0.0   # no valid depth
 
 
-def test_meshing_several_submaps_one_at_a_time_gives_the_fused_mesh(scene, tmp_path, monkeypatch):
+@pytest.mark.parametrize("device", DEVICES)
+def test_meshing_several_submaps_one_at_a_time_gives_the_fused_mesh(scene, tmp_path, monkeypatch, device):
     # the switching run of the test below, with spill: meshing reads each frozen submap back once
     # per pass and holds at most one of them; the mesh is the all-at-once fusion's
     small = ["submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"]
-    slam = SLAM(_cfg(*small, "submaps.spill=true", f"submaps.spill_dir={tmp_path}"))
+    slam = SLAM(_cfg(*small, "submaps.spill=true", f"submaps.spill_dir={tmp_path}", f"device={device}"))
     slam.run(scene, max_frames=7)
     sm = slam.submaps
     assert len(sm) >= 3

@@ -62,7 +62,8 @@ VARIANTS = {**SETTINGS,
             "covisible": ["global_ba.covisible=true"],
             "fused_covisible": ["submaps.track_neighbours=1", "global_ba.fused=true", "global_ba.covisible=true"],
             "no_submaps_covisible": ["submaps.enabled=false", "global_ba.covisible=true"],
-            "spill": ["submaps.spill=true"]}                   # frozen submaps not in use live in files
+            "spill": ["submaps.spill=true"],                   # frozen submaps not in use live in files (default)
+            "no_spill": ["submaps.spill=false"]}               # frozen submaps wait in host memory
 FRACTIONS = (0.25, 0.5, 1.0)
 
 

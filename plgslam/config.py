@@ -156,11 +156,12 @@ class SubmapConfig:
     loop_min: float = 0.02                #: a smaller correction (m) is taken for tracking noise: no loop closed
     loop_seen: float = 0.5                #: close a loop only where the re-activated submap has seen at least this
                                           #: share of the frame's surface points (a view it knows)
-    spill: bool = False                   #: a frozen submap not in use lives in a file, not in host memory, and is
+    spill: bool = True                    #: a frozen submap not in use lives in a file, not in host memory, and is
                                           #: read back when used; the run is bit-identical. Eight-room tour, 1500
-                                          #: frames (CPU 80x60, few iterations): RSS peak at 25 / 50 / 100 %
-                                          #: 1703 / 1840 / 1914 MiB against 1729 / 2140 / 2499; the files took
-                                          #: 2.5 % of the time (136 writes, 128 reads, 60 s; benchmarks/README)
+                                          #: frames, H100, default settings: RSS peak at 25 / 50 / 100 % 2265 /
+                                          #: 2301 / 2415 MiB; without, on H200 (few iterations) +39 % from 25 to
+                                          #: 100 %. The files took 5.1 % of the frame time on the H100 (600 frames:
+                                          #: 39 writes, 34 reads, 8.2 s) and 2.5 % on the CPU (benchmarks/README)
     spill_dir: str = ""                   #: where the run's spill folder goes ("": the system's temporary folder;
                                           #: a disk, not a RAM disk such as tmpfs, or nothing is saved)
 

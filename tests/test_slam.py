@@ -295,7 +295,7 @@ def test_fused_mapping_renders_in_the_blend_of_the_overlapping_submaps_and_train
                                                                                                    monkeypatch):
     on_gpu = [] if device == "cpu" else ["device=cuda", "backend=auto"]
     slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0", "submaps.fused_mapping=true",
-                     "global_ba.enabled=false", *on_gpu), scene.intrinsics)
+                     "global_ba.enabled=false", "submaps.spill=false", *on_gpu), scene.intrinsics)   # the fields stay objects
     calls, run = [], slam.mapper.run
 
     def recording(field, *a, view=None, **k):

@@ -11,7 +11,7 @@ from plgslam.submaps import FusedField, StreamedBlend, SubmapManager
 from _common import DEVICES, seeded
 
 FCFG = FieldConfig(geo_voxels=(0.5, 0.25), app_voxels=(0.5, 0.25), channels=4, hidden=16, oneblob_bins=4)
-SCFG = SubmapConfig(size=2.0, margin=0.5, hysteresis=0.3)
+SCFG = SubmapConfig(size=2.0, margin=0.5, hysteresis=0.3, spill=False)   # spill: its own tests below
 
 
 def _manager(**kw):
@@ -442,7 +442,7 @@ def test_a_spilled_submap_keeps_what_changed_while_it_was_read_back(tmp_path):
 
 
 def test_without_spill_frozen_submaps_stay_in_memory():
-    m = _manager()
+    m = _manager(spill=False)
     m.allocate(torch.zeros(3))
     m.allocate(torch.tensor([2.0, 0.0, 0.0]))
     m.release()

@@ -171,7 +171,7 @@ def test_budget_sweep_summary_over_seeds():
 
 
 def test_long_sequence_segments_carry_the_spill_counts_so_far(tmp_path, monkeypatch):
-    """With spill, each memory segment holds the spill files written and read so far, so a run whose
+    """With spill (the default), each memory segment holds the spill files written and read so far, so a run whose
     evaluation never finishes still reports the spill's cost; without spill, no such entry."""
     import benchmarks.long_sequence as L
     from _common import FAST_SLAM
@@ -179,11 +179,11 @@ def test_long_sequence_segments_carry_the_spill_counts_so_far(tmp_path, monkeypa
     monkeypatch.setattr(L, "evaluate_run", lambda result, dataset, slam: {"frames": len(slam.refs)})
     argv = ["--device", "cpu", "--frames", "4", "--size", "40x30", "--runs", str(tmp_path),
             "--set", *[o for o in FAST_SLAM if not o.startswith("device=")], "submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"]
-    for name in ("spill", "full"):
+    for name in ("full", "no_spill"):
         row = L.run_setting(name, L.build_parser().parse_args(argv))
         frames = [s for s in row["memory"] if s["fraction"] != "mesh"]
         assert [s["frames"] for s in frames] == [1, 2, 4]
-        if name == "full":
+        if name == "no_spill":
             assert not any("spill" in s for s in frames) and "spill" not in row
             continue
         writes = [s["spill"]["writes"] for s in frames]

@@ -171,14 +171,15 @@ def test_budget_sweep_summary_over_seeds():
 
 
 def test_long_sequence_segments_carry_the_spill_counts_so_far(tmp_path, monkeypatch):
-    """With spill (the default), each memory segment holds the spill files written and read so far, so a run whose
-    evaluation never finishes still reports the spill's cost; without spill, no such entry."""
+    """With spill (the default), each memory segment holds the spill files written and read so far,
+    so a run whose evaluation never finishes still reports the spill's cost; without, no such entry."""
     import benchmarks.long_sequence as L
     from _common import FAST_SLAM
 
     monkeypatch.setattr(L, "evaluate_run", lambda result, dataset, slam: {"frames": len(slam.refs)})
     argv = ["--device", "cpu", "--frames", "4", "--size", "40x30", "--runs", str(tmp_path),
-            "--set", *[o for o in FAST_SLAM if not o.startswith("device=")], "submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"]
+            "--set", *[o for o in FAST_SLAM if not o.startswith("device=")],
+            "submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0"]      # small boxes: switches
     for name in ("full", "no_spill"):
         row = L.run_setting(name, L.build_parser().parse_args(argv))
         frames = [s for s in row["memory"] if s["fraction"] != "mesh"]
@@ -187,7 +188,7 @@ def test_long_sequence_segments_carry_the_spill_counts_so_far(tmp_path, monkeypa
             assert not any("spill" in s for s in frames) and "spill" not in row
             continue
         writes = [s["spill"]["writes"] for s in frames]
-        # small boxes: switches; the row's count also holds the writes after the last frame's segment
+        # the row's count also holds the writes after the last frame's segment (final BA rounds)
         assert writes == sorted(writes) and 0 < writes[-1] <= row["spill"]["writes"]
         assert all(s["spill"]["write_s"] >= 0 and s["spill"]["reads"] >= 0 for s in frames)
 

@@ -13,7 +13,8 @@
 #   long [S [T [ROW..]]]  the 1500-frame tour (FRAMES=N: its first N frames; LAYOUT=eight_rooms: the 2 x 4 rooms), the rows
 #             (default all four) side by side, stops cleanly
 #             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
-#             frame takes minutes); SET="K=V ..": overrides for every row (e.g. backend=torch after remote.sh light)
+#             frame takes minutes); SET="K=V ..": overrides for every row (e.g. backend=torch after remote.sh light);
+#             each call also brings back the rows' trajectories so far (as `tracked` does)
 #   tracked   the trajectories the long rows have tracked so far (benchmarks/tracked.py; same FRAMES, LAYOUT), small
 #             enough to bring back where the checkpoints are not
 set -uo pipefail
@@ -53,7 +54,9 @@ case "${1:-}" in
              --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} ${SET:+--set $SET} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"
            for d in $R/*/; do for f in row state; do cp "$d$f.json" "$OUT/rows/$(basename "$d")-$f.json" 2>/dev/null; done; done
-           tail -8 "$OUT/long.log" ;;
+           tail -8 "$OUT/long.log"
+           python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" \
+             --out "$OUT/tracked" > "$OUT/tracked.log" 2>&1 ;;   # the trajectories come back with every call
   tracked) python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" \
              --out "$OUT/tracked" 2>&1 | tail -8 ;;
   *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]|tracked" >&2; exit 2 ;;

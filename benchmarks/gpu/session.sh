@@ -21,6 +21,9 @@ set -uo pipefail
 source "$(dirname "$0")/env.sh"
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}   # the long rows: outside the repo, kept while warm
+tracked() {   # the long rows' trajectories so far, under $OUT/tracked
+  python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" --out "$OUT/tracked"
+}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 case "${1:-}" in
   tests)   python -m pytest -q -p no:cacheprovider tests/ "${@:2}" > "$OUT/tests.log" 2>&1; tail -30 "$OUT/tests.log" ;;
@@ -55,9 +58,7 @@ case "${1:-}" in
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"
            for d in $R/*/; do for f in row state; do cp "$d$f.json" "$OUT/rows/$(basename "$d")-$f.json" 2>/dev/null; done; done
            tail -8 "$OUT/long.log"
-           python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" \
-             --out "$OUT/tracked" > "$OUT/tracked.log" 2>&1 ;;   # the trajectories come back with every call
-  tracked) python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" \
-             --out "$OUT/tracked" 2>&1 | tail -8 ;;
+           tracked > "$OUT/tracked.log" 2>&1 ;;   # the trajectories come back with every call
+  tracked) tracked 2>&1 | tail -8 ;;
   *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]|tracked" >&2; exit 2 ;;
 esac

@@ -27,7 +27,7 @@ def _proc_status_mb(key: str) -> float:
 
 class MemoryMeter:
     """Peak GPU memory (``torch.cuda.max_memory_allocated``) and peak resident set size (VmHWM)
-    of this process since the last :meth:`reset`, in MiB."""
+    of this process since the last :meth:`reset`, and both as they stand now, in MiB."""
 
     def __init__(self, device: torch.device):
         self.cuda = torch.device(device).type == "cuda"
@@ -45,6 +45,7 @@ class MemoryMeter:
         out = {"rss_peak_mb": _proc_status_mb("VmHWM"), "rss_mb": _proc_status_mb("VmRSS")}
         if self.cuda:
             out["gpu_peak_mb"] = torch.cuda.max_memory_allocated(self.device) / 2**20
+            out["gpu_mb"] = torch.cuda.memory_allocated(self.device) / 2**20      # held between frames
             out["gpu_reserved_peak_mb"] = torch.cuda.max_memory_reserved(self.device) / 2**20
         return out
 

@@ -19,8 +19,8 @@
 #             enough to bring back where the checkpoints are not
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}   # the long rows: outside the repo, kept while warm
+OUT=${OUT:-/tmp/out}${TAG:+/$TAG}; mkdir -p "$OUT"   # TAG=name: a run of its own beside others (e.g. one per seed)
+R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}${TAG:+-$TAG}   # the long rows: outside the repo, kept while warm
 tracked() {   # the long rows' trajectories so far, under $OUT/tracked
   python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" --out "$OUT/tracked"
 }

@@ -386,3 +386,31 @@ def test_submap_drift_gives_each_stretch_its_local_drift():
     assert [s["frames"] for s in out] == [[0, 60], [60, 120]] and [s["submap"] for s in out] == [0, 1]
     assert out[0]["motion_error_over_10_cm"] < 0.2 < out[1]["motion_error_over_10_cm"]
     assert out[1]["rmse_whole_alignment_cm"] > out[0]["rmse_whole_alignment_cm"] > 0
+
+
+def test_seed_ranking_pairs_the_systems_by_machine_and_seed_and_counts_the_wins(tmp_path):
+    from benchmarks.seed_ranking import gather, main, rank
+    row = lambda ate, ratio, *over: {"ate": {"rmse_cm": ate}, "mesh": {"completion_ratio_pct": ratio},
+                                     "overrides": list(over)}
+    cpu = {"machine": {"device": "cpu"}, "frames": 1500, "size": "80x60", "layout": "eight_rooms"}
+    records = [
+        {**cpu, "slam_seed": 0, "results": {"full": row(1.3, 50.7)}},
+        {**cpu, "slam_seed": 0, "results": {"no_submaps": row(1.1, 51.0)}},
+        {**cpu, "results": {"spill": row(1.0, 51.0, "seed=1"), "no_submaps": row(1.4, 50.8, "seed=1"),
+                            "no_global_ba": row(0.1, 99.0, "seed=1")}},          # an ablation row: not ranked
+        {**cpu, "slam_seed": 2, "results": {"full": {**row(0.5, 60.0), "incomplete": True}, "no_submaps": row(1.1, 51.0)}},
+        {**cpu, "machine": {"card": "H100"}, "slam_seed": 0, "results": {"full": row(2.0, 50.2), "no_submaps": row(0.9, 50.6)}},
+    ]
+    groups = gather(records)
+    assert set(groups) == {("cpu", 1500, "80x60", "eight_rooms"), ("H100", 1500, "80x60", "eight_rooms")}
+    ranked = rank(groups[("cpu", 1500, "80x60", "eight_rooms")])
+    assert sorted(ranked["per_seed"]) == [0, 1]                   # seed 2's full row is unfinished
+    assert ranked["per_seed"][0]["ate_rmse_cm"]["winner"] == "one_map"
+    assert ranked["per_seed"][1]["comp_ratio_pct"]["winner"] == "full"
+    ate = ranked["summary"]["ate_rmse_cm"]
+    assert (ate["full_wins"], ate["one_map_wins"]) == (1, 1)
+    assert ate["full_mean"] == pytest.approx(1.15) and ate["one_map_mean"] == pytest.approx(1.25)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    with pytest.raises(SystemExit):
+        main([str(bad)])

@@ -35,12 +35,14 @@ def _value(row: dict, path: tuple) -> float | None:
     return None if row is None else float(row)
 
 
-def gather(records: list[dict]) -> dict:
-    """(machine, frames, size, layout) -> seed -> {"full": row, "one": row}, finished rows only."""
+def gather(records: list[dict], pool_gpus: bool = False) -> dict:
+    """(machine, frames, size, layout) -> seed -> {"full": row, "one": row}, finished rows only. The
+    machine is the card's name, or with ``pool_gpus`` "cuda" for every card (a seed then keeps its last pair)."""
     groups: dict = {}
     for rec in records:
         m = rec.get("machine", {})
-        where = (m.get("card") or m.get("device", "?"), rec.get("frames"), rec.get("size"), rec.get("layout"))
+        card = "cuda" if pool_gpus and m.get("card") else m.get("card")
+        where = (card or m.get("device", "?"), rec.get("frames"), rec.get("size"), rec.get("layout"))
         for name, row in rec.get("results", {}).items():
             side = "full" if name in FULL else "one" if name == ONE else None
             if side is None or row.get("incomplete") or "error" in row or _value(row, ("ate", "rmse_cm")) is None:
@@ -83,6 +85,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("results", nargs="+", type=Path, help="long_sequence results JSON files")
     p.add_argument("--out", type=Path, help="write the ranking here as JSON")
+    p.add_argument("--pool-gpus", action="store_true", help="rank the runs of every GPU card together")
     a = p.parse_args(argv)
     records = []
     for path in a.results:
@@ -91,7 +94,7 @@ def main(argv=None) -> int:
         except (OSError, json.JSONDecodeError) as e:
             p.error(f"{path}: not a readable long_sequence results JSON ({e})")
     out = []
-    for where, pairs in sorted(gather(records).items(), key=str):
+    for where, pairs in sorted(gather(records, a.pool_gpus).items(), key=str):
         ranked = rank(pairs)
         if ranked["per_seed"]:
             print(table(where, ranked) + "\n")

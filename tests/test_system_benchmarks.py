@@ -410,6 +410,9 @@ def test_seed_ranking_pairs_the_systems_by_machine_and_seed_and_counts_the_wins(
     ate = ranked["summary"]["ate_rmse_cm"]
     assert (ate["full_wins"], ate["one_map_wins"]) == (1, 1)
     assert ate["full_mean"] == pytest.approx(1.15) and ate["one_map_mean"] == pytest.approx(1.25)
+    h200 = {**cpu, "machine": {"card": "H200"}, "slam_seed": 1, "results": {"full": row(1.0, 50.5), "no_submaps": row(1.1, 50.4)}}
+    pooled = gather([*records, h200], pool_gpus=True)
+    assert sorted(rank(pooled[("cuda", 1500, "80x60", "eight_rooms")])["per_seed"]) == [0, 1]   # H100 and H200 seeds
     bad = tmp_path / "bad.json"
     bad.write_text("{")
     with pytest.raises(SystemExit):

@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.tracked RUNS_DIR --frames 1500 --size 160x120 --layout eight_rooms --out DIR``
 loads each row's newest checkpoint under RUNS_DIR (``checkpoint.pt``: the frames tracked until it
-stopped; ``final.pt``: after the final global BA rounds), writes its
+stopped; ``final.pt``: after the last frame, before the final global BA rounds), writes its
 trajectory (``ROW-traj.npy``, (N, 4, 4)) and events to DIR, and prints the ATE RMSE of its first
 150, 300, ... frames. The JSON also holds the drift: every 25th frame's translation error relative
 to frame 0, without an alignment, which shows where along the tour the error builds up. The

@@ -15,6 +15,7 @@
 #             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
 #             frame takes minutes); SET="K=V ..": overrides for every row (e.g. backend=torch after remote.sh light);
 #             each call also brings back the rows' trajectories so far (as `tracked` does)
+#   pack      everything under $OUT into one $OUT/all.tgz (a reply brings back only a handful of files)
 #   tracked   the trajectories the long rows have tracked so far (benchmarks/tracked.py; same FRAMES, LAYOUT), small
 #             enough to bring back where the checkpoints are not
 set -uo pipefail
@@ -60,5 +61,6 @@ case "${1:-}" in
            tail -8 "$OUT/long.log"
            tracked > "$OUT/tracked.log" 2>&1 ;;   # the trajectories come back with every call
   tracked) tracked 2>&1 | tail -8 ;;
-  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]|tracked" >&2; exit 2 ;;
+  pack)    cd "$OUT" && tar czf /tmp/all.tgz . && find . -mindepth 1 -delete && mv /tmp/all.tgz . && ls -la ;;
+  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]|tracked|pack" >&2; exit 2 ;;
 esac

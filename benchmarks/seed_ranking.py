@@ -7,7 +7,7 @@ JSON, pairs the full system (rows ``full`` or ``spill``: the same defaults) with
 seeds (mean, and how many seeds each wins) the ATE RMSE and the completion ratio.
 
     python -m benchmarks.seed_ranking benchmarks/results/long-sequence-cpu-eight-rooms-1500-80x60-seed*-*.json \\
-        --out benchmarks/results/seed-ranking-cpu-eight-rooms-1500.json
+        --out benchmarks/results/seed-ranking-eight-rooms-1500.json     # --pool-gpus: every card as one GPU
 """
 from __future__ import annotations
 

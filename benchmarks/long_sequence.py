@@ -109,10 +109,9 @@ def segment_ends(n: int) -> dict[int, float]:
 
 
 def spill_counts(sm) -> dict:
-    """The spill files written and read back so far in this process, the seconds each took, and the
-    submaps put away unchanged since read back (no write)."""
-    return {"writes": sm.spilled, "unchanged": sm.unchanged, "write_s": sm.spill_s,
-            "reads": sum(s.reads for s in sm.submaps), "read_s": sum(s.read_s for s in sm.submaps)}
+    """The spill files written and read back so far in this process, and the seconds each took."""
+    return {"writes": sm.spilled, "write_s": sm.spill_s, "reads": sum(s.reads for s in sm.submaps),
+            "read_s": sum(s.read_s for s in sm.submaps)}
 
 
 # ---- one setting, in its own process ---------------------------------------------------------

@@ -22,12 +22,6 @@ from .config import FieldConfig, SubmapConfig
 from .field import TriplaneField
 
 
-def _same_saved(a: dict, b: dict) -> bool:
-    """Whether two :meth:`Submap.saved_state` dicts hold the same box and exactly the same tensors."""
-    return (a["cells"] == b["cells"] and a["state"].keys() == b["state"].keys()
-            and all(torch.equal(a["state"][k], b["state"][k]) for k in a["state"]))
-
-
 class Submap:
     """A submap: its field, its core centre (3,) (CPU, float64) and the half edge of its core.
     :meth:`spill` moves the field to a file; :attr:`field` reads it back on first use."""
@@ -38,7 +32,6 @@ class Submap:
         self.path: pathlib.Path | None = None      #: the spill file, once written
         self._box: tuple | None = None             #: the box (lo, hi) while spilled
         self._rebuild = (field.cfg, field.backend)
-        self._as_read: dict | None = None          #: what the file holds, while the field is read back
         self.reads, self.read_s = 0, 0.0            #: times the field was read back, seconds it took
 
     def core_contains(self, p: torch.Tensor, slack: float = 0.0) -> bool:
@@ -55,8 +48,7 @@ class Submap:
             t0 = time.perf_counter()
             with torch.random.fork_rng(devices=[]):          # building the field draws; the run's RNG stays
                 saved = self._read()
-                self._field = TriplaneField.from_state(saved["cells"], saved["state"], *self._rebuild)   # copies
-                self._as_read = saved
+                self._field = TriplaneField.from_state(saved["cells"], saved["state"], *self._rebuild)
             self.reads, self.read_s = self.reads + 1, self.read_s + time.perf_counter() - t0
         return self._field
 
@@ -75,29 +67,19 @@ class Submap:
             return self._read()
         return {"cells": self._field.cells, "state": {k: v.detach().cpu() for k, v in self._field.state_dict().items()}}
 
-    def spill(self, path: pathlib.Path) -> bool:
-        """Write the field to ``path`` (atomically) and drop it from memory. Returns whether it wrote:
-        not if the field is not in memory, nor if it was read back from ``path`` and is unchanged
-        since (compared exactly, so no way of changing it can be missed)."""
+    def spill(self, path: pathlib.Path) -> None:
+        """Write the field to ``path`` (atomically) and drop it from memory; a no-op if it is not in memory."""
         if self._field is None:
-            return False
-        state = self.saved_state()
-        written = not (path == self.path and self._as_read is not None and _same_saved(state, self._as_read))
-        if written:
-            tmp = path.with_suffix(".tmp")
-            try:
-                torch.save(state, tmp)
-                tmp.replace(path)
-            except OSError as e:
-                raise OSError(f"submaps.spill: cannot write {path} ({e}); set submaps.spill_dir to a "
-                              f"writable folder with room, or submaps.spill=false") from None
+            return
+        tmp = path.with_suffix(".tmp")
+        try:
+            torch.save(self.saved_state(), tmp)
+            tmp.replace(path)
+        except OSError as e:
+            raise OSError(f"submaps.spill: cannot write {path} ({e}); set submaps.spill_dir to a "
+                          f"writable folder with room, or submaps.spill=false") from None
         self._box = (self.lo, self.hi)
-        self._field, self._as_read, self.path = None, None, path
-        return written
-
-    def will_change(self) -> None:
-        """Drop the copy kept to skip an unchanged write: the field is about to be trained."""
-        self._as_read = None
+        self._field, self.path = None, path
 
     def _read(self) -> dict:
         try:
@@ -283,8 +265,7 @@ class SubmapManager:
         self.active = -1
         self.resident: set[int] = set()      #: frozen submaps kept on the device for tracking
         self.spill_dir: pathlib.Path | None = None   #: with ``spill``: this run's folder of spill files
-        self.spilled, self.spill_s = 0, 0.0  #: spill files written, seconds put_away took
-        self.unchanged = 0                   #: submaps put away unchanged since read back (no write)
+        self.spilled, self.spill_s = 0, 0.0  #: spill files written, seconds it took
 
     def __len__(self) -> int:
         return len(self.submaps)
@@ -318,7 +299,6 @@ class SubmapManager:
             self.put_away(self.active)                         # frozen: off the device
         self.active = i
         self.submaps[i].field.to(self.device)
-        self.submaps[i].will_change()                          # mapping trains it from now on
 
     def update(self, position: torch.Tensor) -> str | None:
         """Apply the switching rule for camera ``position``. Returns None (no change),
@@ -410,9 +390,8 @@ class SubmapManager:
             s.field.to("cpu")
         elif s.in_memory:
             t0 = time.perf_counter()
-            written = s.spill(self._spill_folder() / f"submap-{i:04d}.pt")
-            self.spilled, self.unchanged = self.spilled + written, self.unchanged + (not written)
-            self.spill_s += time.perf_counter() - t0
+            s.spill(self._spill_folder() / f"submap-{i:04d}.pt")
+            self.spilled, self.spill_s = self.spilled + 1, self.spill_s + time.perf_counter() - t0
 
     def _spill_folder(self) -> pathlib.Path:
         """This run's own folder under ``spill_dir`` (default: the system's temporary folder),

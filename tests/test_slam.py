@@ -562,7 +562,6 @@ def test_spilling_frozen_submaps_changes_where_they_live_not_the_run(scene, tmp_
         runs[spill] = slam, slam.run(scene, max_frames=7)
     (a, ra), (b, rb) = runs[False], runs[True]
     assert len(b.submaps) >= 2 and b.submaps.spilled >= len(b.submaps) - 1
-    assert b.submaps.unchanged >= 1           # some read back only to be looked at: not written again
     assert all(s.in_memory == (i == b.submaps.active) for i, s in enumerate(b.submaps.submaps))
     assert np.array_equal(ra.poses, rb.poses) and a.events == b.events
     assert torch.equal(a.keyframes.poses, b.keyframes.poses)

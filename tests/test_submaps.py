@@ -441,21 +441,6 @@ def test_a_spilled_submap_keeps_what_changed_while_it_was_read_back(tmp_path):
     assert _same_state(m.submaps[0].saved_state()["state"], changed)
 
 
-def test_a_submap_read_back_and_put_away_unchanged_is_not_written_again(tmp_path):
-    m = _manager(spill=True, spill_dir=str(tmp_path))
-    m.allocate(torch.zeros(3))
-    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
-    s0 = m.submaps[0]
-    written, stamp = _state(s0.field), s0.path.stat().st_mtime_ns     # read back, e.g. for the fusion
-    m.release()
-    assert (m.spilled, m.unchanged) == (1, 1) and s0.path.stat().st_mtime_ns == stamp
-    assert _same_state(_state(s0.field), written)                    # the file still holds it
-    s0.field.features.data[0, 0] += 1.0                              # .data: no version counter sees it
-    m.release()
-    assert (m.spilled, m.unchanged) == (2, 1)
-    assert s0.saved_state()["state"]["features"][0, 0] == written["features"][0, 0] + 1.0
-
-
 def test_without_spill_frozen_submaps_stay_in_memory():
     m = _manager(spill=False)
     m.allocate(torch.zeros(3))

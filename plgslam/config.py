@@ -157,8 +157,7 @@ class SubmapConfig:
     loop_seen: float = 0.5                #: close a loop only where the re-activated submap has seen at least this
                                           #: share of the frame's surface points (a view it knows)
     spill: bool = True                    #: a frozen submap not in use lives in a file, not in host memory, and is
-                                          #: read back when used (written again only if it changed); the run is
-                                          #: bit-identical. Eight-room tour, 1500
+                                          #: read back when used; the run is bit-identical. Eight-room tour, 1500
                                           #: frames, H100, default settings: RSS peak at 25 / 50 / 100 % 2265 /
                                           #: 2301 / 2415 MiB; without, on H200 (few iterations) +39 % from 25 to
                                           #: 100 %. The files took 5.1 % of the frame time on the H100 (600 frames:

@@ -204,6 +204,8 @@ def table(results: dict) -> str:
         extra.append((f"GPU peak {int(f * 100)}% [MiB]", lambda m, f=f: _memory_cell(m, f, "gpu_peak_mb")))
     for f in FRACTIONS:
         extra.append((f"RSS peak {int(f * 100)}% [MiB]", lambda m, f=f: _memory_cell(m, f, "rss_peak_mb")))
+    for f in FRACTIONS:                                          # what the run keeps on the GPU between frames
+        extra.append((f"GPU held {int(f * 100)}% [MiB]", lambda m, f=f: _memory_cell(m, f, "gpu_mb")))
     return paper_table(results, extra)
 
 

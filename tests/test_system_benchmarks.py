@@ -64,12 +64,12 @@ def test_targets_and_tables():
                                     " ATE RMSE [cm] "]
     assert "| full | 1.50 | 2.00 | 93.00 | 0.80 | 0.90 |" in t[2] and "boom" in t[3]
     row = {**good, "seconds_per_frame": {"track": 0.1, "map": 0.2},
-           "memory": [{"fraction": 0.25, "gpu_peak_mb": 100.0, "rss_peak_mb": 900.0},
-                      {"fraction": 0.5, "gpu_peak_mb": 120.0, "rss_peak_mb": 950.0},
-                      {"fraction": 1.0, "gpu_peak_mb": 150.0, "rss_peak_mb": 990.0},
+           "memory": [{"fraction": 0.25, "gpu_peak_mb": 100.0, "rss_peak_mb": 900.0, "gpu_mb": 40.0},
+                      {"fraction": 0.5, "gpu_peak_mb": 120.0, "rss_peak_mb": 950.0, "gpu_mb": 41.0},
+                      {"fraction": 1.0, "gpu_peak_mb": 150.0, "rss_peak_mb": 990.0, "gpu_mb": 42.0},
                       {"fraction": "mesh", "gpu_peak_mb": 999.0, "rss_peak_mb": 999.0}]}
     line = table({"full": row, "no_submaps": {"incomplete": True, "frames_done": 400, "frames_total": 1500}})
-    assert "| 0.300 | 100 | 120 | 150 | 900 | 950 | 990 |" in line and "incomplete: 400 of 1500" in line
+    assert "| 0.300 | 100 | 120 | 150 | 900 | 950 | 990 | 40 | 41 | 42 |" in line and "incomplete: 400 of 1500" in line
 
 
 def test_long_sequence_defaults_are_issue_8s():

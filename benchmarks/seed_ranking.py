@@ -45,7 +45,7 @@ def gather(records: list[dict], pool_gpus: bool = False) -> dict:
         where = (card or m.get("device", "?"), rec.get("frames"), rec.get("size"), rec.get("layout"))
         for name, row in rec.get("results", {}).items():
             side = "full" if name in FULL else "one" if name == ONE else None
-            if side is None or row.get("incomplete") or "error" in row or _value(row, ("ate", "rmse_cm")) is None:
+            if side is None or row.get("incomplete") or "error" in row or _value(row, MEASURES["ate_rmse_cm"][0]) is None:
                 continue
             groups.setdefault(where, {}).setdefault(_seed(rec, row), {})[side] = row
     return groups

@@ -14,7 +14,7 @@
 #             (default all four) side by side, stops cleanly
 #             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
 #             frame takes minutes); SET="K=V ..": overrides for every row (e.g. backend=torch after remote.sh light);
-#             each call also brings back the rows' trajectories so far (as `tracked` does)
+#             each call also brings back the rows' trajectories so far (as `tracked` does); SCENE=N: the scene's seed
 #   pack      everything under $OUT into one $OUT/all.tgz (a reply brings back only a handful of files)
 #   tracked   the trajectories the long rows have tracked so far (benchmarks/tracked.py; same FRAMES, LAYOUT), small
 #             enough to bring back where the checkpoints are not
@@ -23,7 +23,8 @@ source "$(dirname "$0")/env.sh"
 OUT=${OUT:-/tmp/out}${TAG:+/$TAG}; mkdir -p "$OUT"   # TAG=name: a run of its own beside others (e.g. one per seed)
 R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}${TAG:+-$TAG}   # the long rows: outside the repo, kept while warm
 tracked() {   # the long rows' trajectories so far, under $OUT/tracked
-  python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" --out "$OUT/tracked"
+  python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" --seed "${SCENE:-0}" \
+    --out "$OUT/tracked"
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 case "${1:-}" in
@@ -54,7 +55,7 @@ case "${1:-}" in
   sweep)   python -m benchmarks.budget_sweep --device cuda --teddy /root/stage/slam/tum_fr3_teddy --jobs "${JOBS:-4}" \
              --out "$OUT/budget-sweep.json" "${@:2}" > "$OUT/sweep.log" 2>&1; tail -12 "$OUT/sweep.log" ;;
   long)    timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames "${FRAMES:-1500}" --size 160x120 --parallel \
-             --layout "${LAYOUT:-four_rooms}" \
+             --layout "${LAYOUT:-four_rooms}" --seed "${SCENE:-0}" \
              --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} ${SET:+--set $SET} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"
            for d in $R/*/; do for f in row state; do cp "$d$f.json" "$OUT/rows/$(basename "$d")-$f.json" 2>/dev/null; done; done

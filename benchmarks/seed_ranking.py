@@ -1,10 +1,11 @@
-"""Issue #8's ranking over SLAM seeds: the full system against one map, from finished long_sequence results.
+"""Issue #8's ranking over seeds: the full system against one map, from finished long_sequence results.
 
 A single 1500-frame run of either system scatters by more than the two differ (benchmarks/README.md,
-sessions 28-34), so one seed ranks nothing. This gathers the finished rows of every given results
+sessions 28-36), so one run ranks nothing. This gathers the finished rows of every given results
 JSON, pairs the full system (rows ``full`` or ``spill``: the same defaults) with one map
-(``no_submaps``) by machine, frames, size, layout and SLAM seed, and reports per seed and over the
-seeds (mean, and how many seeds each wins) the ATE RMSE and the completion ratio.
+(``no_submaps``) by machine, frames, size and layout, and within those by the scene's seed and the
+SLAM seed, and reports per pair and over the pairs (means, how many pairs each wins, and the mean
+paired difference full - one map with its standard error) the ATE RMSE and the completion ratio.
 
     python -m benchmarks.seed_ranking benchmarks/results/long-sequence-cpu-eight-rooms-1500-80x60-seed*-*.json \\
         --out benchmarks/results/seed-ranking-eight-rooms-1500.json     # --pool-gpus: every card as one GPU
@@ -21,12 +22,13 @@ FULL, ONE = ("full", "spill"), "no_submaps"
 MEASURES = {"ate_rmse_cm": (("ate", "rmse_cm"), min), "comp_ratio_pct": (("mesh", "completion_ratio_pct"), max)}
 
 
-def _seed(record: dict, row: dict) -> int:
-    """The row's SLAM seed: the record's, else its ``seed=N`` override, else the default 0."""
+def _seeds(record: dict, row: dict) -> tuple[int, int]:
+    """The row's (scene seed, SLAM seed). The SLAM seed is the record's, else the row's ``seed=N``
+    override, else the default 0; the scene's is the record's ``seed`` (default 0)."""
     if record.get("slam_seed") is not None:
-        return int(record["slam_seed"])
+        return int(record.get("seed") or 0), int(record["slam_seed"])
     found = [o.split("=", 1)[1] for o in row.get("overrides", []) if o.startswith("seed=")]
-    return int(found[-1]) if found else 0
+    return int(record.get("seed") or 0), int(found[-1]) if found else 0
 
 
 def _value(row: dict, path: tuple) -> float | None:
@@ -36,8 +38,9 @@ def _value(row: dict, path: tuple) -> float | None:
 
 
 def gather(records: list[dict], pool_gpus: bool = False) -> dict:
-    """(machine, frames, size, layout) -> seed -> {"full": row, "one": row}, finished rows only. The
-    machine is the card's name, or with ``pool_gpus`` "cuda" for every card (a seed then keeps its last pair)."""
+    """(machine, frames, size, layout) -> (scene seed, SLAM seed) -> {"full": row, "one": row}, finished rows
+    only. The machine is the card's name, or with ``pool_gpus`` "cuda" for every card (a pair of seeds then
+    keeps its last rows)."""
     groups: dict = {}
     for rec in records:
         m = rec.get("machine", {})
@@ -47,37 +50,52 @@ def gather(records: list[dict], pool_gpus: bool = False) -> dict:
             side = "full" if name in FULL else "one" if name == ONE else None
             if side is None or row.get("incomplete") or "error" in row or _value(row, MEASURES["ate_rmse_cm"][0]) is None:
                 continue
-            groups.setdefault(where, {}).setdefault(_seed(rec, row), {})[side] = row
+            groups.setdefault(where, {}).setdefault(_seeds(rec, row), {})[side] = row
     return groups
 
 
 def rank(pairs: dict) -> dict:
-    """Per seed (both systems finished) each measure for both and its winner; over the seeds the mean and the wins."""
-    seeds = sorted(s for s, p in pairs.items() if {"full", "one"} <= p.keys())
-    per_seed, summary = {}, {}
-    for key, (path, better) in MEASURES.items():
-        vals = {s: (_value(pairs[s]["full"], path), _value(pairs[s]["one"], path)) for s in seeds}
-        vals = {s: v for s, v in vals.items() if None not in v}
-        for s, (f, o) in vals.items():
-            per_seed.setdefault(s, {})[key] = {"full": f, "one_map": o,
-                                               "winner": "tie" if f == o else "full" if better(f, o) == f else "one_map"}
+    """Per pair of seeds (both systems finished) each measure for both and its winner; over the pairs the
+    means, the wins, and the mean of the paired differences full - one map with its standard error."""
+    keys = sorted(k for k, p in pairs.items() if {"full", "one"} <= p.keys())
+    per_run = {k: {"scene": k[0], "slam_seed": k[1]} for k in keys}
+    summary = {}
+    for name, (path, better) in MEASURES.items():
+        vals = {k: (_value(pairs[k]["full"], path), _value(pairs[k]["one"], path)) for k in keys}
+        vals = {k: v for k, v in vals.items() if None not in v}
+        for k, (f, o) in vals.items():
+            per_run[k][name] = {"full": f, "one_map": o,
+                                "winner": "tie" if f == o else "full" if better(f, o) == f else "one_map"}
         if vals:
             full, one = [v[0] for v in vals.values()], [v[1] for v in vals.values()]
-            summary[key] = {"seeds": len(vals), "full_mean": statistics.fmean(full), "one_map_mean": statistics.fmean(one),
-                            "full_wins": sum(per_seed[s][key]["winner"] == "full" for s in vals),
-                            "one_map_wins": sum(per_seed[s][key]["winner"] == "one_map" for s in vals)}
-    return {"per_seed": per_seed, "summary": summary}
+            diff = [f - o for f, o in vals.values()]
+            summary[name] = {"pairs": len(vals), "full_mean": statistics.fmean(full),
+                             "one_map_mean": statistics.fmean(one), "mean_difference": statistics.fmean(diff),
+                             "difference_stderr": statistics.stdev(diff) / len(diff) ** 0.5 if len(diff) > 1 else None,
+                             "full_wins": sum(per_run[k][name]["winner"] == "full" for k in vals),
+                             "one_map_wins": sum(per_run[k][name]["winner"] == "one_map" for k in vals)}
+    both = [r for r in per_run.values() if all(m in r for m in MEASURES)]
+    for side in ("full", "one_map"):
+        summary[f"{side}_wins_both"] = sum(all(r[m]["winner"] == side for m in MEASURES) for r in both)
+    return {"per_run": [r for r in per_run.values() if len(r) > 2], "summary": summary}
 
 
 def table(where: tuple, ranked: dict) -> str:
     lines = [f"## {where[0]}, {where[1]} frames, {where[2]}, {where[3]}", "",
-             "| SLAM seed | ATE RMSE full / one map [cm] | comp. ratio full / one map [%] |", "| --- | --- | --- |"]
+             "| scene seed | SLAM seed | ATE RMSE full / one map [cm] | comp. ratio full / one map [%] |",
+             "| --- | --- | --- | --- |"]
     cell = lambda r, k, fmt: "-" if k not in r else f"{r[k]['full']:{fmt}} / {r[k]['one_map']:{fmt}} ({r[k]['winner']})"
-    for s, r in sorted(ranked["per_seed"].items()):
-        lines.append(f"| {s} | {cell(r, 'ate_rmse_cm', '.2f')} | {cell(r, 'comp_ratio_pct', '.2f')} |")
-    for k, v in ranked["summary"].items():
-        lines.append(f"\n{k}: mean {v['full_mean']:.3f} (full) against {v['one_map_mean']:.3f} (one map) over "
-                     f"{v['seeds']} seeds; full wins {v['full_wins']}, one map {v['one_map_wins']}")
+    for r in ranked["per_run"]:
+        lines.append(f"| {r['scene']} | {r['slam_seed']} | {cell(r, 'ate_rmse_cm', '.2f')} | {cell(r, 'comp_ratio_pct', '.2f')} |")
+    summary = ranked["summary"]
+    for k in MEASURES:
+        if k in summary:
+            v = summary[k]
+            se = "" if v["difference_stderr"] is None else f" +- {v['difference_stderr']:.3f}"
+            lines.append(f"\n{k}: mean {v['full_mean']:.3f} (full) against {v['one_map_mean']:.3f} (one map) over "
+                         f"{v['pairs']} pairs; full - one map {v['mean_difference']:+.3f}{se} (standard error); "
+                         f"full wins {v['full_wins']}, one map {v['one_map_wins']}")
+    lines.append(f"\nboth measures: full wins {summary['full_wins_both']}, one map {summary['one_map_wins_both']}")
     return "\n".join(lines)
 
 
@@ -96,11 +114,11 @@ def main(argv=None) -> int:
     out = []
     for where, pairs in sorted(gather(records, a.pool_gpus).items(), key=str):
         ranked = rank(pairs)
-        if ranked["per_seed"]:
+        if ranked["per_run"]:
             print(table(where, ranked) + "\n")
             out.append({"machine": where[0], "frames": where[1], "size": where[2], "layout": where[3], **ranked})
     if not out:
-        print("no seed has a finished full-system row and a finished one-map row", file=sys.stderr)
+        print("no pair of seeds has a finished full-system row and a finished one-map row", file=sys.stderr)
         return 1
     if a.out:
         a.out.write_text(json.dumps({"sources": [str(p) for p in a.results], "groups": out}, indent=1) + "\n")

@@ -3,6 +3,7 @@ memory segments, peak meters, targets and the paper's table. The runs themselves
 hand (they take minutes)."""
 import pathlib
 import subprocess
+import statistics
 import sys
 
 import pytest
@@ -388,7 +389,7 @@ def test_submap_drift_gives_each_stretch_its_local_drift():
     assert out[1]["rmse_whole_alignment_cm"] > out[0]["rmse_whole_alignment_cm"] > 0
 
 
-def test_seed_ranking_pairs_the_systems_by_machine_and_seed_and_counts_the_wins(tmp_path):
+def test_seed_ranking_pairs_the_systems_by_machine_and_seeds_and_counts_the_wins(tmp_path):
     from benchmarks.seed_ranking import gather, main, rank
     row = lambda ate, ratio, *over: {"ate": {"rmse_cm": ate}, "mesh": {"completion_ratio_pct": ratio},
                                      "overrides": list(over)}
@@ -399,20 +400,30 @@ def test_seed_ranking_pairs_the_systems_by_machine_and_seed_and_counts_the_wins(
         {**cpu, "results": {"spill": row(1.0, 51.0, "seed=1"), "no_submaps": row(1.4, 50.8, "seed=1"),
                             "no_global_ba": row(0.1, 99.0, "seed=1")}},          # an ablation row: not ranked
         {**cpu, "slam_seed": 2, "results": {"full": {**row(0.5, 60.0), "incomplete": True}, "no_submaps": row(1.1, 51.0)}},
+        {**cpu, "seed": 3, "slam_seed": 0, "results": {"full": row(0.8, 52.0), "no_submaps": row(1.5, 49.0)}},  # scene 3
         {**cpu, "machine": {"card": "H100"}, "slam_seed": 0, "results": {"full": row(2.0, 50.2), "no_submaps": row(0.9, 50.6)}},
     ]
     groups = gather(records)
     assert set(groups) == {("cpu", 1500, "80x60", "eight_rooms"), ("H100", 1500, "80x60", "eight_rooms")}
     ranked = rank(groups[("cpu", 1500, "80x60", "eight_rooms")])
-    assert sorted(ranked["per_seed"]) == [0, 1]                   # seed 2's full row is unfinished
-    assert ranked["per_seed"][0]["ate_rmse_cm"]["winner"] == "one_map"
-    assert ranked["per_seed"][1]["comp_ratio_pct"]["winner"] == "full"
-    ate = ranked["summary"]["ate_rmse_cm"]
-    assert (ate["full_wins"], ate["one_map_wins"]) == (1, 1)
-    assert ate["full_mean"] == pytest.approx(1.15) and ate["one_map_mean"] == pytest.approx(1.25)
+    runs = {(r["scene"], r["slam_seed"]): r for r in ranked["per_run"]}
+    assert sorted(runs) == [(0, 0), (0, 1), (3, 0)]                 # seed 2's full row is unfinished
+    assert runs[(0, 0)]["ate_rmse_cm"]["winner"] == "one_map"
+    assert runs[(0, 1)]["comp_ratio_pct"]["winner"] == "full"
+    assert runs[(3, 0)]["ate_rmse_cm"]["full"] == 0.8              # scene 3 is paired apart from scene 0
+    ate, ratio = ranked["summary"]["ate_rmse_cm"], ranked["summary"]["comp_ratio_pct"]
+    assert (ate["full_wins"], ate["one_map_wins"]) == (2, 1)
+    assert ate["full_mean"] == pytest.approx(3.1 / 3) and ate["one_map_mean"] == pytest.approx(4.0 / 3)
+    diffs = [0.2, -0.4, -0.7]                                        # full - one map per pair
+    assert ate["mean_difference"] == pytest.approx(-0.3)
+    assert ate["difference_stderr"] == pytest.approx(statistics.stdev(diffs) / 3 ** 0.5)
+    assert ratio["mean_difference"] == pytest.approx((-0.3 + 0.2 + 3.0) / 3)
+    assert (ranked["summary"]["full_wins_both"], ranked["summary"]["one_map_wins_both"]) == (2, 1)
+    assert rank(groups[("H100", 1500, "80x60", "eight_rooms")])["summary"]["ate_rmse_cm"]["difference_stderr"] is None
     h200 = {**cpu, "machine": {"card": "H200"}, "slam_seed": 1, "results": {"full": row(1.0, 50.5), "no_submaps": row(1.1, 50.4)}}
     pooled = gather([*records, h200], pool_gpus=True)
-    assert sorted(rank(pooled[("cuda", 1500, "80x60", "eight_rooms")])["per_seed"]) == [0, 1]   # H100 and H200 seeds
+    pooled_runs = rank(pooled[("cuda", 1500, "80x60", "eight_rooms")])["per_run"]
+    assert [(r["scene"], r["slam_seed"]) for r in pooled_runs] == [(0, 0), (0, 1)]   # H100 and H200 seeds
     bad = tmp_path / "bad.json"
     bad.write_text("{")
     with pytest.raises(SystemExit):

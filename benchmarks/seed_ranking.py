@@ -8,6 +8,7 @@ SLAM seed, and reports per pair and over the pairs (means, how many pairs each w
 paired difference full - one map with its standard error) the ATE RMSE and the completion ratio.
 
     python -m benchmarks.seed_ranking benchmarks/results/long-sequence-cpu-eight-rooms-1500-80x60-seed*-*.json \\
+        benchmarks/results/long-sequence-h200-eight-rooms-1500-scene*-full-and-one-map.json \\
         --out benchmarks/results/seed-ranking-eight-rooms-1500.json     # --pool-gpus: every card as one GPU
 """
 from __future__ import annotations
@@ -23,12 +24,13 @@ MEASURES = {"ate_rmse_cm": (("ate", "rmse_cm"), min), "comp_ratio_pct": (("mesh"
 
 
 def _seeds(record: dict, row: dict) -> tuple[int, int]:
-    """The row's (scene seed, SLAM seed). The SLAM seed is the record's, else the row's ``seed=N``
-    override, else the default 0; the scene's is the record's ``seed`` (default 0)."""
+    """The row's (scene seed, SLAM seed). The scene's is the record's ``seed`` (default 0); the SLAM seed
+    is the record's, else the row's ``seed=N`` override, else the default 0."""
+    scene = int(record.get("seed") or 0)
     if record.get("slam_seed") is not None:
-        return int(record.get("seed") or 0), int(record["slam_seed"])
+        return scene, int(record["slam_seed"])
     found = [o.split("=", 1)[1] for o in row.get("overrides", []) if o.startswith("seed=")]
-    return int(record.get("seed") or 0), int(found[-1]) if found else 0
+    return scene, int(found[-1]) if found else 0
 
 
 def _value(row: dict, path: tuple) -> float | None:
@@ -77,7 +79,7 @@ def rank(pairs: dict) -> dict:
     both = [r for r in per_run.values() if all(m in r for m in MEASURES)]
     for side in ("full", "one_map"):
         summary[f"{side}_wins_both"] = sum(all(r[m]["winner"] == side for m in MEASURES) for r in both)
-    return {"per_run": [r for r in per_run.values() if len(r) > 2], "summary": summary}
+    return {"per_run": [r for r in per_run.values() if any(m in r for m in MEASURES)], "summary": summary}
 
 
 def table(where: tuple, ranked: dict) -> str:

@@ -93,9 +93,9 @@ def table(where: tuple, ranked: dict) -> str:
     for k in MEASURES:
         if k in summary:
             v = summary[k]
-            se = "" if v["difference_stderr"] is None else f" +- {v['difference_stderr']:.3f}"
+            se = "" if v["difference_stderr"] is None else f" +- {v['difference_stderr']:.3f} (standard error)"
             lines.append(f"\n{k}: mean {v['full_mean']:.3f} (full) against {v['one_map_mean']:.3f} (one map) over "
-                         f"{v['pairs']} pairs; full - one map {v['mean_difference']:+.3f}{se} (standard error); "
+                         f"{v['pairs']} pairs; full - one map {v['mean_difference']:+.3f}{se}; "
                          f"full wins {v['full_wins']}, one map {v['one_map_wins']}")
     lines.append(f"\nboth measures: full wins {summary['full_wins_both']}, one map {summary['one_map_wins_both']}")
     return "\n".join(lines)

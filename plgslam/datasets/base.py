@@ -14,6 +14,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 __all__ = ["DatasetError", "Intrinsics", "Frame", "RGBDDataset", "FileRGBDDataset",
            "read_rgb", "read_depth", "quat_to_rot", "rot_to_quat", "slerp"]
@@ -157,53 +158,30 @@ def sanitize_depth(depth: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- rotations
 def quat_to_rot(q) -> np.ndarray:
-    """Unit quaternions (..., 4) as (qx, qy, qz, qw) -> rotation matrices (..., 3, 3)."""
+    """Quaternions (..., 4) as (qx, qy, qz, qw), normalised -> rotation matrices (..., 3, 3)."""
     q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                  2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                  2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)
-    return R.reshape(q.shape[:-1] + (3, 3))
+    return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
 
 
 def rot_to_quat(R) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) (qx, qy, qz, qw), qw >= 0."""
+    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) (qx, qy, qz, qw), qw >= 0
+    (a slightly non-orthogonal matrix gives its nearest rotation's quaternion)."""
     R = np.asarray(R, dtype=np.float64)
-    m = R.reshape(-1, 3, 3)
-    # 4x4 symmetric matrix whose top eigenvector is the quaternion (Bar-Itzhack), robust to noise.
-    K = np.empty((len(m), 4, 4))
-    a = m
-    K[:, 0, 0] = a[:, 0, 0] - a[:, 1, 1] - a[:, 2, 2]
-    K[:, 1, 1] = a[:, 1, 1] - a[:, 0, 0] - a[:, 2, 2]
-    K[:, 2, 2] = a[:, 2, 2] - a[:, 0, 0] - a[:, 1, 1]
-    K[:, 3, 3] = a[:, 0, 0] + a[:, 1, 1] + a[:, 2, 2]
-    K[:, 0, 1] = K[:, 1, 0] = a[:, 1, 0] + a[:, 0, 1]
-    K[:, 0, 2] = K[:, 2, 0] = a[:, 2, 0] + a[:, 0, 2]
-    K[:, 1, 2] = K[:, 2, 1] = a[:, 2, 1] + a[:, 1, 2]
-    K[:, 0, 3] = K[:, 3, 0] = a[:, 2, 1] - a[:, 1, 2]
-    K[:, 1, 3] = K[:, 3, 1] = a[:, 0, 2] - a[:, 2, 0]
-    K[:, 2, 3] = K[:, 3, 2] = a[:, 1, 0] - a[:, 0, 1]
-    _, vecs = np.linalg.eigh(K / 3.0)
-    q = vecs[:, :, -1]
+    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
     q = q * np.where(q[:, 3:] < 0, -1.0, 1.0)
     return q.reshape(R.shape[:-2] + (4,))
 
 
 def slerp(q0, q1, w) -> np.ndarray:
-    """Spherical interpolation of quaternions (..., 4) with weights w (...,) in [0, 1]."""
+    """Spherical interpolation between quaternions q0 and q1 (..., 4), pairwise, with weights
+    w (...,) in [0, 1] (the shorter arc)."""
     q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-    w = np.asarray(w, float)[..., None]
-    dot = np.sum(q0 * q1, -1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.clip(np.abs(dot), -1.0, 1.0)
-    theta = np.arccos(dot)
-    s = np.sin(theta)
-    small = s < 1e-8
-    a = np.where(small, 1 - w, np.sin((1 - w) * theta) / np.where(small, 1, s))
-    b = np.where(small, w, np.sin(w * theta) / np.where(small, 1, s))
-    q = a * q0 + b * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    shape = np.broadcast_shapes(q0.shape[:-1], q1.shape[:-1], np.shape(w))
+    a = Rotation.from_quat(np.broadcast_to(q0, shape + (4,)).reshape(-1, 4))
+    b = Rotation.from_quat(np.broadcast_to(q1, shape + (4,)).reshape(-1, 4))
+    w = np.broadcast_to(np.asarray(w, float), shape).reshape(-1)
+    q = (a * Rotation.from_rotvec((a.inv() * b).as_rotvec() * w[:, None])).as_quat()   # a (a^-1 b)^w
+    return q.reshape(shape + (4,))
 
 
 def pose_from_tq(t, q) -> np.ndarray:

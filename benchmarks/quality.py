@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for every case")
     p.add_argument("--out", default="benchmarks/results/quality.json")
     p.add_argument("--save-state", metavar="DIR", help="write each case's SLAM state after the last frame, before "
-                   "the final global BA, to DIR/<case>.pt (for benchmarks.final_rounds)")
+                   "the final global BA, to DIR/<case>.pt")
     return p
 
 

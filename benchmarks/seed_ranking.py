@@ -1,7 +1,7 @@
 """Issue #8's ranking over seeds: the full system against one map, from finished long_sequence results.
 
-A single 1500-frame run of either system scatters by more than the two differ (benchmarks/README.md,
-sessions 28-36), so one run ranks nothing. This gathers the finished rows of every given results
+A single 1500-frame run of either system scatters by more than the two differ,
+so one run ranks nothing. This gathers the finished rows of every given results
 JSON, pairs the full system (rows ``full`` or ``spill``: the same defaults) with one map
 (``no_submaps``) by machine, frames, size and layout, and within those by the scene's seed and the
 SLAM seed, and reports per pair and over the pairs (means, how many pairs each wins, and the mean

@@ -12,8 +12,6 @@ from plgslam.field import TriplaneField
 from plgslam.slam import SLAM, frozen_copy
 from plgslam.submaps import StreamedBlend, Submap
 
-from benchmarks.mesh_memory import mesh_at_once
-
 from _common import DEVICES, FAST_SLAM
 
 W, H = 40, 30
@@ -22,6 +20,18 @@ FAST = FAST_SLAM                          #: the small, fast configuration of _c
 
 def _cfg(*extra):
     return load_config(None, FAST + list(extra))
+
+
+def mesh_at_once(slam):
+    """Reference for SLAM.mesh: every submap fused at once (not one at a time)."""
+    from plgslam.mesh import extract_mesh
+    with torch.no_grad():
+        f = slam.submaps.fused()
+        lo = torch.stack([m.lo for m in f.fields]).min(0).values
+        hi = torch.stack([m.hi for m in f.fields]).max(0).values
+        tr = slam.cfg.field.truncation
+        return extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, slam.cfg.mesh.voxel,
+                            lambda p: slam._visible(f, p, tr))
 
 
 @pytest.fixture(scope="module")

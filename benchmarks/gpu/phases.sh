@@ -4,28 +4,20 @@
 #   slam      bench_slam at the paper's schedule, 640x480 demo and teddy, with a profile
 #   kernels   the kernel microbenchmarks, full (torch-compile rows) and direct
 #   graphs    the tracker's CUDA-graph tests
-#   lanes     the Warp tri-plane kernel's threads-per-point sweep (benchmarks/warp_lanes.py)
 #   bench N.. bench_slam (paper schedule) runs by name, NAME@SEED for another seed: demo640-graph,
 #             demo640-torch (torch backend), demo640-eager (no CUDA graph), teddy-graph,
 #             teddy-eager, teddy-torch, teddy-queue2 (graph, mapping_queue=2); teddy is staged
 #             in /root/stage/slam by `remote.sh stage p3 slam`
-#   sweep ARGS  benchmarks.budget_sweep on teddy (staged as for bench), JOBS runs side by side (default 4)
 #   long [S [T [ROW..]]]  the 1500-frame tour (FRAMES=N: its first N frames; LAYOUT=eight_rooms: the 2 x 4 rooms), the rows
 #             (default all four) side by side, stops cleanly
 #             after S s (default 480), killed after T s (default 570); resumable: repeat while warm (the evaluation after the last
 #             frame takes minutes); SET="K=V ..": overrides for every row (e.g. backend=torch after remote.sh light);
-#             each call also brings back the rows' trajectories so far (as `tracked` does); SCENE=N: the scene's seed
+#             SCENE=N: the scene's seed
 #   pack      everything under $OUT into one $OUT/all.tgz (a reply brings back only a handful of files)
-#   tracked   the trajectories the long rows have tracked so far (benchmarks/tracked.py; same FRAMES, LAYOUT), small
-#             enough to bring back where the checkpoints are not
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 OUT=${OUT:-/tmp/out}${TAG:+/$TAG}; mkdir -p "$OUT"   # TAG=name: a run of its own beside others (e.g. one per seed)
 R=/root/runs/long_sequence${FRAMES:+-$FRAMES}${LAYOUT:+-$LAYOUT}${TAG:+-$TAG}   # the long rows: outside the repo, kept while warm
-tracked() {   # the long rows' trajectories so far, under $OUT/tracked
-  python -m benchmarks.tracked $R --frames "${FRAMES:-1500}" --size 160x120 --layout "${LAYOUT:-four_rooms}" --seed "${SCENE:-0}" \
-    --out "$OUT/tracked"
-}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 case "${1:-}" in
   tests)   python -m pytest -q -p no:cacheprovider tests/ "${@:2}" > "$OUT/tests.log" 2>&1; tail -30 "$OUT/tests.log" ;;
@@ -33,8 +25,6 @@ case "${1:-}" in
              --profile 3 --out "$OUT/slam-paper-demo640.json" > "$OUT/slam.log" 2>&1; head -8 "$OUT/slam.log" ;;
   kernels) python -m benchmarks --device cuda --out "$OUT/cuda.json" "${@:2}" > "$OUT/kernels.log" 2>&1
            tail -40 "$OUT/kernels.log" ;;
-  lanes)   python -m benchmarks.warp_lanes --out "$OUT/cuda-warp-lanes.json" "${@:2}" > "$OUT/lanes.log" 2>&1
-           tail -20 "$OUT/lanes.log" ;;
   graphs)  python -m pytest -q -p no:cacheprovider -rs tests/test_tracker.py > "$OUT/graphs-tests.log" 2>&1
            tail -4 "$OUT/graphs-tests.log" ;;
   bench)   for spec in "${@:2}"; do   # bench_slam at the paper's schedule; FRAMES frames (default 30)
@@ -52,16 +42,12 @@ case "${1:-}" in
              python -m benchmarks.bench_slam --schedule paper --frames "${FRAMES:-30}" --out "$OUT/slam-$name-s$seed.json" \
                "${args[@]}" "seed=$seed" > "$OUT/slam-$name-s$seed.log" 2>&1; tail -3 "$OUT/slam-$name-s$seed.log"
            done ;;
-  sweep)   python -m benchmarks.budget_sweep --device cuda --teddy /root/stage/slam/tum_fr3_teddy --jobs "${JOBS:-4}" \
-             --out "$OUT/budget-sweep.json" "${@:2}" > "$OUT/sweep.log" 2>&1; tail -12 "$OUT/sweep.log" ;;
   long)    timeout "${3:-570}" python -m benchmarks.long_sequence --device cuda --frames "${FRAMES:-1500}" --size 160x120 --parallel \
              --layout "${LAYOUT:-four_rooms}" --seed "${SCENE:-0}" \
              --resume --stop-after "${2:-480}" ${4:+--only "${@:4}"} ${SET:+--set $SET} --runs $R --out $R/results.json >> "$OUT/long.log" 2>&1
            cp $R/results.json "$OUT/"; mkdir -p "$OUT/rows"
            for d in $R/*/; do for f in row state; do cp "$d$f.json" "$OUT/rows/$(basename "$d")-$f.json" 2>/dev/null; done; done
-           tail -8 "$OUT/long.log"
-           tracked > "$OUT/tracked.log" 2>&1 ;;   # the trajectories come back with every call
-  tracked) tracked 2>&1 | tail -8 ;;
+           tail -8 "$OUT/long.log" ;;
   pack)    cd "$OUT" && tar czf /tmp/all.tgz . && find . -mindepth 1 -delete && mv /tmp/all.tgz . && ls -la ;;
-  *) echo "usage: session.sh tests|slam|kernels|lanes|graphs|bench NAME..|sweep ARGS|long [args]|tracked|pack" >&2; exit 2 ;;
+  *) echo "usage: phases.sh tests|slam|kernels|graphs|bench NAME..|long [args]|pack" >&2; exit 2 ;;
 esac

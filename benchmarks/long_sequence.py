@@ -44,24 +44,9 @@ from plgslam.config import load_config
 ROWS = ["full", "no_submaps", "no_global_ba", "no_joint_encoding"]
 #: the ablation's settings and variants of the full system tried against them
 VARIANTS = {**SETTINGS,
-            "track_fused": ["submaps.track_neighbours=1"],
-            "gba_fused": ["global_ba.fused=true"],
-            "track_fused_gba_fused": ["submaps.track_neighbours=1", "global_ba.fused=true"],
-            "shared_window": ["submaps.shared_window=true"],      # the default since session 18
-            "own_window": ["submaps.shared_window=false"],        # the default before
-            "track_fused_shared_window": ["submaps.track_neighbours=1", "submaps.shared_window=true"],
-            "fused_all": ["submaps.track_neighbours=1", "global_ba.fused=true", "submaps.shared_window=true"],
-            "long_submap_init": ["submaps.init_iters=200", "submaps.init_frames=8"],   # the defaults since session 16
-            "short_submap_init": ["submaps.init_iters=60", "submaps.init_frames=4"],   # the defaults before
-            "anchor": ["submaps.anchor=200"],                    # the active map held to the older ones in overlaps
-            "fused_mapping": ["submaps.fused_mapping=true"],      # mapping renders in the blend of overlapping submaps
-            "fused_everywhere": ["submaps.fused_mapping=true", "submaps.track_neighbours=1", "global_ba.fused=true"],
-            "inherit": ["submaps.inherit=true"],                # the default since session 23
+            "own_window": ["submaps.shared_window=false"],      # local BA on the active submap's keyframes only
+            "short_submap_init": ["submaps.init_iters=60", "submaps.init_frames=4"],
             "no_inherit": ["submaps.inherit=false"],            # a new submap starts from random features and decoders
-            "loop_closure": ["submaps.relocalise_iters=200"],  # re-activation re-tracks and closes the loop
-            "covisible": ["global_ba.covisible=true"],
-            "fused_covisible": ["submaps.track_neighbours=1", "global_ba.fused=true", "global_ba.covisible=true"],
-            "no_submaps_covisible": ["submaps.enabled=false", "global_ba.covisible=true"],
             "spill": ["submaps.spill=true"],                   # frozen submaps not in use live in files (default)
             "no_spill": ["submaps.spill=false"]}               # frozen submaps wait in host memory
 FRACTIONS = (0.25, 0.5, 1.0)

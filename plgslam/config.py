@@ -49,27 +49,23 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    iters: int = 10                       #: on real depth 40 without the SDF terms tracks better (README)
-    max_iters: int = 0                    #: > iters: while a block of iters still moves the pose, go on up to
-                                          #: this many (0: off; see benchmarks/README.md, budget sweep)
+    iters: int = 10                       #: optimisation iterations per frame
+    max_iters: int = 0                    #: > iters: go on in blocks of iters while the pose still moves, up to this (0: off)
     pixels: int = 1000
     warmup_frames: int = 0                #: the first N frames (a young map): warmup_iters iterations, no SDF terms
     warmup_iters: int = 40
     lr_rot: float = 2e-3
     lr_trans: float = 2e-3
-    lr_final: float = 1.0                 #: learning rates fall geometrically to this fraction at the last
-                                          #: iteration of a block (1: constant)
+    lr_final: float = 1.0                 #: learning rates fall geometrically to this fraction over a block (1: constant)
     border: int = 8                       #: pixels ignored at the image border
     robust_k: float = 10.0                #: drop pixels whose depth error > k * median
-    use_sdf_losses: bool = True           #: also the SDF centre/tail and free-space terms (on teddy they bias
-                                          #: the pose: 5.80 cm with them against 3.88 at 40 iterations without)
+    use_sdf_losses: bool = True           #: also the SDF centre/tail and free-space terms
     min_valid_fraction: float = 0.05      #: fewer valid depth pixels: tracking failure
     min_known_fraction: float = 0.05      #: fewer rays ending in mapped space: tracking failure
     max_step_trans: float = 0.15          #: a larger correction of the prediction (m) is a failure
     max_step_rot: float = 0.3             #: likewise for rotation (rad)
     const_velocity: bool = True
     cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
-                                          #: (off: threaded teddy runs with it vary, see tracker.py)
 
     def __post_init__(self):
         if self.iters < 1 or self.max_iters < 0:
@@ -94,12 +90,7 @@ class MappingConfig:
     optimize_poses: bool = True           #: local BA (poses with the map)
     bounds_margin: float = 1.0            #: metres added around observed points
     grow_slack: float = 0.5               #: a growing side of the box goes this much further (m)
-    final_iters: int = 0                  #: after the last frame, the active map trained this many more
-                                          #: iterations (``iters`` a window) on windows of its own keyframes,
-                                          #: poses fixed (in SLAM.finish, before the final global BA rounds;
-                                          #: skipped where those do not run). Eight-room tour, 600 frames (CPU, 80x60), 300 at seeds
-                                          #: 0 / 1: comp. ratio 36.24 -> 36.58 / 37.41 -> 37.71 %, ATE RMSE 0.97 ->
-                                          #: 0.96 / 0.79 -> 0.77 cm; not yet run with one map (benchmarks/README)
+    final_iters: int = 0                  #: after the last frame, train the active map this many more iterations
 
     def __post_init__(self):
         if self.grow_slack < 0:
@@ -114,70 +105,20 @@ class SubmapConfig:
     enabled: bool = True                  #: False: one map that grows with the scene (ablation)
     size: float = 4.0                     #: edge of a submap's core box around its first camera (m)
     margin: float = 1.5                   #: the field box extends this far beyond the core (overlap)
-    max_margin: float = 8.0               #: the active box grows to observed points up to this far beyond the core;
-                                          #: eight-room tour, 600 frames (CPU, 80x60), SLAM seeds 0 / 1 / 2, 8 against 6:
-                                          #: ATE RMSE 0.97 / 0.79 / 0.87 against 0.76 / 0.90 / 0.98 cm, comp. ratio
-                                          #: 36.2 / 37.4 / 37.4 against 36.1 / 36.0 / 35.9 % (one map 0.98 / 0.84 /
-                                          #: 1.12 cm, 37.4 / 37.1 / 37.3 %; 4 -> 6 at seeds 0 / 1: benchmarks/README)
+    max_margin: float = 8.0               #: the active box grows to observed points up to this far beyond the core (m)
     hysteresis: float = 0.3               #: leave the core by this much before switching
     init_iters: int = 200                 #: iterations that train a new submap on overlapping frames
-    init_frames: int = 8                  #: keyframes (most recent, inside the new box) it trains on; 200 x 8
-                                          #: instead of 60 x 4: eight-room tour, 600 frames (CPU, 80x60, one
-                                          #: seed), ATE RMSE 1.08 against 1.81 cm, one map 0.98 (benchmarks/README)
-    inherit: bool = True                  #: a new submap starts from the one the camera leaves: its decoders,
-                                          #: sharpness and, where the boxes overlap, its tri-plane features
-                                          #: (False: random ones). Eight-room tour, 600 frames (CPU, 80x60):
-                                          #: ATE RMSE 1.02 -> 0.91 cm (SLAM seed 0), 1.23 -> 0.89 cm (seed 1);
-                                          #: one map 0.98 and 0.84
+    init_frames: int = 8                  #: keyframes (most recent, inside the new box) it trains on
+    inherit: bool = True                  #: a new submap starts from the decoders and overlapping features of the one left
     idw_power: float = 2.0                #: inverse-distance weight exponent of the fusion
-    unseen_weight: float = 1e-3           #: fusion trust where a submap saw only free space (its square where it
-                                          #: observed nothing; 1: plain IDW)
-    track_neighbours: int = 0             #: track through the fusion of the active submap and up to this many
-                                          #: others whose box (core + margin) holds the camera (0: active alone)
-    shared_window: bool = True            #: local BA may also draw other submaps' keyframes taken in the active
-                                          #: core + margin (poses fixed): the overlap frames that anchor a new submap.
-                                          #: Eight-room tour, 600 frames (CPU, 80x60), ATE RMSE 1.08 -> 1.02 cm
-                                          #: (SLAM seed 0) and 1.92 -> 1.23 cm (seed 1); one map 0.98 and 0.84
-    anchor: float = 0.0                   #: weight of the overlap term: the active map's SDF held to the fusion of
-                                          #: the older submaps near surfaces they saw in its box (squared error in
-                                          #: metres, as the SDF centre loss; 0: off)
-    anchor_points: int = 20000            #: points of that term, drawn once per activation
-    fused_mapping: bool = False           #: a new submap's training and local BA render in the IDW blend of
-                                          #: the active submap and every other whose box meets it (PLGSLAM
-                                          #: Sec. 3.1: IDW fusion of the overlapping representations at each
-                                          #: supervising frame); only the active one is optimised
-    relocalise_iters: int = 0             #: re-activating an older submap closes a loop: the frame is re-tracked
-                                          #: against that submap alone with up to this many iterations, and the
-                                          #: keyframes since the camera left it take a growing share of the
-                                          #: correction (a chain pose graph's answer), the submaps built
-                                          #: meanwhile move with them (0: off). Eight-room tour, seed 1, CPU
-                                          #: 80x60, frames 850-899 continued with 200: ATE RMSE 1.60 against 1.18 cm
-                                          #: off (that re-activated map had seen 7 % of the view; benchmarks/README)
-    loop_min: float = 0.02                #: a smaller correction (m) is taken for tracking noise: no loop closed
-    loop_seen: float = 0.5                #: close a loop only where the re-activated submap has seen at least this
-                                          #: share of the frame's surface points (a view it knows)
-    spill: bool = True                    #: a frozen submap not in use lives in a file, not in host memory, and is
-                                          #: read back when used; the run is bit-identical. Eight-room tour, 1500
-                                          #: frames, H100, default settings: RSS peak at 25 / 50 / 100 % 2265 /
-                                          #: 2301 / 2415 MiB; without, on H200 (few iterations) +39 % from 25 to
-                                          #: 100 %. The files took 5.1 % of the frame time on the H100 (600 frames:
-                                          #: 39 writes, 34 reads, 8.2 s) and 2.5 % on the CPU (benchmarks/README)
-    spill_dir: str = ""                   #: where the run's spill folder goes ("": the system's temporary folder;
-                                          #: a disk, not a RAM disk such as tmpfs, or nothing is saved)
+    unseen_weight: float = 1e-3           #: fusion trust where a submap saw only free space (squared where it saw nothing)
+    shared_window: bool = True            #: local BA may also draw (fixed) keyframes of other submaps in the active box
+    spill: bool = True                    #: a frozen submap not in use lives in a file, not in host memory
+    spill_dir: str = ""                   #: where the run's spill folder goes ("": the system's temporary folder)
 
     def __post_init__(self):
         if not 0 < self.unseen_weight <= 1:
             raise ConfigError(f"submaps.unseen_weight must be in (0, 1], got {self.unseen_weight}")
-        if self.anchor < 0 or self.anchor_points < 1:
-            raise ConfigError(f"submaps.anchor must be >= 0 and submaps.anchor_points >= 1, "
-                              f"got {self.anchor} and {self.anchor_points}")
-        if self.track_neighbours < 0:
-            raise ConfigError(f"submaps.track_neighbours must be >= 0, got {self.track_neighbours}")
-        if self.relocalise_iters < 0 or self.loop_min < 0:
-            raise ConfigError(f"submaps.relocalise_iters and submaps.loop_min must be >= 0, "
-                              f"got {self.relocalise_iters} and {self.loop_min}")
-        if not 0 <= self.loop_seen <= 1:
-            raise ConfigError(f"submaps.loop_seen must be in [0, 1], got {self.loop_seen}")
 
 
 @dataclass(frozen=True)
@@ -195,30 +136,18 @@ class GlobalBAConfig:
     warp_depth: float = 0.5               #: neural warping depth loss weight
     reprojection: float = 0.01            #: SIFT reprojection loss weight (pixels^2)
     sift_features: int = 500              #: SIFT keypoints per keyframe
-    fused: bool = False                   #: rays render in the IDW blend of the sampled submaps, not each in its own
     final_rounds: int = 10                #: global BA calls after the last frame (SLAM.finish; 0: none)
-    covisible: bool = False               #: draw the keyframes in pairs that see the same surface far apart in
-                                          #: the run (re-visits, loops across submaps); a pair warps and is SIFT-
-                                          #: matched into each other, which ties the two poses together
-    covisible_gap: int = 5                #: keyframes between the two of a co-visible pair, at least
-    covisible_overlap: float = 0.3        #: fraction of the first's surface points the second must see
 
     def __post_init__(self):
         if self.final_rounds < 0:
             raise ConfigError(f"global_ba.final_rounds must be >= 0, got {self.final_rounds}")
-        if self.covisible_gap < 1 or not 0 < self.covisible_overlap <= 1:
-            raise ConfigError(f"global_ba.covisible_gap must be >= 1 and global_ba.covisible_overlap in (0, 1], "
-                              f"got {self.covisible_gap} and {self.covisible_overlap}")
 
 
 @dataclass(frozen=True)
 class MeshConfig:
     voxel: float = 0.04                   #: marching cubes spacing (m)
     visibility: bool = True               #: mesh only space seen by a keyframe
-    surface_share: float = 0.5            #: ... and where submaps that saw a surface carry at least this share
-                                          #: of the fusion (0: where any submap observed the space). Eight-room
-                                          #: tour, 600 frames: full system's acc. 5.68 -> 3.37 cm, comp. ratio
-                                          #: 32.5 -> 32.4 %; the demo's mesh is the same (benchmarks/README)
+    surface_share: float = 0.5            #: ... and where submaps that saw a surface carry this share of the fusion
 
     def __post_init__(self):
         if not 0 <= self.surface_share <= 1:
@@ -239,7 +168,6 @@ class SLAMConfig:
     device: str = "auto"                  #: auto (cuda if present) | cpu | cuda
     mode: str = "auto"                    #: auto (threaded on CUDA, else sequential) | sequential | threaded
     mapping_queue: int = 8                #: threaded mode: frames tracking may run ahead of mapping
-    tracking_stream: bool = False         #: threaded mode on CUDA: tracking on its own stream (plgslam/streams.py)
     seed: int = 0
 
     def __post_init__(self):
@@ -257,6 +185,14 @@ MODES = ("auto", "sequential", "threaded")
 
 class ConfigError(ValueError):
     """A configuration key or value that cannot be used."""
+
+
+#: keys of experiments that measured no gain, taken out of the system (git history keeps them)
+REMOVED = frozenset({
+    "submaps.track_neighbours", "submaps.anchor", "submaps.anchor_points", "submaps.fused_mapping",
+    "submaps.relocalise_iters", "submaps.loop_min", "submaps.loop_seen", "global_ba.fused",
+    "global_ba.covisible", "global_ba.covisible_gap", "global_ba.covisible_overlap", "tracking_stream",
+})
 
 
 def _suggest(key: str, options) -> str:
@@ -295,6 +231,8 @@ def merge(cfg, updates: dict, prefix: str = ""):
     changes = {}
     for key, value in updates.items():
         name = f"{prefix}{key}"
+        if name in REMOVED:
+            raise ConfigError(f"unknown config key {name!r}: that option was removed (it measured no gain)")
         if key not in known:
             raise ConfigError(f"unknown config key {name!r}{_suggest(key, known)}")
         current = getattr(cfg, key)

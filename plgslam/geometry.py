@@ -36,17 +36,6 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     return v * (0.5 if float(angle) < 1e-6 else float(angle / (2 * torch.sin(angle))))
 
 
-def partial_correction(T_from: torch.Tensor, T_to: torch.Tensor, share: float) -> torch.Tensor:
-    """(4, 4) world-frame correction C that takes the pose ``T_from`` a ``share`` in [0, 1] of the
-    way to ``T_to`` (C @ T_from): that share of the rotation between them, about T_from's camera
-    centre, and of the offset between the centres. share 1: C @ T_from = T_to; 0: identity."""
-    R = so3_exp(share * so3_log(T_to[:3, :3] @ T_from[:3, :3].T))
-    p, q = T_from[:3, 3], T_to[:3, 3]
-    C = torch.eye(4, dtype=T_from.dtype, device=T_from.device)
-    C[:3, :3], C[:3, 3] = R, p + share * (q - p) - R @ p
-    return C
-
-
 def apply_delta(T: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """Pose (..., 4, 4) updated by a 6-vector [rotation (3), translation (3)]:
     R' = R exp(w), t' = t + v (rotation about the camera centre)."""

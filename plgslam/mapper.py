@@ -89,14 +89,14 @@ class Mapper:
         pts = backproject(depth, self.kfs.K, T_wc, 256, self.gen)
         return None if pts.shape[0] == 0 else self.kfs.overlap(pts, candidates).cpu().tolist()
 
-    def _ba_terms(self, r, o, d, which, poses, batch, packed, partner=None):
-        """Warping (each slot into ``partner[slot]``, default :func:`_partners`) + reprojection."""
+    def _ba_terms(self, r, o, d, which, poses, batch, packed):
+        """Warping (each slot into the next, see :func:`_partners`) + reprojection."""
         n = poses.shape[0]
         loss = r["depth"].sum() * 0
         if n < 2:
             return loss
         if self.ba.warp_color > 0 or self.ba.warp_depth > 0:
-            partner = _partners(n, (), poses.device) if partner is None else partner
+            partner = _partners(n, poses.device)
             lc, ld = warping_loss(r, o, d, which, partner, poses, (batch.rgb, batch.depth), self.kfs.K)
             loss = loss + self.ba.warp_color * lc + self.ba.warp_depth * ld
         if self.ba.reprojection > 0 and packed is not None:
@@ -105,14 +105,10 @@ class Mapper:
 
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
             optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None,
-            fixed_kfs=(), anchor=None, view=None):
+            fixed_kfs=()):
         """Local BA: optimise ``field`` and the poses of the window keyframes and of the current
-        frame (the oldest window keyframe, keyframe 0 and ``fixed_kfs`` fixed). ``view``: the
-        field the rays render in (default ``field``), e.g. the :class:`~plgslam.submaps.FusedField`
-        of ``field`` and frozen submaps that overlap it; only ``field`` is optimised. ``anchor``:
-        (points (M, 3), SDF (M,), weight), an SDF the field is held to there (other submaps'
-        geometry in the overlap, see :func:`anchor_loss`). Refined keyframe poses are written
-        back; returns the refined current pose (4, 4). A non-finite loss restores the map and
+        frame (the oldest window keyframe, keyframe 0 and ``fixed_kfs`` fixed). Refined keyframe
+        poses are written back; returns the refined current pose (4, 4). A non-finite loss restores the map and
         poses from before the call (counted in ``self.recoveries``)."""
         cfg = self.cfg
         optimize_poses = cfg.optimize_poses if optimize_poses is None else optimize_poses
@@ -131,22 +127,19 @@ class Mapper:
             slot_of[current_kf] = n_w
         packed = pack_matches(matches, slot_of, dev) if optimize_poses and self.ba.reprojection > 0 else None
         steps = [opt] + ([pose_opt] if pose_opt is not None else [])
-        view = field if view is None else view
-        with _guarded(self, field, steps) as finite, _trains_only(field, view):
+        with _guarded(self, field, steps) as finite:
             for _ in range(iters):
                 poses = apply_delta(base, delta * free)
                 which, uv, col, dep = batch.sample(cfg.pixels, self.dgen)
                 o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
-                r = render_rays(view, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
+                r = render_rays(field, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
                 self.step += 1
-                loss, _ = rendering_loss(r, col, dep, _ends_inside(view, o, d, dep), self.loss_cfg,
+                loss, _ = rendering_loss(r, col, dep, _ends_inside(field, o, d, dep), self.loss_cfg,
                                          self.truncation)
                 if self.loss_cfg.smooth > 0:
                     loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
                 if pose_opt is not None:
                     loss = loss + self._ba_terms(r, o, d, which, poses, batch, packed)
-                if anchor is not None:
-                    loss = loss + anchor_loss(field, *anchor, cfg.pixels, self.truncation, self.dgen)
                 finite.step(loss)
         with torch.no_grad():
             final = apply_delta(base, delta * free) if finite.ok else base
@@ -154,12 +147,11 @@ class Mapper:
                 self.kfs.poses[window] = final[:n_w]
         return final[-1].detach()
 
-    def global_keyframes(self, max_submaps: int | None = None, chosen=()) -> list[int]:
-        """``ba.keyframes`` keyframes: ``chosen`` first, the rest drawn at random from the whole
-        database, from at most ``max_submaps`` submaps (those of the first keyframes taken)."""
+    def global_keyframes(self, max_submaps: int | None = None) -> list[int]:
+        """``ba.keyframes`` keyframes drawn at random from the whole database, from at most
+        ``max_submaps`` submaps (those of the first keyframes taken)."""
         n = len(self.kfs)
-        ids = list(dict.fromkeys(chosen))
-        subs = {self.kfs.frames[i].submap for i in ids}
+        ids, subs = [], set()
         for i in torch.randperm(n, generator=self.gen).tolist():
             if len(ids) >= min(self.ba.keyframes, n):
                 break
@@ -170,49 +162,12 @@ class Mapper:
             ids.append(i)
         return ids
 
-    def covisible_pairs(self, max_submaps: int | None = None) -> list[tuple[int, int]]:
-        """Keyframe pairs that see the same surface from far apart in the run (re-visits, loops
-        across submaps): up to ``ba.keyframes // 2`` anchors drawn at random, each with a partner
-        drawn among the keyframes at least ``ba.covisible_gap`` keyframes away that see at least
-        ``ba.covisible_overlap`` of the anchor's surface points; at most ``max_submaps`` submaps
-        in all. An anchor without such a partner is left out."""
-        frames, n = self.kfs.frames, len(self.kfs)
-        pairs, subs, used = [], set(), set()
-
-        def fits(*keyframes):
-            return max_submaps is None or len(subs | {frames[k].submap for k in keyframes}) <= max_submaps
-
-        for a in torch.randperm(n, generator=self.gen).tolist():
-            if len(pairs) >= self.ba.keyframes // 2:
-                break
-            if a in used or not fits(a):
-                continue
-            far = [k for k in range(n) if abs(k - a) >= self.ba.covisible_gap and k not in used and fits(a, k)]
-            b = self._covisible_partner(a, far)
-            if b is not None:
-                pairs.append((a, b))
-                used |= {a, b}
-                subs |= {frames[a].submap, frames[b].submap}
-        return pairs
-
-    def _covisible_partner(self, a: int, candidates: list[int]) -> int | None:
-        """One of ``candidates`` drawn at random among those that see at least
-        ``ba.covisible_overlap`` of 256 surface points of keyframe ``a``; None if none does."""
-        if not candidates:
-            return None
-        score = self._overlap(self.kfs.image(a)[1], self.kfs.poses[a], candidates)
-        ok = [k for k, s in zip(candidates, score or []) if s >= self.ba.covisible_overlap]
-        return ok[int(torch.randint(len(ok), (1,), generator=self.gen))] if ok else None
-
     def global_ba(self, fields: dict, max_depth: float, matches: dict | None = None,
-                  ids: list[int] | None = None, fused=None, pairs=()) -> list[int]:
+                  ids: list[int] | None = None) -> list[int]:
         """Global BA: keyframes ``ids`` (default :meth:`global_keyframes`); their poses and the
         submaps they were mapped into (``fields``: submap index -> field) optimised jointly;
-        keyframe 0 fixed. Each keyframe's rays render in its own submap, or, with ``fused`` (a
-        :class:`~plgslam.submaps.FusedField` of ``fields``), in the blend of every submap that
-        holds the point, which ties the submaps' frames together. The keyframes of each of
-        ``pairs`` (e.g. :meth:`covisible_pairs`) warp into each other; the others each into the
-        next. Returns the refined keyframe ids."""
+        keyframe 0 fixed. Each keyframe's rays render in its own submap; each keyframe warps into
+        the next. Returns the refined keyframe ids."""
         if len(self.kfs) < 2:
             return []
         ids = self.global_keyframes() if ids is None else ids
@@ -228,8 +183,7 @@ class Mapper:
         spans = {s: (starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)}
         slot_of = {i: j for j, i in enumerate(ids)}
         packed = pack_matches(matches, slot_of, dev) if self.ba.reprojection > 0 else None
-        partner = _partners(len(ids), [(slot_of[a], slot_of[b]) for a, b in pairs], dev)
-        trained = list(fields) if fused is not None else list(spans)     # the maps the rays see
+        trained = list(spans)                                             # the maps the rays see
         opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
         with _guarded(self, [fields[s] for s in trained], opts + [pose_opt]) as finite:
             for _ in range(self.ba.iters):
@@ -237,9 +191,7 @@ class Mapper:
                 which, uv, col, dep = batch.sample(self.ba.pixels, self.dgen)
                 o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
                 loss, renders = 0, []
-                parts = ([(fused, 0, len(dep))] if fused is not None
-                         else [(fields[s], a, b) for s, (a, b) in spans.items()])      # (field, ray slice)
-                for f, a, b in parts:
+                for f, a, b in [(fields[s], a, b) for s, (a, b) in spans.items()]:     # (field, ray slice)
                     if b == a:
                         continue
                     r = render_rays(f, o[a:b], d[a:b], dep[a:b], self.render_cfg,
@@ -250,21 +202,17 @@ class Mapper:
                     renders.append(r)
                 self.step += 1
                 r_all = {key: torch.cat([r[key] for r in renders]) for key in ("depth", "color")}
-                finite.step(loss + self._ba_terms(r_all, o, d, which, poses, batch, packed, partner))
+                finite.step(loss + self._ba_terms(r_all, o, d, which, poses, batch, packed))
         if finite.ok:
             with torch.no_grad():
                 self.kfs.poses[ids] = apply_delta(base, delta * free)
         return ids
 
 
-def _partners(n: int, pairs, device) -> torch.Tensor:
-    """(n,) long: the slot each of ``n`` slots warps into: the next one (the last into the one
-    before), except that the slots of each of ``pairs`` warp into each other."""
+def _partners(n: int, device) -> torch.Tensor:
+    """(n,) long: the slot each of ``n`` slots warps into: the next one (the last into the one before)."""
     partner = torch.arange(1, n + 1, device=device)
     partner[-1] = n - 2
-    if pairs:
-        first, second = (list(t) for t in zip(*pairs))
-        partner[ops.upload(first + second, torch.long, device)] = ops.upload(second + first, torch.long, device)
     return partner
 
 
@@ -282,13 +230,6 @@ def _carry_state(old: torch.optim.Optimizer, old_cells, new: torch.optim.Optimiz
             elif p_new is field.features:
                 new.state[p_new] = {k: field.regrid(v, old_cells) if k.startswith("exp_avg") else v
                                     for k, v in st.items()}
-
-
-def anchor_loss(field, points, sdf, weight: float, n: int, truncation: float, generator) -> torch.Tensor:
-    """``weight`` x the mean squared difference (metres) between ``field``'s SDF and ``sdf``
-    (truncation units) at ``n`` of ``points`` (M, 3) drawn at random."""
-    idx = torch.randint(points.shape[0], (n,), generator=generator, device=points.device)
-    return weight * ((field.sdf(points[idx]) - sdf[idx]) * truncation).pow(2).mean()
 
 
 def _ends_inside(field, o, d, depth) -> torch.Tensor:
@@ -310,21 +251,6 @@ class _Finite:
         loss.backward()
         for opt in self.optimizers:
             opt.step()
-
-
-@contextlib.contextmanager
-def _trains_only(field, view):
-    """Within: the parameters of ``view`` that are not ``field``'s take no gradient (frozen submaps
-    in a fused view); restored after."""
-    own = {id(p) for p in field.parameters()}
-    others = [p for p in view.parameters() if id(p) not in own and p.requires_grad]
-    for p in others:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p in others:
-            p.requires_grad_(True)
 
 
 @contextlib.contextmanager

@@ -27,14 +27,13 @@ import torch
 from .config import SLAMConfig, load_config
 from .features import match_pair, sift_features
 from .field import TriplaneField
-from .geometry import invert, orthonormalize, partial_correction
+from .geometry import invert, orthonormalize
 from .keyframes import KeyframeDatabase, backproject
 from .mapper import Mapper
 from .mesh import evaluate, extract_mesh, seen_bounds, seen_mask
-from .streams import Handoff, field_tensors
 from .submaps import StreamedBlend, Submap, SubmapManager
 from .threads import MappingThread
-from .tracker import Tracker, graph_backend, predict_pose
+from .tracker import Tracker, predict_pose
 
 
 def mark_view(field, depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor, generator, n: int = 20000) -> None:
@@ -95,7 +94,6 @@ class _Frame:
     pose: torch.Tensor | None = None       #: (4, 4) tracked T_wc
     failure: str | None = None             #: why tracking failed (the pose is then the prediction)
     starts_map: bool = False               #: the first frame: it allocated the map
-    ready: object = None                   #: threaded, tracking stream: CUDA event after its tensors
 
     def __str__(self) -> str:
         return f"frame {self.index}"
@@ -162,9 +160,6 @@ class SLAM:
         elif overrides:
             config = load_config(None, overrides, base=config)
         self.cfg: SLAMConfig = config
-        if config.submaps.track_neighbours and not (config.global_ba.fused or config.submaps.fused_mapping):
-            warnings.warn("submaps.track_neighbours without global_ba.fused: the fused submaps were never trained "
-                          "together, and in the one measured run tracking lost the track (benchmarks/README.md)")
         self.device = _resolve_device(config.device)
         torch.manual_seed(config.seed)
         self.gen = torch.Generator().manual_seed(config.seed)
@@ -180,7 +175,6 @@ class SLAM:
         self.matches: dict[tuple[int, int], object] = {}   # (kf a, kf b) -> consistent matches
         self.events: list[tuple[int, str, int]] = []       # (frame, what happened, submap)
         self._kf_since_gba = 0
-        self._anchor, self._anchor_at = None, None       # submaps.anchor's points, drawn at event count _anchor_at
         self._finished_at: int | None = None           # frame count at the last finish()
         self.mode = "threaded" if _resolve_threaded(config.mode, self.device) else "sequential"
         self._mapping: MappingThread | None = None       # threaded: the mapping thread, started on frame 1
@@ -189,9 +183,6 @@ class SLAM:
         self._tail: dict[int, torch.Tensor] = {}        # threaded: poses of the two newest mapped frames
         self._kf_view: torch.Tensor | None = None       # threaded: keyframe poses (K, 4, 4) as last mapped
         self._track_field = None                        # threaded: frozen copy of the active field (or its fusion)
-        self._handoff = Handoff(self.device, self.mode == "threaded" and config.tracking_stream)
-        self._view_ready = self._field_ready = None     # threaded: events after _kf_view/_tail, _track_field
-        self._adopted: TriplaneField | None = None      # the _track_field the tracking stream has adopted
         self.intrinsics = None
         if intrinsics is not None:
             self._setup(intrinsics)
@@ -249,8 +240,7 @@ class SLAM:
             self._mapping.check()
         if self.mode == "threaded" and len(self.submaps):
             try:
-                with self._handoff.tracking():
-                    return self._track_threaded(self._new_frame(rgb, depth, timestamp))
+                return self._track_threaded(self._new_frame(rgb, depth, timestamp))
             except KeyboardInterrupt:
                 self._stop_mapping()
                 raise
@@ -262,7 +252,7 @@ class SLAM:
             self._start_map(frame.depth, frame.pose, i)
         else:
             poses = self.trajectory_tensors(last=2)
-            self._track_pose(frame, self._tracking_field(poses[-1]), poses)
+            self._track_pose(frame, self.field, poses)
         self.timings["track"] += time.perf_counter() - t0
         return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
 
@@ -291,12 +281,6 @@ class SLAM:
         if res.failed:
             frame.failure = res.reason
 
-    def _tracking_field(self, T_wc: torch.Tensor):
-        """What a frame near the camera pose ``T_wc`` (4, 4) is tracked against: the active field,
-        or its IDW fusion with up to ``submaps.track_neighbours`` neighbouring submaps."""
-        n = self.cfg.submaps.track_neighbours if self.cfg.submaps.enabled else 0
-        return self.submaps.tracking_field(T_wc[:3, 3], n) if n > 0 else self.field
-
     def _map_frame(self, frame: _Frame) -> torch.Tensor:
         """The mapping side of one tracked frame: failure record, submap update, keyframe and
         BA (:meth:`_map`), trajectory entry. Returns the final pose T_wc (4, 4)."""
@@ -307,8 +291,6 @@ class SLAM:
         if not frame.starts_map:
             t0 = time.perf_counter()
             event = self._update_submaps(frame.depth, frame.pose, i)
-            if event == "reactivated" and self.cfg.submaps.relocalise_iters > 0:
-                frame.pose = self._close_loop(frame)
             self.timings["map"] += time.perf_counter() - t0
         T = self._map(i, frame.rgb_u8, frame.rgb, frame.depth, frame.pose, event, frame.max_depth)
         return self._record(frame, T)
@@ -338,16 +320,10 @@ class SLAM:
         t0 = time.perf_counter()
         with self._view_lock:
             field, known = self._track_field, {**self._tail, **self._pending}
-            view_ready, field_ready = self._view_ready, self._field_ready
         poses = [known[j] for j in range(max(0, frame.index - 2), frame.index)]
-        self._handoff.adopt(poses, view_ready)
-        if field is not self._adopted:
-            self._handoff.adopt(field_tensors(field), field_ready)
-            self._adopted = field
         self._track_pose(frame, field, poses)
         self.timings["track"] += time.perf_counter() - t0
         T = orthonormalize(frame.pose)
-        frame.ready = self._handoff.mark()
         with self._view_lock:
             self._pending[frame.index] = T
         self._mapping.put(frame)
@@ -355,7 +331,6 @@ class SLAM:
 
     def _start_mapping(self) -> None:
         """Threaded mode (mapping idle): the tracker's view of the map, then the mapping thread."""
-        self._handoff.after_default()            # what was mapped on the default stream so far
         self._refresh_track_field()
         with self._view_lock:
             self._publish_poses()
@@ -365,7 +340,6 @@ class SLAM:
     def _map_queued(self, frame: _Frame) -> None:
         """Mapping thread: map one queued frame, then refresh the tracker's field if the map changed."""
         with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
-            self._handoff.adopt([frame.rgb_u8, frame.rgb, frame.depth, frame.pose], frame.ready)
             before = self._map_version()
             self._map_frame(frame)
             if frame.index % self.cfg.mapping.every == 0 or self._map_version() != before:
@@ -377,14 +351,9 @@ class SLAM:
         return self.mapper.step, len(self.events), tuple(self.field.features.shape)
 
     def _refresh_track_field(self) -> None:
-        snap = frozen_copy(self._tracking_field(self.trajectory_tensors(last=1)[-1]))
-        if self._handoff.on and snap.backend == "auto":      # Taichi would sync: it launches on the legacy stream
-            for m in snap.modules():
-                if hasattr(m, "backend"):
-                    m.backend = graph_backend("auto")
-        ready = self._handoff.mark()
+        snap = frozen_copy(self.field)
         with self._view_lock:
-            self._track_field, self._field_ready = snap, ready
+            self._track_field = snap
 
     def _publish_poses(self, mapped: int | None = None) -> None:
         """(Holding the view lock.) Frame ``mapped`` leaves the queue; the caller's thread gets
@@ -393,7 +362,6 @@ class SLAM:
         self._kf_view = self.keyframes.poses.clone()
         n = len(self.refs)
         self._tail = {j: self._kf_view[k] @ rel for j, (k, rel) in enumerate(self.refs[-2:], start=max(0, n - 2))}
-        self._view_ready = self._handoff.mark()
 
     def _stop_mapping(self) -> None:
         """End the mapping thread after the frame in hand; frames still queued are dropped, so
@@ -462,68 +430,6 @@ class SLAM:
         self._grow_active(depth, T)
         return event
 
-    def _close_loop(self, frame: _Frame) -> torch.Tensor:
-        """The camera is back in the older submap just re-activated: re-track ``frame`` against it
-        alone from the tracked pose (up to ``submaps.relocalise_iters`` iterations, a tracker of its
-        own), if that submap has seen ``submaps.loop_seen`` of the view (else an event says why not).
-        A correction above ``submaps.loop_min`` closes the loop: each keyframe taken since the
-        camera left that submap (or since the last loop closed) moves the share of the correction its
-        place along the loop gives, the frames follow their keyframes and the submaps built in the
-        loop their keyframes (:meth:`_shift_loop_submaps`). Returns the frame's pose."""
-        c, i, T = self.cfg, frame.index, frame.pose
-        seen = self.seen_share(self.field, frame.depth, T, seed=i)
-        if seen < c.submaps.loop_seen:
-            self.events.append((i, f"loop not closed: the submap saw {100 * seen:.0f} % of the view", self.submaps.active))
-            return T
-        res = self.relocalise(self.field, frame.rgb, frame.depth, T, c.submaps.relocalise_iters, seed=i)
-        moved = float((res.pose[:3, 3] - T[:3, 3]).norm())
-        if res.failed or moved <= c.submaps.loop_min:
-            return T
-        start = self._loop_start(self.submaps.active, i)
-        before = self.keyframes.poses[:, :3, 3].detach().cpu().double()
-        for k, kf in enumerate(self.keyframes.frames):
-            if kf.frame >= start:
-                C = partial_correction(T, res.pose, (kf.frame - start) / max(i - start, 1))
-                self.keyframes.poses[k] = orthonormalize(C @ self.keyframes.poses[k])
-        self._shift_loop_submaps(start, self.keyframes.poses[:, :3, 3].detach().cpu().double() - before)
-        self.events.append((i, f"loop closed: {100 * moved:.1f} cm over frames {start}-{i}", self.submaps.active))
-        return res.pose
-
-    def _shift_loop_submaps(self, start: int, moved: torch.Tensor) -> None:
-        """Move each submap built within the loop (every keyframe of it taken at frame ``start`` or
-        later) by the mean shift of its keyframes' camera centres (``moved`` (K, 3)), so that the
-        keyframes and the map they were mapped into stay together (translation only)."""
-        for s, sub in enumerate(self.submaps.submaps):
-            ks = [k for k, kf in enumerate(self.keyframes.frames) if kf.submap == s]
-            if s != self.submaps.active and ks and all(self.keyframes.frames[k].frame >= start for k in ks):
-                d = moved[ks].mean(0)
-                sub.field.shift(d)
-                sub.centre = sub.centre + d
-        self.submaps.release()
-
-    def seen_share(self, field, depth: torch.Tensor, T: torch.Tensor, n: int = 4000, seed: int = 0) -> float:
-        """The share of ``n`` random surface points of the view (depth (H, W) metres, pose T (4, 4))
-        that lie where ``field`` has seen a surface (0 for a view with no valid depth)."""
-        x = backproject(depth, self.K, T, n, torch.Generator().manual_seed(seed))
-        return float(field.is_seen(x).float().mean()) if len(x) else 0.0
-
-    def relocalise(self, field, rgb: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, iters: int, seed: int = 0):
-        """A TrackResult: the frame (rgb (H, W, 3) in [0, 1], depth (H, W) metres) tracked against
-        ``field`` from ``T`` (4, 4) with up to ``iters`` iterations, by a tracker of its own (seeded
-        by ``seed``), so that the run's tracker and its random state are left as they are."""
-        c = self.cfg
-        tracker = Tracker(replace(c.tracking, max_iters=iters), c.loss, c.render, c.field.truncation, self.K,
-                          seed=c.seed * 1_000_003 + seed)
-        return tracker.track(field, rgb, depth, T, self.max_depth)
-
-    def _loop_start(self, submap: int, i: int) -> int:
-        """The frame at which the camera last left ``submap`` before frame ``i``, or the last loop
-        closure after it (what came before is already tied to an older map)."""
-        switches = [(f, s) for f, e, s in self.events if f < i and e in ("allocated", "reactivated")]
-        start = next((f2 for (f1, s1), (f2, _) in zip(switches[::-1][1:], switches[::-1]) if s1 == submap), i)
-        closed = [f for f, e, _ in self.events if f < i and e.startswith("loop closed")]
-        return max([start, *closed])
-
     def _grow_active(self, depth, T) -> None:
         bounds = self._bounds_of(depth, T)
         if bounds is None:
@@ -568,14 +474,12 @@ class SLAM:
                 kf_id = self._add_keyframe(i, rgb_u8, depth, T)
         active = self.submaps.active
         candidates = [k for k, f in enumerate(self.keyframes.frames) if f.submap == active and k != kf_id]
-        anchor = self._overlap_anchor()
         maps_now = i % mc.every == 0 or event is not None
-        view = self._mapping_view() if maps_now else None
         if event == "allocated":                 # train the new submap on overlapping frames first
             near = self._keyframes_in_active_box(kf_id)
             with self._phase("submap_init"):
                 self.mapper.run(self.field, rgb_f, depth, T, c.submaps.init_iters, near[-c.submaps.init_frames:],
-                                max_depth, optimize_poses=False, anchor=anchor, view=view)
+                                max_depth, optimize_poses=False)
         if maps_now:
             shared = ([k for k in self._keyframes_in_active_box(kf_id) if self.keyframes.frames[k].submap != active]
                       if c.submaps.shared_window else [])
@@ -585,9 +489,7 @@ class SLAM:
             with self._phase("local_ba"):
                 T = self.mapper.run(self.field, rgb_f, depth, T, iters, window, max_depth,
                                     optimize_poses=i > 0 and mc.optimize_poses, current_kf=kf_id, matches=self.matches,
-                                    fixed_kfs=set(shared), anchor=anchor, view=view)
-        if view is not None:
-            self.submaps.release()               # the other submaps of the view back to the host
+                                    fixed_kfs=set(shared))
         if kf_id >= 0:
             self.keyframes.poses[kf_id] = orthonormalize(T)
         if maps_now:
@@ -603,38 +505,15 @@ class SLAM:
             self.timings["global_ba"] += time.perf_counter() - t2
         return T
 
-    def _mapping_view(self):
-        """With ``submaps.fused_mapping``: the IDW fusion of the active submap (first, trusted
-        everywhere: it is what mapping trains) and every other whose box meets it, for mapping's
-        rays to render in; else None (the active one)."""
-        c = self.cfg.submaps
-        others = self.submaps.overlapping() if c.enabled and c.fused_mapping else []
-        return self.submaps.fused([self.submaps.active, *others], trust_first=True) if others else None
-
-    def _overlap_anchor(self):
-        """(points, SDF, weight) that hold the active map to the older submaps where they overlap
-        (``submaps.anchor``), drawn once per submap event; None when off or nothing overlaps."""
-        c = self.cfg.submaps
-        if not c.enabled or c.anchor <= 0:
-            return None
-        if self._anchor_at != len(self.events):
-            with self._phase("anchor"):
-                self._anchor = self.submaps.anchor_points(c.anchor_points, self.gen)
-            self._anchor_at = len(self.events)
-        return None if self._anchor is None else (*self._anchor, c.anchor)
-
     def global_ba(self, max_depth: float | None = None) -> None:
         """One global BA call: keyframes drawn from the whole database, their poses and the
         submaps they see (moved to the device for it, then back) optimised jointly."""
         max_depth = self.max_depth if max_depth is None else max_depth
         g, active = self.cfg.global_ba, self.submaps.active
-        pairs = self.mapper.covisible_pairs(g.max_submaps) if g.covisible else []
-        self._match_pairs(pairs)
-        ids = self.mapper.global_keyframes(g.max_submaps, chosen=[k for p in pairs for k in p])
+        ids = self.mapper.global_keyframes(g.max_submaps)
         subs = {self.keyframes.frames[k].submap for k in ids}      # only these come to the device
         fields = {s: self.submaps.submaps[s].field.to(self.device) for s in subs}
-        fused = self.submaps.fused(sorted(fields)) if g.fused and len(fields) > 1 else None
-        self.mapper.global_ba(fields, max_depth, self.matches, ids=ids, fused=fused, pairs=pairs)
+        self.mapper.global_ba(fields, max_depth, self.matches, ids=ids)
         for s in subs:
             if s != active:
                 self.mapper.forget(fields[s])

@@ -106,15 +106,13 @@ class FusedField(torch.nn.Module):
     A submap's weight at a point is scaled by its trust there: 1 where it saw a surface near the
     point, ``unseen`` where its rays only crossed the point as free space, ``unseen``^2 where it
     has no observation at all (its features are untrained). So where another submap has seen
-    the point the blend is that submap's (``unseen=1``: plain IDW). ``trust_first``: the first
-    field at full trust everywhere in its box (the one a mapping step trains through the blend:
-    what it has not observed yet it is learning now). Exposes the interface of
+    the point the blend is that submap's (``unseen=1``: plain IDW). Exposes the interface of
     :class:`TriplaneField` that rendering and meshing use."""
 
     def __init__(self, fields: list[TriplaneField], centres: list[torch.Tensor], power: float = 2.0,
-                 taper: float = 0.25, unseen: float = 1e-3, trust_first: bool = False):
+                 taper: float = 0.25, unseen: float = 1e-3):
         super().__init__()
-        self.taper, self.unseen, self.trust_first = taper, unseen, trust_first
+        self.taper, self.unseen = taper, unseen
         self.fields = torch.nn.ModuleList(fields)
         self.register_buffer("centres", torch.stack([c.float() for c in centres]))
         self.power = power
@@ -141,8 +139,6 @@ class FusedField(torch.nn.Module):
         d = torch.cdist(x, self.centres.to(x.device)).clamp_min(1e-3)        # (N, S)
         to_face, taper, trust, seen = (torch.stack(t, -1) for t in
                                        zip(*[_idw_terms(f, x, self.taper, self.unseen) for f in self.fields]))
-        if self.trust_first:
-            trust = torch.cat([torch.ones_like(trust[:, :1]), trust[:, 1:]], -1)
         return torch.where(to_face >= 0, d.pow(-self.power) * taper * trust, torch.zeros_like(d)), seen
 
     @torch.no_grad()
@@ -196,12 +192,12 @@ class StreamedBlend:
 
     def _submaps(self):
         """(field on the device, centre) of each submap in turn, put away after use (not the
-        active or resident ones)."""
+        active one)."""
         m = self.m
         for i in self.ids:
             s = m.submaps[i]
             yield s.field.to(m.device), s.centre
-            if i != m.active and i not in m.resident:
+            if i != m.active:
                 m.put_away(i)
 
     def _weight(self, f: TriplaneField, centre: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -263,7 +259,6 @@ class SubmapManager:
         self.gen = generator
         self.submaps: list[Submap] = []
         self.active = -1
-        self.resident: set[int] = set()      #: frozen submaps kept on the device for tracking
         self.spill_dir: pathlib.Path | None = None   #: with ``spill``: this run's folder of spill files
         self.spilled, self.spill_s = 0, 0.0  #: spill files written, seconds it took
 
@@ -321,64 +316,18 @@ class SubmapManager:
                 out.append(i)
         return out
 
-    def fused(self, ids: list[int] | None = None, trust_first: bool = False) -> FusedField:
+    def fused(self, ids: list[int] | None = None) -> FusedField:
         """A :class:`FusedField` over submaps ``ids`` (default: all), moved to the device."""
         ids = list(range(len(self.submaps))) if ids is None else ids
         for i in ids:
             self.submaps[i].field.to(self.device)
         return FusedField([self.submaps[i].field for i in ids], [self.submaps[i].centre for i in ids],
-                          self.cfg.idw_power, unseen=self.cfg.unseen_weight, trust_first=trust_first)
-
-    def overlapping(self, older: bool = False) -> list[int]:
-        """Indices of the submaps other than the active one (``older``: made before it) whose box
-        meets the active box."""
-        f = self.field
-        lo, hi = f.lo.cpu(), f.hi.cpu()
-        return [i for i, s in enumerate(self.submaps[:self.active] if older else self.submaps) if i != self.active
-                and bool(((s.lo < hi) & (s.hi > lo)).all())]
-
-    @torch.no_grad()
-    def anchor_points(self, n: int, generator: torch.Generator | None = None, oversample: int = 16):
-        """Up to ``n`` points of the active box within the truncation band of surfaces that older
-        submaps saw, and their fused SDF there: ((M, 3), (M,) in truncation units), on the device,
-        or None where no older submap saw a surface in the box. Drawn uniformly at random. Older
-        submaps only: they hold the world frame, as keyframe 0 does (a re-activated first submap
-        is held to none; one made later would pull it towards its drift)."""
-        others = self.overlapping(older=True)
-        if not others:
-            return None
-        f = self.field
-        lo, hi = f.lo.cpu(), f.hi.cpu()
-        x = lo + (hi - lo) * torch.rand(n * oversample, 3, generator=generator, dtype=lo.dtype)
-        fused = self.fused(others)
-        x = x.to(self.device)
-        x = x[fused.is_seen(x)]
-        sdf = torch.cat([fused.sdf(c) for c in x.split(65536)]) if len(x) else x[:, 0]
-        self.release()
-        band = sdf.abs() < 1
-        return (x[band][:n], sdf[band][:n]) if bool(band.any()) else None
-
-    def neighbours(self, position: torch.Tensor, n: int) -> list[int]:
-        """Up to ``n`` submaps other than the active one whose core, widened by the overlap
-        margin (the box they were created with), contains ``position`` (3,); nearest centre first."""
-        p = position.detach().cpu().double()
-        near = [i for i, s in enumerate(self.submaps) if i != self.active and s.core_contains(p, self.cfg.margin)]
-        return sorted(near, key=lambda i: float((self.submaps[i].centre - p).norm()))[:n]
-
-    def tracking_field(self, position: torch.Tensor, n: int):
-        """The field to track a camera at ``position`` (3,) against: the active submap's, or
-        with up to ``n`` :meth:`neighbours` the IDW fusion of the active submap (first) and
-        them. The neighbours stay on the device (:attr:`resident`) until they are out of reach."""
-        near = self.neighbours(position, n)
-        if set(near) != self.resident:           # residency changed: send the others back
-            self.resident = set(near)
-            self.release()
-        return self.fused([self.active, *near]) if near else self.field
+                          self.cfg.idw_power, unseen=self.cfg.unseen_weight)
 
     def release(self, keep: list[int] | None = None):
-        """Put every submap except the active one, the resident ones (and ``keep``) away: back to
-        host memory, or with ``spill`` to its file."""
-        keep = set(keep or ()) | {self.active} | self.resident
+        """Put every submap except the active one (and ``keep``) away: back to host memory, or
+        with ``spill`` to its file."""
+        keep = set(keep or ()) | {self.active}
         for i in range(len(self.submaps)):
             if i not in keep:
                 self.put_away(i)

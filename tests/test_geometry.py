@@ -4,7 +4,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from plgslam.geometry import apply_delta, invert, orthonormalize, partial_correction, skew, so3_exp, so3_log, transform
+from plgslam.geometry import apply_delta, invert, orthonormalize, skew, so3_exp, so3_log, transform
 
 from _common import seeded
 
@@ -133,15 +133,3 @@ def test_so3_log_inverts_so3_exp():
         w = torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0) * angle
         torch.testing.assert_close(so3_log(so3_exp(w)), w, rtol=1e-6, atol=1e-12)
 
-
-def test_partial_correction_moves_a_pose_the_given_share_of_the_way():
-    g = torch.Generator().manual_seed(4)
-    A, B = torch.eye(4, dtype=torch.float64), torch.eye(4, dtype=torch.float64)
-    A[:3, :3], A[:3, 3] = so3_exp(torch.randn(3, generator=g, dtype=torch.float64) * 0.3), torch.randn(3, generator=g)
-    B[:3, :3], B[:3, 3] = so3_exp(torch.randn(3, generator=g, dtype=torch.float64) * 0.3), torch.randn(3, generator=g)
-    torch.testing.assert_close(partial_correction(A, B, 1.0) @ A, B)
-    torch.testing.assert_close(partial_correction(A, B, 0.0), torch.eye(4, dtype=torch.float64))
-    half = partial_correction(A, B, 0.5) @ A
-    torch.testing.assert_close(half[:3, 3], (A[:3, 3] + B[:3, 3]) / 2)          # the camera centre half way
-    angle = lambda R: float(torch.acos(((torch.trace(R) - 1) / 2).clamp(-1, 1)))
-    assert abs(angle(half[:3, :3] @ A[:3, :3].T) - angle(B[:3, :3] @ A[:3, :3].T) / 2) < 1e-9

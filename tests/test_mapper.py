@@ -8,8 +8,7 @@ from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
 from plgslam.keyframes import KeyframeDatabase, backproject
-from plgslam.submaps import FusedField
-from plgslam.mapper import Mapper, _bilinear, anchor_loss, pack_matches, packed_reprojection_loss, reprojection_loss
+from plgslam.mapper import Mapper, _bilinear, pack_matches, packed_reprojection_loss, reprojection_loss
 
 from _common import seeded
 
@@ -147,78 +146,3 @@ def test_global_keyframes_touch_at_most_max_submaps():
             assert limit is None or len(subs) <= limit
     assert len({kfs.frames[i].submap for _ in range(10) for i in mapper.global_keyframes(None)}) == 4
 
-
-def test_anchor_loss_is_the_weighted_squared_sdf_error_in_metres_at_drawn_points():
-    g = seeded(3)
-    field = TriplaneField(torch.zeros(3), torch.ones(3), load_config(None, CFG).field, "torch", generator=g)
-    x, t = torch.rand(300, 3, generator=g), torch.rand(300, generator=g) * 2 - 1
-    got = anchor_loss(field, x, t, 7.0, 50, 0.06, seeded(4))
-    idx = torch.randint(300, (50,), generator=seeded(4))
-    with torch.no_grad():
-        want = 7.0 * ((field.sdf(x[idx]) - t[idx]) * 0.06).pow(2).mean()
-    torch.testing.assert_close(got.detach(), want)
-
-
-def test_mapping_with_an_anchor_pulls_the_sdf_there_towards_it(setup):
-    field0, mapper, kfs, max_depth = setup
-    rgb, depth = kfs.image(1)
-    g = seeded(5)
-    x = field0.lo + (field0.hi - field0.lo) * torch.rand(500, 3, generator=g)
-    t = torch.full((500,), 0.5)                                   # a target the rendering terms do not ask for
-    errors = []
-    for anchor in (None, (x, t, 2e4)):
-        field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
-        mapper.run(field, rgb, depth, kfs.poses[1].clone(), 40, [0], max_depth, optimize_poses=False, anchor=anchor)
-        with torch.no_grad():
-            errors.append(float((field.sdf(x) - t).abs().mean()))
-        mapper.forget(field)
-    assert errors[1] < 0.5 * errors[0], errors
-
-
-def test_mapping_through_a_fused_view_trains_the_active_field_for_the_blend_and_leaves_the_others(setup):
-    field0, mapper, kfs, max_depth = setup
-    rgb, depth = kfs.image(1)
-    surface = backproject(depth, kfs.K, kfs.poses[1], 500, seeded(6))
-    other = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(2))
-    with torch.no_grad():
-        other.geo_decoder[-1].bias[0] = 1.0                       # a frozen map that is wrong: SDF ~ +1 at surfaces
-    frozen = [p.detach().clone() for p in other.parameters()]
-    centre = (field0.lo + field0.hi) / 2
-    errors = {}
-    for fused in (False, True):
-        field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
-        view = FusedField([field, other], [centre, centre], unseen=1.0)      # equal weights: blend = mean
-        mapper.run(field, rgb, depth, kfs.poses[1].clone(), 60, [0], max_depth, optimize_poses=False,
-                   view=view if fused else None)
-        with torch.no_grad():
-            errors[fused] = (float(field.sdf(surface).abs().mean()), float(view.sdf(surface).abs().mean()))
-        mapper.forget(field)
-    for p, v in zip(other.parameters(), frozen):
-        assert p.requires_grad and p.grad is None                          # no backward into it, restored after
-        torch.testing.assert_close(p.detach(), v, rtol=0, atol=0)             # the other map is not trained
-    alone, blend = errors[False]
-    assert alone < blend, errors                   # trained alone: its own zero level is at the surface
-    alone, blend = errors[True]
-    assert blend < alone, errors                   # trained through the blend: the blend's is
-
-
-def test_a_fused_view_trusting_the_active_field_trains_it_where_it_has_observed_nothing(setup):
-    """The mapping view trusts the field it trains: with the fusion's default trust, a fresh
-    submap that has observed nothing would weigh unseen^2 and take almost no gradient."""
-    field0, mapper, kfs, max_depth = setup
-    rgb, depth = kfs.image(1)
-    surface = backproject(depth, kfs.K, kfs.poses[1], 500, seeded(6))
-    other = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(2))
-    with torch.no_grad():
-        other.geo_decoder[-1].bias[0] = 1.0                       # wrong, and trusted: it saw the surface
-    other.mark_seen(backproject(depth, kfs.K, kfs.poses[1], 20000, seeded(7)), origin=kfs.poses[1][:3, 3])
-    centre = (field0.lo + field0.hi) / 2
-    errors = {}
-    for trust_first in (False, True):
-        field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
-        view = FusedField([field, other], [centre, centre], trust_first=trust_first)
-        mapper.run(field, rgb, depth, kfs.poses[1].clone(), 60, [0], max_depth, optimize_poses=False, view=view)
-        with torch.no_grad():
-            errors[trust_first] = float(view.sdf(surface).abs().mean())
-        mapper.forget(field)
-    assert errors[True] < 0.5 * errors[False], errors     # measured: 0.19 against 1.01

@@ -54,8 +54,8 @@ class BlindDataset:
         raise GroundTruthRead("the SLAM loop read the ground-truth trajectory")
 
 
-def _run(dataset, extra=()):
-    slam = SLAM(load_config(None, CFG + list(extra)))
+def _run(dataset):
+    slam = SLAM(load_config(None, CFG))
     return slam, slam.run(dataset)
 
 
@@ -70,21 +70,14 @@ def test_blind_dataset_hides_ground_truth():
     assert not hasattr(blind, "_poses")
 
 
-#: global BA's co-visible pairs: keyframes 3 or more apart (local BA matches those 1-2 apart)
-COVISIBLE = ["global_ba.covisible=true", "global_ba.covisible_gap=3"]
-
-
-@pytest.mark.parametrize("extra", [[], COVISIBLE], ids=["neighbours", "covisible"])
-def test_sift_matches_and_trajectory_use_no_ground_truth(one_thread, extra):
+def test_sift_matches_and_trajectory_use_no_ground_truth(one_thread):
     scene = SyntheticScene(width=80, height=60, n_frames=FRAMES)
-    slam_gt, res_gt = _run(scene, extra)
-    slam_blind, res_blind = _run(BlindDataset(scene), extra)
+    slam_gt, res_gt = _run(scene)
+    slam_blind, res_blind = _run(BlindDataset(scene))
     assert res_gt.gt_poses is not None and res_blind.gt_poses is None
     # not vacuous: matches were found, and local and global BA ran with them
     found = [k for k, m in slam_gt.matches.items() if m is not None]
     assert len(slam_gt.keyframes) == 5 and len(found) >= 3, slam_gt.matches
-    if extra:                                                # the co-visible pairs were matched too
-        assert any(abs(b - a) >= 3 for a, b in found), found
     assert slam_gt.timings["global_ba"] > 0
     assert slam_gt.matches.keys() == slam_blind.matches.keys()
     for key, m in slam_gt.matches.items():

@@ -9,8 +9,8 @@ from plgslam import eval as ev
 from plgslam.config import ConfigError, load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
-from plgslam.slam import SLAM, frozen_copy
-from plgslam.submaps import StreamedBlend, Submap
+from plgslam.slam import SLAM
+from plgslam.submaps import StreamedBlend
 
 from benchmarks.mesh_memory import mesh_at_once
 
@@ -213,38 +213,6 @@ def test_submap_switching_runs_global_ba(scene):
     assert len(res.mesh.vertices) == 0 or np.isfinite(res.mesh.vertices).all()
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("mode", ["sequential", "threaded"])
-def test_tracking_near_a_border_fuses_the_neighbouring_submap(scene, mode, device, monkeypatch):
-    on_gpu = [] if device == "cpu" else ["device=cuda", "backend=auto"]      # the kernels and the snapshot on CUDA
-    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0",
-                     "submaps.track_neighbours=1", "global_ba.fused=true", f"mode={mode}", "mapping_queue=1",
-                     *on_gpu), scene.intrinsics)
-    seen, track = [], slam.tracker.track
-
-    def recording(field, *a, **k):
-        seen.append(len(getattr(field, "fields", [field])))
-        return track(field, *a, **k)
-    monkeypatch.setattr(slam.tracker, "track", recording)
-    res = slam.run(scene, max_frames=7)
-    assert len(slam.submaps) >= 2 and np.isfinite(res.poses).all()
-    # one submap until the first switch, then the active one and one neighbour (the margin holds all)
-    assert seen[0] == 1 and 2 in seen and max(seen) == 2, seen
-    assert len(slam.submaps.resident) == 1 and slam.submaps.active not in slam.submaps.resident
-    # measured, sequential: seeds 0 / 1 give 1.12 / 1.17 cm (fused tracking alone 1.28 / 1.17, neither
-    # fusion 4.06 / 1.42 cm; this config switches every two frames); the bound of the single-map runs here
-    assert ev.ate(res.poses, res.gt_poses)["rmse_cm"] < 4.0
-
-
-def test_fused_tracking_without_fused_global_ba_warns():
-    with pytest.warns(UserWarning, match="global_ba.fused"):
-        SLAM(_cfg("submaps.track_neighbours=1"))
-    import warnings
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        SLAM(_cfg("submaps.track_neighbours=1", "global_ba.fused=true"))
-
-
 def test_shared_window_draws_overlap_keyframes_of_other_submaps_and_keeps_their_poses(scene, monkeypatch):
     slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0",
                      "submaps.shared_window=true"), scene.intrinsics)
@@ -264,63 +232,6 @@ def test_shared_window_draws_overlap_keyframes_of_other_submaps_and_keeps_their_
         assert all(slam.keyframes.frames[k].submap != active for k in fixed)
         for k in fixed & set(window):
             torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)      # held fixed
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_anchor_holds_each_new_submap_to_the_older_ones_from_its_first_training_on(scene, device, monkeypatch):
-    on_gpu = [] if device == "cpu" else ["device=cuda", "backend=auto"]
-    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0", "submaps.anchor=200",
-                     *on_gpu), scene.intrinsics)
-    calls, run = [], slam.mapper.run
-
-    def recording(field, *a, anchor=None, **k):
-        calls.append((slam.submaps.active, len(slam.submaps), anchor))
-        return run(field, *a, anchor=anchor, **k)
-    monkeypatch.setattr(slam.mapper, "run", recording)
-    res = slam.run(scene, max_frames=5)
-    assert len(slam.submaps) >= 2 and np.isfinite(res.poses).all()
-    assert all(a is None for _, n, a in calls if n == 1)            # nothing to hold the first submap to
-    later = [(s, a) for s, n, a in calls if n > 1]
-    assert later and all(a is not None and a[2] == 200 for _, a in later)
-    for s, (x, sdf, _) in later:
-        f = slam.submaps.submaps[s].field                           # frozen ones are back on the host
-        assert x.device.type == device and f.contains(x.to(f.lo.device)).all() and (sdf.abs() < 1).all()
-    assert slam.phases["anchor"][1] == len(slam.events)           # drawn once per submap event
-    with pytest.raises(ConfigError, match="submaps.anchor"):
-        _cfg("submaps.anchor=-1")
-
-
-@pytest.mark.parametrize("device", DEVICES)
-def test_fused_mapping_renders_in_the_blend_of_the_overlapping_submaps_and_trains_only_the_active(scene, device,
-                                                                                                   monkeypatch):
-    on_gpu = [] if device == "cpu" else ["device=cuda", "backend=auto"]
-    slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0", "submaps.fused_mapping=true",
-                     "global_ba.enabled=false", "submaps.spill=false", *on_gpu), scene.intrinsics)   # the fields stay objects
-    calls, run = [], slam.mapper.run
-
-    def recording(field, *a, view=None, **k):
-        others = [f for f in (view.fields[1:] if view is not None else [])]
-        before = [[p.detach().clone() for p in f.parameters()] for f in others]
-        out = run(field, *a, view=view, **k)
-        after = [[p.detach().clone() for p in f.parameters()] for f in others]   # before they go back to the host
-        calls.append((slam.submaps.active, len(slam.submaps), field, view, others, before, after))
-        return out
-    monkeypatch.setattr(slam.mapper, "run", recording)
-    res = slam.run(scene, max_frames=6)
-    assert len(slam.submaps) >= 3 and np.isfinite(res.poses).all()
-    assert all(c[3] is None for c in calls if c[1] == 1)                    # one submap: it alone
-    later = [c for c in calls if c[1] > 1]
-    assert later
-    for active, n, field, view, others, before, after in later:
-        assert view is not None and view.fields[0] is field and view.trust_first   # the active one first, trusted
-        want = {id(slam.submaps.submaps[i].field) for i in range(n) if i != active}   # all overlap (margin 2 m)
-        assert {id(f) for f in others} == want
-        for f, ps, qs in zip(others, before, after):
-            assert all(p.requires_grad for p in f.parameters())
-            for v, w in zip(ps, qs):
-                torch.testing.assert_close(w, v, rtol=0, atol=0)            # frozen submaps are not trained
-    for i, s in enumerate(slam.submaps.submaps):
-        assert s.field.lo.device.type == (device if i == slam.submaps.active else "cpu")   # back on the host
 
 
 def _short_run(seed, frames=5):
@@ -454,79 +365,6 @@ def test_final_mapping_trains_the_active_map_with_the_poses_fixed(scene):
 def test_final_rounds_must_not_be_negative():
     with pytest.raises(ConfigError, match="final_rounds"):
         load_config(None, ["global_ba.final_rounds=-1"])
-
-
-def test_loop_start_is_where_the_camera_last_left_the_submap_or_the_last_loop_closed():
-    slam = SLAM(_cfg())
-    slam.events = [(0, "allocated", 0), (5, "allocated", 1), (7, "tracking failed: x", 1), (9, "allocated", 2),
-                   (12, "reactivated", 0)]
-    assert slam._loop_start(0, 12) == 5 and slam._loop_start(1, 14) == 9
-    slam.events.append((12, "loop closed: 3.0 cm over frames 5-12", 0))
-    assert slam._loop_start(1, 14) == 12                  # the part before is tied to submap 0 already
-    with pytest.raises(ConfigError, match="submaps.relocalise_iters"):
-        _cfg("submaps.relocalise_iters=-1")
-    with pytest.raises(ConfigError, match=r"submaps.loop_seen must be in \[0, 1\], got 1.5"):
-        _cfg("submaps.loop_seen=1.5")
-
-
-def test_closing_a_loop_moves_the_frame_to_the_relocalised_pose_and_shares_the_correction_along_the_loop(monkeypatch):
-    from plgslam.tracker import Tracker, TrackResult
-    scene = SyntheticScene(width=W, height=H, n_frames=8)
-    slam = SLAM(_cfg("mapping.keyframe_every=2", "submaps.relocalise_iters=50"))
-    slam.run(scene, max_frames=7)
-    f = scene[7]
-    frame = slam._new_frame(f.rgb, f.depth, f.timestamp)
-    frame.pose = slam.trajectory_tensors(last=1)[0].clone()
-    target = frame.pose.clone()
-    target[:3, 3] += torch.tensor([0.03, -0.02, 0.0])                   # where the re-activated map puts it
-    answer = {"pose": target, "failed": False}
-    monkeypatch.setattr(Tracker, "track", lambda self, *a: TrackResult(answer["pose"], 0.0, answer["failed"]))
-    before = slam.keyframes.poses.clone()
-    slam.events += [(3, "allocated", 1), (7, "reactivated", 0)]         # the camera left submap 0 at frame 3
-    s0 = slam.submaps.submaps[0]                                        # submap 1: frames 4 and 6's, built in the loop
-    slam.submaps.submaps.append(Submap(frozen_copy(s0.field), s0.centre.clone(), s0.half))
-    for kf in slam.keyframes.frames:
-        kf.submap = int(kf.frame >= 4)
-    probe = s0.field.lo + 0.3 * (s0.field.hi - s0.field.lo)
-    sdf_before = slam.submaps.submaps[1].field.sdf(probe[None]).detach()
-    pose = slam._close_loop(frame)
-    torch.testing.assert_close(pose, target)
-    assert slam.events[-1][1] == "loop closed: 3.6 cm over frames 3-7"
-    shift = slam.keyframes.poses[:, :3, 3] - before[:, :3, 3]
-    for k, kf in enumerate(slam.keyframes.frames):                      # frames 0, 2 before the loop; 4, 6 in it
-        share = max(kf.frame - 3, 0) / 4                                # no rotation: a pure share of the offset
-        torch.testing.assert_close(shift[k], share * (target[:3, 3] - frame.pose[:3, 3]), atol=1e-6, rtol=0)
-    d = 0.5 * (target[:3, 3] - frame.pose[:3, 3]).double()                # the mean of its keyframes' shares 1/4, 3/4
-    moved_map = slam.submaps.submaps[1]
-    torch.testing.assert_close(moved_map.centre, s0.centre + d)
-    torch.testing.assert_close(moved_map.field.sdf(probe[None] + d.float()).detach(), sdf_before, atol=2e-5, rtol=0)
-    assert s0.field.offset.abs().sum() == 0                             # the re-activated one holds the world frame
-    n_events, poses = len(slam.events), slam.keyframes.poses.clone()
-    for small, failed in ((True, False), (False, True)):                # tracking noise, or a failed re-track
-        answer["pose"] = frame.pose.clone()
-        answer["pose"][0, 3] += 0.01 if small else 0.05
-        answer["failed"] = failed
-        assert slam._close_loop(frame) is frame.pose
-    assert len(slam.events) == n_events and torch.equal(slam.keyframes.poses, poses)
-    answer["pose"], answer["failed"] = target, False                    # a large correction, but from a view
-    monkeypatch.setattr(slam, "seen_share", lambda *a, **k: 0.3)         # the re-activated map mostly never saw
-    assert slam._close_loop(frame) is frame.pose
-    assert slam.events[-1][1] == "loop not closed: the submap saw 30 % of the view"
-    assert torch.equal(slam.keyframes.poses, poses)
-
-
-def test_seen_share_is_the_part_of_the_view_a_submap_saw():
-    scene = SyntheticScene(width=W, height=H, n_frames=4)
-    slam = SLAM(_cfg())
-    slam.run(scene, max_frames=3)
-    f = scene[2]
-    T, depth = slam.trajectory_tensors(last=1)[0], torch.as_tensor(f.depth, dtype=torch.float32)
-    # next to the one view it mapped (frame 0): 0.79 measured, not 1, as the far wall lay outside the box
-    # when frame 0 was marked (the box grew to it later); above the gate's default of 1/2
-    assert slam.seen_share(slam.field, depth, T) > slam.cfg.submaps.loop_seen
-    fresh = TriplaneField(slam.field.lo, slam.field.hi, slam.cfg.field, slam.cfg.backend)
-    assert slam.seen_share(fresh, depth, T) == 0.0                      # a map that saw nothing
-    assert slam.seen_share(slam.field, torch.zeros_like(depth), T) == 0.0   # no valid depth
 
 
 @pytest.mark.parametrize("device", DEVICES)

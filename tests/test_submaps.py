@@ -327,75 +327,6 @@ def test_manager_fused_covers_all_submaps():
     assert len(m.fused([1]).fields) == 1
 
 
-def test_neighbours_are_submaps_whose_widened_core_holds_the_camera_nearest_first():
-    m = _manager()                                       # cores of edge 2, margin 0.5
-    for c in ([0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]):
-        m.allocate(torch.tensor(c))
-    assert m.active == 2
-    assert m.neighbours(torch.tensor([0.0, 1.2, 0.0]), 2) == [0]          # 0.2 into submap 0's margin only
-    assert m.neighbours(torch.tensor([0.9, 1.1, 0.0]), 2) == [0, 1]       # both, 0 is nearer
-    assert m.neighbours(torch.tensor([1.1, 1.1, 0.0]), 2) == [1, 0]       # both, 1 is nearer
-    assert m.neighbours(torch.tensor([0.9, 1.1, 0.0]), 1) == [0]
-    assert m.neighbours(torch.tensor([0.0, 2.6, 0.0]), 2) == []           # beyond 0's core + margin
-
-
-def test_tracking_field_fuses_the_active_submap_first_with_its_neighbours():
-    m = _manager()
-    m.allocate(torch.zeros(3))
-    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
-    with torch.no_grad():
-        m.submaps[0].field.features.normal_(0, 0.3, generator=seeded(5))
-    m.submaps[0].field.mark_seen(torch.tensor([[0.9, 0.0, 0.0]]))
-    m.submaps[1].field.mark_seen(torch.tensor([[2.5, 0.0, 0.0]]))
-    assert m.tracking_field(torch.tensor([3.0, 0.0, 0.0]), 1) is m.field  # far from submap 0
-    assert m.resident == set()
-    f = m.tracking_field(torch.tensor([1.2, 0.0, 0.0]), 1)
-    assert isinstance(f, FusedField) and [id(x) for x in f.fields] == [id(m.field), id(m.submaps[0].field)]
-    assert m.resident == {0} and torch.equal(f.beta, m.field.beta)
-    pts = torch.tensor([[0.9, 0.0, 0.0], [2.5, 0.0, 0.0], [1.7, 0.9, 0.9]])
-    assert f.is_seen(pts).tolist() == [True, True, False]            # seen by one submap or the other
-    with torch.no_grad():                                            # where only submap 0 saw: submap 0
-        torch.testing.assert_close(f(pts[:1])[0], m.submaps[0].field(pts[:1])[0], atol=2e-3, rtol=0)
-
-
-def test_resident_neighbours_survive_release_until_out_of_reach():
-    m = _manager()
-    m.allocate(torch.zeros(3))
-    m.allocate(torch.tensor([2.0, 0.0, 0.0]))
-    log = _record_moves(m, [])
-    m.tracking_field(torch.tensor([1.2, 0.0, 0.0]), 1)
-    log.clear()
-    m.release()
-    assert log == []                                     # neither the active nor the resident submap moves
-    log.clear()
-    m.tracking_field(torch.tensor([3.0, 0.0, 0.0]), 1)
-    assert m.resident == set() and (0, "cpu") in log
-
-
-def test_anchor_points_lie_near_surfaces_other_submaps_saw_in_the_active_box():
-    m = _manager()
-    m.allocate(torch.zeros(3))                                   # box [-1.5, 1.5]^3
-    g = seeded(2)
-    wall = torch.cat([torch.full((400, 1), 1.2), torch.rand(400, 2, generator=g) * 2 - 1], 1)
-    m.submaps[0].field.mark_seen(wall)                           # a wall at x = 1.2, in the overlap
-    assert m.anchor_points(100) is None                          # no other submap yet
-    m.update(torch.tensor([2.0, 0.0, 0.0]))                      # allocates submap 1, box [0.5, 3.5] x ...
-    x, sdf = m.anchor_points(100, seeded(3))
-    assert 0 < len(x) <= 100 and x.shape == (len(sdf), 3)
-    assert m.field.contains(x).all() and m.submaps[0].field.is_seen(x).all()
-    assert ((x[:, 0] - 1.2).abs() <= 0.5).all()                  # within the dilated seen cells of the wall
-    with torch.no_grad():
-        torch.testing.assert_close(sdf, m.submaps[0].field.sdf(x))  # the only other submap there
-    assert (sdf.abs() < 1).all()
-    assert m.overlapping() == [0]
-    m.update(torch.tensor([4.5, 0.0, 0.0]))                      # submap 2: box [3.0, 6.0], meets submap 1 only
-    assert m.overlapping() == [1] and m.anchor_points(100) is None   # submap 1 saw nothing there
-    m.submaps[1].field.mark_seen(wall)
-    assert m.update(torch.zeros(3)) == "reactivated" and m.active == 0
-    assert m.overlapping() == [1] and m.overlapping(older=True) == []
-    assert m.anchor_points(100) is None                          # the first submap is held to no later one
-
-
 def _state(field):
     return {k: v.detach().cpu().clone() for k, v in field.state_dict().items()}
 
@@ -418,7 +349,7 @@ def test_a_spilled_submap_leaves_memory_and_comes_back_exactly(tmp_path, device)
     s0 = m.submaps[0]
     assert not s0.in_memory and s0.path.is_file() and s0.path.parent.parent == tmp_path
     assert torch.equal(s0.lo, box[0]) and torch.equal(s0.hi, box[1])     # its box is known without reading it
-    assert m.covering(torch.tensor([[1.0, 0.0, 0.0]])) == [0, 1] and m.overlapping() == [0]
+    assert m.covering(torch.tensor([[1.0, 0.0, 0.0]])) == [0, 1]
     assert m.update(torch.tensor([0.0, 0.0, 0.0])) == "reactivated"
     assert s0.in_memory and m.field.features.device.type == device and not m.submaps[1].in_memory
     assert _same_state(_state(m.field), before)

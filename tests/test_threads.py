@@ -122,21 +122,10 @@ def test_threaded_submap_updates_reach_the_tracker(scene, extra):
     torch.testing.assert_close(snap.features, live.features.detach(), rtol=0, atol=0)
 
 
-def test_tracking_stream_is_a_no_op_on_cpu(scene):
-    slam = SLAM(_threaded("tracking_stream=true"))
-    res = slam.run(scene, max_frames=6)
-    assert not slam._handoff.on and slam._handoff.stream is None
-    assert np.isfinite(res.poses).all() and len(slam.refs) == 6
-
-
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA only")
-@pytest.mark.parametrize("stream", [False, True], ids=["one-stream", "tracking-stream"])
-def test_threaded_cuda_run(scene, stream):
-    slam = SLAM(_threaded("device=cuda", "mapping.first_iters=100", "mapping_queue=4", f"tracking_stream={stream}"))
+def test_threaded_cuda_run(scene):
+    slam = SLAM(_threaded("device=cuda", "mapping.first_iters=100", "mapping_queue=4"))
     res = slam.run(scene)
-    assert slam._handoff.on == stream
-    if stream:
-        assert slam._handoff.stream != torch.cuda.default_stream() and slam._track_field.backend != "taichi"
     a = ev.ate(res.poses, res.gt_poses)
     assert np.isfinite(res.poses).all() and a["rmse_cm"] < 4.0 and a["max_cm"] < 8.0, a   # the CPU test's bound
     torch.testing.assert_close(slam._track_field.features, slam.field.features.detach(), rtol=0, atol=0)

@@ -3,7 +3,7 @@ import dataclasses
 
 import pytest
 
-from plgslam.config import (ConfigError, SLAMConfig, load_config, merge, parse_overrides, preset_names,
+from plgslam.config import (REMOVED, ConfigError, SLAMConfig, load_config, merge, parse_overrides, preset_names,
                             save_config, to_dict)
 
 
@@ -73,6 +73,12 @@ def test_unknown_key_suggests_closest(override, suggestion):
     with pytest.raises(ConfigError) as e:
         load_config(None, [override])
     assert "unknown config key" in str(e.value) and suggestion in str(e.value)
+
+
+@pytest.mark.parametrize("key", sorted(REMOVED))
+def test_a_removed_key_says_it_was_removed(key):
+    with pytest.raises(ConfigError, match=rf"unknown config key '{key}': that option was removed"):
+        load_config(None, [f"{key}=1"])
 
 
 def test_unknown_key_in_yaml(tmp_path):

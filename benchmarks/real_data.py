@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
     p.add_argument("--size", default="640x480", help="WxH the frames are resized to")
     p.add_argument("--frames", type=int, help="at most this many frames per sequence")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0], help="plgslam seeds")
+    p.add_argument("--seeds", nargs="*", type=int, default=[0], help="plgslam seeds (none: the peers alone)")
     p.add_argument("--config", help="plgslam config file or preset (default: the defaults)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="plgslam config overrides")
     p.add_argument("--peers", nargs="*", default=list(PEERS), choices=PEERS)

@@ -68,3 +68,13 @@ def orthonormalize(T: torch.Tensor) -> torch.Tensor:
     out = T.clone()
     out[..., :3, :3] = (U @ Vh).to(T.dtype)
     return out
+
+
+def project(K: torch.Tensor, T_wc: torch.Tensor, x_w: torch.Tensor):
+    """World points (M, 3) into cameras T_wc (M, 4, 4) or (4, 4): (uv (M, 2), z (M,))."""
+    R, t = T_wc[..., :3, :3], T_wc[..., :3, 3]
+    pc = (R.transpose(-1, -2) @ (x_w - t)[..., None])[..., 0]
+    z = pc[:, 2]
+    uv = torch.stack([K[0, 0] * pc[:, 0] / z.clamp_min(1e-6) + K[0, 2],
+                      K[1, 1] * pc[:, 1] / z.clamp_min(1e-6) + K[1, 2]], -1)
+    return uv, z

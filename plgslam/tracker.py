@@ -133,8 +133,7 @@ class Tracker:
 
     def _run(self, field, *inputs):
         """:meth:`optimise`, replayed from a CUDA graph where possible."""
-        fused = not hasattr(field, "layout")        # several submaps (FusedField): no graph, run eagerly
-        if fused or not (self.cfg.cuda_graph and inputs[0].is_cuda and self.graph_error is None):
+        if not (self.cfg.cuda_graph and inputs[0].is_cuda and self.graph_error is None):
             return self.optimise(field, *inputs)
         try:
             graph = self._graph_for(field, inputs)

@@ -7,7 +7,8 @@ import torch
 from plgslam.datasets import SyntheticScene
 from plgslam.features import match_pair, sift_features
 from plgslam.geometry import apply_delta
-from plgslam.mapper import _bilinear, project, reprojection_loss, warping_loss
+from plgslam.geometry import project
+from plgslam.losses import bilinear, reprojection_loss, warping_loss
 from plgslam.render import pixel_dirs, rays_world
 
 from _common import seeded
@@ -44,7 +45,7 @@ def _warp(pair, poses):
 def test_bilinear_is_exact_at_pixel_centres_and_interpolates():
     img = torch.arange(12.0).view(3, 4, 1)
     uv = torch.tensor([[0.0, 0.0], [3.0, 2.0], [1.0, 1.0], [1.5, 0.0], [2.0, 0.5]])
-    torch.testing.assert_close(_bilinear(img, uv)[:, 0], torch.tensor([0.0, 11.0, 5.0, 1.5, 4.0]))
+    torch.testing.assert_close(bilinear(img, uv)[:, 0], torch.tensor([0.0, 11.0, 5.0, 1.5, 4.0]))
 
 
 def test_project_inverts_backprojection(pair):

@@ -8,7 +8,8 @@ from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
 from plgslam.keyframes import KeyframeDatabase, backproject
-from plgslam.mapper import Mapper, _bilinear, pack_matches, packed_reprojection_loss, reprojection_loss
+from plgslam.losses import bilinear, pack_matches, packed_reprojection_loss, reprojection_loss
+from plgslam.mapper import Mapper
 
 from _common import seeded
 
@@ -23,14 +24,14 @@ def test_batched_bilinear_equals_grid_sample():
     uv = torch.rand(500, 2, generator=g, dtype=torch.float64) * torch.tensor([W - 1, H - 1], dtype=torch.float64)
     uv[:3] = torch.tensor([[0.0, 0.0], [W - 1, H - 1], [W - 1, 0.0]], dtype=torch.float64)   # corners
     slot = torch.randint(0, 3, (500,), generator=g)
-    got = _bilinear(imgs, uv, slot)
+    got = bilinear(imgs, uv, slot)
     for s in range(3):
         m = slot == s
         grid = torch.stack([uv[m, 0] / (W - 1) * 2 - 1, uv[m, 1] / (H - 1) * 2 - 1], -1).view(1, 1, -1, 2)
         want = torch.nn.functional.grid_sample(imgs[s].permute(2, 0, 1)[None], grid, align_corners=True)[0, :, 0].t()
         torch.testing.assert_close(got[m], want, rtol=0, atol=1e-12)
     inner = uv[3:].clone().requires_grad_(True)          # the clamp at the corners has a kink
-    torch.autograd.gradcheck(lambda q: _bilinear(imgs, q, slot[3:]), (inner,))
+    torch.autograd.gradcheck(lambda q: bilinear(imgs, q, slot[3:]), (inner,))
 
 
 def test_packed_reprojection_equals_pairwise():

@@ -8,7 +8,7 @@ EXAMPLES = """examples:
   plgslam run demo --out runs/demo                      # the built-in synthetic scene
   plgslam run data/tum_fr3_teddy --out runs/teddy --config real_depth   # preset for Kinect-like depth
   plgslam run data/replica/room0 --out runs/room0 --config my.yaml --frames 200
-  plgslam eval runs/teddy
+  plgslam eval runs/room0 --points 2000000                # GT mesh found beside the Replica scene
   plgslam bench --device cpu --quick
 """
 
@@ -26,7 +26,8 @@ def _run(args) -> int:
         opts.update(n_frames=args.demo_frames)
     try:
         run_to_folder(args.data, args.out, args.config, args.set, quiet=args.quiet, max_frames=args.frames,
-                      dataset_options=opts, checkpoint_every=args.checkpoint_every, resume=args.resume)
+                      dataset_options=opts, checkpoint_every=args.checkpoint_every, resume=args.resume,
+                      viewer=args.viewer)
     except KeyboardInterrupt:
         print(f"plgslam run: interrupted; continue with: plgslam run {args.data} --out {args.out} --resume",
               file=sys.stderr)
@@ -36,12 +37,14 @@ def _run(args) -> int:
 
 def _eval(args) -> int:
     import json
-    import pathlib
-    path = pathlib.Path(args.run) / "metrics.json"
-    if not path.is_file():
-        print(f"plgslam eval: {path} not found (is {args.run} a finished run folder?)", file=sys.stderr)
-        return 2
-    print(json.dumps(json.loads(path.read_text()), indent=2))
+
+    from .progress import Phases
+    from .scoring import evaluate_folder, summary
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    m = evaluate_folder(args.run, args.gt_mesh, args.gt_traj, args.points,
+                        Phases(args.quiet).callback("evaluation", "step"), log)
+    print(json.dumps(m, indent=2))
+    log(summary(m))
     return 0
 
 
@@ -74,11 +77,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resize", type=float, metavar="FACTOR", help="scale the images (and intrinsics), e.g. 0.5")
     r.add_argument("--demo-frames", type=int, default=100, help="length of the synthetic demo sequence")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.add_argument("--viewer", nargs="?", const="live", metavar="FILE.rrd",
+                   help="stream to the rerun viewer (pip install plgslam[viz]); with a file, record to it instead")
     r.add_argument("--checkpoint-every", type=int, default=25, metavar="N", help="checkpoint every N frames (0: never)")
     r.add_argument("--resume", action="store_true", help="continue the stopped run in --out from its checkpoint")
     r.set_defaults(fn=_run)
-    e = sub.add_parser("eval", help="print the metrics of a finished run folder")
+    e = sub.add_parser("eval", help="score a finished run folder again (metrics.json, alignment.txt, mesh_gt_frame.ply)")
     e.add_argument("run", help="run folder")
+    e.add_argument("--gt-mesh", metavar="M", help="GT mesh (default: the dataset's; Replica ../<scene>_mesh.ply, "
+                   "ScanNet *_vh_clean_2.ply)")
+    e.add_argument("--gt-traj", metavar="T", help="GT trajectory, TUM format (default: the dataset's)")
+    e.add_argument("--points", type=int, default=1_000_000, metavar="N", help="sample points per mesh")
+    e.add_argument("--quiet", action="store_true", help="no progress output")
     e.set_defaults(fn=_eval)
     b = sub.add_parser("bench", help="kernel microbenchmarks against pure torch")
     b.add_argument("--device", default="cpu", choices=["cpu", "cuda"])

@@ -29,8 +29,8 @@ class FieldConfig:
 
 @dataclass(frozen=True)
 class RenderConfig:
-    n_stratified: int = 32
-    n_surface: int = 8
+    n_stratified: int = 32                #: stratified samples per ray on [near, far]
+    n_surface: int = 8                    #: extra samples per ray around the observed depth
     surface_band: float = 0.03            #: half width of the surface sample band (m)
     near: float = 0.05                    #: ray start (m)
     far_factor: float = 1.2               #: stratified samples end at far_factor * depth
@@ -38,12 +38,12 @@ class RenderConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    color: float = 5.0
-    depth: float = 1.0
+    color: float = 5.0                    #: colour loss weight
+    depth: float = 1.0                    #: depth loss weight
     sdf_center: float = 200.0             #: |D - z| <= 0.4 tr
     sdf_tail: float = 10.0                #: 0.4 tr < |D - z| <= tr
-    free_space: float = 10.0
-    smooth: float = 0.001
+    free_space: float = 10.0              #: free-space loss weight (samples before the truncation band)
+    smooth: float = 0.001                 #: feature smoothness loss weight
     smooth_region: int = 16               #: texels per side of the smoothness region
 
 
@@ -51,11 +51,11 @@ class LossConfig:
 class TrackingConfig:
     iters: int = 10                       #: optimisation iterations per frame
     max_iters: int = 0                    #: > iters: go on in blocks of iters while the pose still moves, up to this (0: off)
-    pixels: int = 1000
+    pixels: int = 1000                    #: rays sampled per iteration
     warmup_frames: int = 0                #: the first N frames (a young map): warmup_iters iterations, no SDF terms
-    warmup_iters: int = 40
-    lr_rot: float = 2e-3
-    lr_trans: float = 2e-3
+    warmup_iters: int = 40                #: iterations per frame during the warm-up frames
+    lr_rot: float = 2e-3                  #: rotation learning rate
+    lr_trans: float = 2e-3                #: translation learning rate
     lr_final: float = 1.0                 #: learning rates fall geometrically to this fraction over a block (1: constant)
     border: int = 8                       #: pixels ignored at the image border
     robust_k: float = 10.0                #: drop pixels whose depth error > k * median
@@ -64,7 +64,7 @@ class TrackingConfig:
     min_known_fraction: float = 0.05      #: fewer rays ending in mapped space: tracking failure
     max_step_trans: float = 0.15          #: a larger correction of the prediction (m) is a failure
     max_step_rot: float = 0.3             #: likewise for rotation (rad)
-    const_velocity: bool = True
+    const_velocity: bool = True           #: predict each pose by the last motion (else the last pose)
     cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
 
     def __post_init__(self):
@@ -78,14 +78,14 @@ class TrackingConfig:
 @dataclass(frozen=True)
 class MappingConfig:
     every: int = 4                        #: map every N frames
-    iters: int = 15
-    pixels: int = 2000
+    iters: int = 15                       #: optimisation iterations per mapped frame
+    pixels: int = 2000                    #: rays sampled per iteration
     first_iters: int = 100                #: iterations on the first frame
-    keyframe_every: int = 4
+    keyframe_every: int = 4               #: every N-th frame becomes a keyframe
     window: int = 10                      #: keyframes per local BA window
-    lr_features: float = 0.01
-    lr_decoders: float = 0.005
-    lr_beta: float = 0.001
+    lr_features: float = 0.01             #: tri-plane feature learning rate
+    lr_decoders: float = 0.005            #: decoder learning rate
+    lr_beta: float = 0.001                #: SDF density sharpness learning rate
     lr_pose: float = 1e-3                 #: keyframe pose updates (rotation and translation)
     optimize_poses: bool = True           #: local BA (poses with the map)
     bounds_margin: float = 1.0            #: metres added around observed points
@@ -126,11 +126,11 @@ class GlobalBAConfig:
     """Global bundle adjustment over the whole keyframe database (PLGSLAM Sec. 3.4)."""
     enabled: bool = True                  #: False: local BA only (ablation)
     every_keyframes: int = 10             #: run after this many new keyframes (and on a switch)
-    iters: int = 20
+    iters: int = 20                       #: iterations per global BA call
     keyframes: int = 12                   #: keyframes drawn at random from the whole database
     max_submaps: int = 3                  #: submaps one call may touch (on the device together)
-    pixels: int = 2000
-    lr_pose: float = 5e-4
+    pixels: int = 2000                    #: rays sampled per iteration
+    lr_pose: float = 5e-4                 #: keyframe pose learning rate
     lr_map_scale: float = 0.5             #: map learning rates times this during global BA
     warp_color: float = 0.5               #: neural warping colour loss weight
     warp_depth: float = 0.5               #: neural warping depth loss weight
@@ -168,7 +168,7 @@ class SLAMConfig:
     device: str = "auto"                  #: auto (cuda if present) | cpu | cuda
     mode: str = "auto"                    #: auto (threaded on CUDA, else sequential) | sequential | threaded
     mapping_queue: int = 8                #: threaded mode: frames tracking may run ahead of mapping
-    seed: int = 0
+    seed: int = 0                         #: random seed of sampling and initialisation
 
     def __post_init__(self):
         if self.mode not in MODES:

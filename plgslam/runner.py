@@ -11,11 +11,12 @@ import sys
 import time
 
 import numpy as np
-from tqdm import tqdm
 
 from . import eval as ev
+from . import scoring
 from .config import SLAMConfig, load_config, save_config
 from .datasets import open_dataset
+from .progress import Phases
 from .slam import SLAM
 
 
@@ -45,26 +46,25 @@ def trajectory_error(result) -> dict | None:
     return ev.ate(result.poses, result.gt_poses)
 
 
-def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 200000, ate: dict | None = None) -> dict:
-    """Metrics of a finished run: ATE when GT poses exist, mesh metrics when a GT mesh exists
-    (``mesh``: GT frustum-culled, the published protocol; ``mesh_observed``: GT culled further to
-    the surface the frames' depth observed, :func:`plgslam.eval.observed_mask`).
-    ``ate`` is :func:`trajectory_error` of the run, when already computed."""
+def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int | None = None,
+             ate: dict | None = None, progress=None) -> dict:
+    """Metrics of a finished run (:func:`plgslam.scoring.score`): ATE and RPE when GT poses exist,
+    mesh metrics when a GT mesh exists (the dataset's own, or Replica's / ScanNet's found beside
+    its folder; ``mesh``: GT frustum-culled, the published protocol; ``mesh_observed``: GT culled
+    further to the surface the frames' depth observed), depth L1 on keyframes when ``slam`` is given.
+    ``ate`` is :func:`trajectory_error` of the run, when already computed; ``mesh_points`` default
+    :data:`plgslam.scoring.MESH_POINTS`; ``progress(done, total)``."""
     metrics: dict = {"frames": int(len(result.poses)), "tracking_failures": len(result.tracking_failures),
                      "bad_frames_skipped": len(getattr(dataset, "bad_frames", []))}
     a = trajectory_error(result) if ate is None else ate
-    if a is not None:
-        metrics["ate"] = {k: a[k] for k in ("rmse_cm", "mean_cm", "median_cm", "max_cm")}
-    gt_mesh = getattr(dataset, "gt_mesh", None)
-    if gt_mesh is not None and len(result.mesh.faces) and a is not None:
-        est = result.mesh.copy()
-        est.apply_transform(a["transform"])              # compare in the GT frame
-        intr = dataset.intrinsics
-        keys = ("accuracy_cm", "completion_cm", "completion_ratio_pct")
-        depths = (dataset[i].depth for i in range(len(result.gt_poses)))    # the GT surface the camera saw
-        frustum, observed = ev.mesh_metrics_both(est, gt_mesh(), result.gt_poses, intr, depths, n_points=mesh_points)
-        metrics["mesh"] = {k: frustum[k] for k in keys}
-        metrics["mesh_observed"] = {k: observed[k] for k in keys}
+    traj = None if a is None else (scoring.trajectory_scores(result.poses, result.gt_poses)[0], a)
+    gt_mesh = scoring.gt_mesh_of(dataset)
+    n = len(result.poses)
+    depths = lambda: (dataset[i].depth for i in range(n))      # noqa: E731  the GT surface the camera saw
+    scores, _ = scoring.score(result.poses, result.gt_poses, result.mesh, gt_mesh, dataset.intrinsics, depths,
+                              slam, mesh_points or scoring.MESH_POINTS, progress,
+                              traj=traj if traj is not None else False)
+    metrics.update(scores)
     if slam is not None:
         n = max(len(result.poses), 1)
         metrics["seconds_per_frame"] = {k: v / n for k, v in slam.timings.items()}
@@ -75,7 +75,9 @@ def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 20000
 
 
 def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = None) -> None:
-    """Trajectory (TUM), mesh (PLY), metrics (JSON) and plots; ``ate`` as in :func:`evaluate`."""
+    """Trajectory (TUM), mesh (PLY), metrics (JSON) and plots; with GT poses also the alignment
+    to them (alignment.txt) and the mesh in the GT frame (mesh_gt_frame.ply); ``ate`` as in
+    :func:`evaluate`."""
     ev.save_trajectory_tum(out / "trajectory.txt", result.timestamps, result.poses)
     if len(result.mesh.faces):
         ev.save_mesh_ply(out / "mesh.ply", result.mesh)
@@ -86,21 +88,24 @@ def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = N
         ev.save_trajectory_tum(out / "groundtruth.txt", result.timestamps, result.gt_poses)
         ev.plot_trajectory(out / "trajectory.png", aligned, result.gt_poses, a["errors_cm"])
         ev.plot_errors(out / "ate_over_time.png", result.timestamps, a["errors_cm"])
+        scoring.write_alignment(out, scoring.pose_alignment(result.poses, result.gt_poses), result.mesh)
     else:
         ev.plot_trajectory(out / "trajectory.png", result.poses, None, None)
 
 
 CHECKPOINT = "checkpoint.pt"
+SCORES = ("ate", "rpe", "mesh", "mesh_observed", "depth_l1")
 
 
 def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=None, quiet: bool = False,
                   max_frames: int | None = None, dataset_options: dict | None = None,
-                  checkpoint_every: int = 25, resume: bool = False) -> dict:
+                  checkpoint_every: int = 25, resume: bool = False, viewer: str | None = None) -> dict:
     """Run SLAM on ``data`` (a dataset folder, 'demo', or an RGBDDataset) and write ``out``.
 
     A checkpoint is written every ``checkpoint_every`` frames, on Ctrl-C and on an error, so
     a stopped run loses at most that many frames; ``resume=True`` continues the run in ``out``
-    (``data`` and the config then come from the run folder)."""
+    (``data`` and the config then come from the run folder). ``viewer``: 'live' or a .rrd file
+    (:class:`plgslam.viewer.Viewer`)."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log, file_log = _loggers(out, quiet)
@@ -129,7 +134,12 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
     t0, start = time.perf_counter(), len(slam.refs)
 
     gt = dataset.gt_poses() if getattr(dataset, "has_gt", False) else None
-    bar = None if quiet else tqdm(total=n, initial=start, unit="frame", dynamic_ncols=True, file=sys.stderr)
+    phases = Phases(quiet)
+    view = None
+    if viewer is not None:
+        from .viewer import Viewer
+        view = Viewer(viewer)
+    bar = phases.bar("frames", n, "frame", initial=start)
 
     def progress(i, total, s):
         if checkpoint_every and (i + 1) % checkpoint_every == 0:
@@ -137,16 +147,21 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         status = {"submap": s.submaps.active, "kf": len(s.keyframes), "fail": len(s.failures)}
         if gt is not None and (i + 1) % 10 == 0 and i > 0 and np.isfinite(gt[:i + 1]).all():
             status["ATE_cm"] = f"{ev.ate(s.trajectory(), gt[:i + 1])['rmse_cm']:.2f}"
+        if view is not None:
+            view.frame(i, s, dataset[i])
         if bar is not None:
             bar.update(1)
             bar.set_postfix(status, refresh=False)
+            if i + 1 == total:                 # the later phases have bars of their own
+                bar.close()
         if (i + 1) % max(1, total // 20) == 0 or i + 1 == total:
             fps = (i + 1 - start) / (time.perf_counter() - t0)
             file_log.info(f"frame {i + 1}/{total}  {fps:.2f} frames/s  "
                           + "  ".join(f"{k} {v}" for k, v in status.items()))
 
     try:
-        result = slam.run(dataset, max_frames=n, progress=progress)
+        result = slam.run(dataset, max_frames=n, progress=progress,
+                          phases=lambda name, unit: phases.callback(name, unit))
         if bar is not None:
             bar.close()
     except KeyboardInterrupt:
@@ -158,10 +173,14 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         log.error(f"stopped at frame {len(slam.refs)}: {e}; checkpoint saved, continue with --resume")
         raise
     slam.save(out / CHECKPOINT)
+    if view is not None:
+        view.finish(slam, result.mesh)
+        view.close()
     log.info(f"tracked {n} frames in {time.perf_counter() - t0:.1f} s; evaluating")
     a = trajectory_error(result)
-    metrics = evaluate(result, dataset, slam, ate=a)
+    metrics = evaluate(result, dataset, slam, ate=a, progress=phases.callback("evaluation", "step"))
     write_outputs(out, result, metrics, ate=a)
-    log.info("metrics: " + json.dumps({k: v for k, v in metrics.items() if k in ("ate", "mesh", "mesh_observed")}))
+    file_log.info("metrics: " + json.dumps(ev.io.to_jsonable({k: v for k, v in metrics.items() if k in SCORES})))
+    log.info(scoring.summary(metrics))
     log.info(f"wrote {', '.join(sorted(p.name for p in out.iterdir()))}")
     return metrics

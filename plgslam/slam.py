@@ -556,8 +556,10 @@ class SLAM:
         return torch.stack(poses).cpu().numpy().astype(np.float64)
 
     # ---- whole sequences -----------------------------------------------------------------
-    def run(self, dataset, max_frames: int | None = None, progress=None) -> SLAMResult:
-        """Run on every frame of ``dataset`` (an RGBDDataset); returns a :class:`SLAMResult`."""
+    def run(self, dataset, max_frames: int | None = None, progress=None, phases=None) -> SLAMResult:
+        """Run on every frame of ``dataset`` (an RGBDDataset); returns a :class:`SLAMResult`.
+        ``progress(i, n, slam)`` after each frame; ``phases(name, unit)`` gives the ``progress``
+        callback of :meth:`finish` and :meth:`mesh` (or None)."""
         if self.keyframes is None:
             self._setup(dataset.intrinsics)
         n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
@@ -566,16 +568,18 @@ class SLAM:
             self.track(frame.rgb, frame.depth, frame.timestamp)
             if progress is not None:
                 progress(i, n, self)
-        self.finish()
+        phase = phases or (lambda name, unit: None)
+        self.finish(phase("final global BA", "round"))
         gt = dataset.gt_poses() if getattr(dataset, "has_gt", False) else None
-        return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(), {},
+        return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(progress=phase("meshing", "pass")), {},
                           list(self.failures), None if gt is None else np.asarray(gt)[:n])
 
-    def finish(self) -> None:
+    def finish(self, progress=None) -> None:
         """After the last frame (:meth:`run` calls it; a stream's caller may): every frame
         mapped, then ``global_ba.final_rounds`` global BA calls over the whole keyframe database,
         which train the maps further where mapping ran few iterations and refine the keyframe
-        poses. Once per frame count: called again without new frames, it does nothing."""
+        poses. Once per frame count: called again without new frames, it does nothing.
+        ``progress(done, total)`` after each step (the final mapping, then each round)."""
         g = self.cfg.global_ba
         self.flush()
         n = self._frames_in()
@@ -584,9 +588,14 @@ class SLAM:
             return
         t0 = time.perf_counter()
         with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+            steps = g.final_rounds + (self.cfg.mapping.final_iters > 0)
             self._final_mapping()
-            for _ in range(g.final_rounds):
+            if steps > g.final_rounds and progress is not None:
+                progress(1, steps)
+            for r in range(g.final_rounds):
                 self.global_ba()
+                if progress is not None:
+                    progress(steps - g.final_rounds + r + 1, steps)
             if self._mapping is not None:          # threaded: tracking goes on from the refined map
                 self._refresh_track_field()
                 with self._view_lock:
@@ -613,16 +622,19 @@ class SLAM:
                             sorted(window), self.max_depth, optimize_poses=False)
 
     # ---- outputs -------------------------------------------------------------------------
-    def mesh(self, voxel: float | None = None, submap: int | None = None):
+    def mesh(self, voxel: float | None = None, submap: int | None = None, progress=None):
         """Mesh (trimesh) of all submaps fused by IDW (or of one ``submap``), limited to
         space seen by a keyframe and observed by a submap (an untrained field's zero level
         set is no surface). Several submaps are blended one at a time (:class:`StreamedBlend`),
-        so meshing holds one of them in memory, not all."""
+        so meshing holds one of them in memory, not all. ``progress(done, total)`` after each
+        submap of each pass over them."""
         import trimesh
         self.flush()
         if self.field is None:
             return trimesh.Trimesh()
         ids = list(range(len(self.submaps))) if submap is None else [submap]
+        if progress is not None:
+            progress(0, 1 if len(ids) == 1 else (3 if self.cfg.mesh.visibility else 2) * len(ids))
         lo = torch.stack([self.submaps.submaps[i].lo for i in ids]).min(0).values
         hi = torch.stack([self.submaps.submaps[i].hi for i in ids]).max(0).values
         with torch.no_grad():
@@ -630,7 +642,13 @@ class SLAM:
                 f, chunk, lo, hi = self.submaps.fused(ids), 65536, lo.to(self.device), hi.to(self.device)
                 rgb = lambda p: f(p)[1]        # noqa: E731
             else:                              # on the CPU, all points at once, one submap at a time
-                f, chunk = StreamedBlend(self.submaps, ids), None
+                passes, done = (3 if self.cfg.mesh.visibility else 2) * len(ids), [0]
+
+                def step():
+                    done[0] += 1
+                    if progress is not None:
+                        progress(min(done[0], passes), passes)
+                f, chunk = StreamedBlend(self.submaps, ids, on_submap=step), None
                 rgb = f.rgb
             tr, voxel = self.cfg.field.truncation, voxel or self.cfg.mesh.voxel
             mask_fn, within = None, None
@@ -638,6 +656,9 @@ class SLAM:
                 mask_fn, within = (lambda p: self._visible(f, p, tr)), seen_bounds(self.keyframes, tr, 2 * voxel)
             mesh = extract_mesh(f.sdf, rgb, lo, hi, voxel, mask_fn, chunk, within)
         self.submaps.release()
+        if progress is not None:                 # also where a pass was not needed
+            total = 1 if len(ids) == 1 else (3 if self.cfg.mesh.visibility else 2) * len(ids)
+            progress(total, total)
         return mesh
 
     def _visible(self, fused, p: torch.Tensor, truncation: float) -> torch.Tensor:

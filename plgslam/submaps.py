@@ -187,8 +187,10 @@ class StreamedBlend:
     is in memory, not all. A submap is evaluated only at the points its weight reaches. Values
     equal FusedField's up to rounding (the weights are normalised after the sum). Results on the CPU."""
 
-    def __init__(self, manager: "SubmapManager", ids: list[int], chunk: int = 65536, taper: float = 0.25):
+    def __init__(self, manager: "SubmapManager", ids: list[int], chunk: int = 65536, taper: float = 0.25,
+                 on_submap=None):
         self.m, self.ids, self.chunk, self.taper = manager, list(ids), chunk, taper
+        self.on_submap = on_submap      #: called with no argument after each submap of each pass
 
     def _submaps(self):
         """(field on the device, centre) of each submap in turn, put away after use (not the
@@ -199,6 +201,8 @@ class StreamedBlend:
             yield s.field.to(m.device), s.centre
             if i != m.active:
                 m.put_away(i)
+            if self.on_submap is not None:
+                self.on_submap()
 
     def _weight(self, f: TriplaneField, centre: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """(N,) :class:`FusedField`'s unnormalised weight of field ``f`` at ``x`` (N, 3)."""

@@ -20,7 +20,9 @@ FAST = ["device=cpu", "backend=torch", "tracking.pixels=200", "tracking.iters=5"
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "demo"
-    rc = main(["run", "demo", "--out", str(out), "--demo-frames", "6", "--quiet", "--set", *FAST])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("plgslam.scoring.MESH_POINTS", 20000)      # the default 1M is for real scores
+        rc = main(["run", "demo", "--out", str(out), "--demo-frames", "6", "--quiet", "--set", *FAST])
     return rc, out
 
 
@@ -52,18 +54,26 @@ def test_run_log_mentions_the_run(demo_run):
     assert "6 frames" in log and "metrics" in log and "backend torch" in log
 
 
-def test_eval_prints_metrics(demo_run, capsys):
+def test_run_scores_rpe_depth_l1_and_writes_the_alignment(demo_run):
     _, out = demo_run
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["rpe"]["pairs"] == 5 and 0 <= m["rpe"]["trans_rmse_cm"] < 10
+    # measured 1.4 cm over the 2 keyframes of this young map
+    assert m["depth_l1"]["keyframes"] == 2 and 0 < m["depth_l1"]["mean_cm"] < 20
+    assert m["mesh_points"] == 20000 and "mesh" in m
+    assert np.loadtxt(out / "alignment.txt").shape == (4, 4) and (out / "mesh_gt_frame.ply").is_file()
+
+
+def test_eval_recomputes_the_metrics(demo_run, capsys):
+    _, out = demo_run
+    before = json.loads((out / "metrics.json").read_text())
     capsys.readouterr()
-    assert main(["eval", str(out)]) == 0
+    assert main(["eval", str(out), "--points", "20000", "--quiet"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed == json.loads((out / "metrics.json").read_text())
-    assert "ate" in printed
-
-
-def test_eval_missing_run_folder(tmp_path, capsys):
-    assert main(["eval", str(tmp_path / "nothing")]) == 2
-    assert "metrics.json not found" in capsys.readouterr().err
+    assert printed["ate"] == pytest.approx(before["ate"], abs=1e-5)           # the TUM file's 7 digits
+    assert printed["depth_l1"]["mean_cm"] == pytest.approx(before["depth_l1"]["mean_cm"], rel=1e-4)
+    assert printed["keyframes"] == before["keyframes"]                        # the run's other entries stay
 
 
 @pytest.mark.parametrize("setting, message", [

@@ -1,15 +1,19 @@
-# A first look in about a minute on a laptop CPU (make demo: 40 frames at 80x60): fewer
-# iterations and rays than the defaults, a coarser mesh, 3 final global BA rounds.
+# A first look in a few minutes on a laptop CPU (make demo: 40 frames at 80x60): fewer rays,
+# samples and iterations than the defaults, a coarser mesh, 3 short final global BA rounds.
+render:
+  n_stratified: 16
+  n_surface: 6
 tracking:
-  pixels: 600
+  pixels: 300
 mapping:
   iters: 10
-  pixels: 1200
-  first_iters: 60
+  pixels: 600
+  first_iters: 30
 submaps:
-  init_iters: 60
+  init_iters: 30
 global_ba:
   iters: 10
+  pixels: 600
   final_rounds: 3
 mesh:
   voxel: 0.05

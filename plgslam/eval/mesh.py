@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["mesh_metrics", "mesh_metrics_both", "point_metrics", "sample_points", "frustum_mask", "observed_mask"]
+__all__ = ["mesh_metrics", "mesh_metrics_both", "point_metrics", "sample_points", "frustum_mask", "observed_mask",
+           "nearest_distances"]
 
 
 def sample_points(mesh, n: int, seed: int = 0) -> np.ndarray:
@@ -111,16 +112,38 @@ def point_metrics(p_est, p_gt, threshold=0.05, p_gt_completion=None) -> dict:
     return _scores(p_est, p_gt, [p_gt if p_gt_completion is None else p_gt_completion], threshold)[0]
 
 
+#: (distance bound m, voxel m) per tier of :func:`nearest_distances`: distances up to 10 cm are exact;
+#: those up to 50 cm are measured to one point per 1 cm cube of the other set (at most 1.7 cm over),
+#: those beyond to one per 5 cm cube (at most 8.7 cm over, on distances over 50 cm). A k-d tree query
+#: visits every point within the distance it finds: exact far distances at 1M points took minutes
+#: where most of the GT was not reconstructed.
+TIERS = ((0.10, 0.0), (0.50, 0.01), (np.inf, 0.05))
+
+
+def nearest_distances(points, queries) -> np.ndarray:
+    """(Q,) distance from each of ``queries`` (Q, 3) to the nearest of ``points`` (P, 3): exact up to
+    10 cm, beyond it slightly over (see :data:`TIERS`)."""
+    from scipy.spatial import cKDTree
+    d = np.full(len(queries), np.inf)
+    todo = np.arange(len(queries))
+    for bound, voxel in TIERS:
+        sub = points if voxel == 0 else points[np.unique(np.floor(points / voxel).astype(np.int64), axis=0,
+                                                        return_index=True)[1]]
+        d[todo] = cKDTree(sub).query(queries[todo], distance_upper_bound=bound, workers=-1)[0]
+        todo = todo[~np.isfinite(d[todo])]
+        if not len(todo):
+            break
+    return d
+
+
 def _scores(p_est, p_gt, gt_sets, threshold) -> list[dict]:
     """Accuracy of ``p_est`` against ``p_gt`` (once), completion on each of ``gt_sets``."""
-    from scipy.spatial import cKDTree
     if len(p_est) == 0 or len(p_gt) == 0 or any(len(g) == 0 for g in gt_sets):
         raise ValueError("no mesh point left after culling")
-    acc = float(cKDTree(p_gt).query(p_est, workers=-1)[0].mean() * 100)
-    tree = cKDTree(p_est)
+    acc = float(nearest_distances(p_gt, p_est).mean() * 100)
     out = []
     for g in gt_sets:
-        d_comp = tree.query(g, workers=-1)[0]
+        d_comp = nearest_distances(p_est, g)
         out.append(dict(accuracy_cm=acc, completion_cm=float(d_comp.mean() * 100),
                         completion_ratio_pct=float((d_comp < threshold).mean() * 100),
                         n_est_points=len(p_est), n_gt_points=len(g)))

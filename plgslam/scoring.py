@@ -113,19 +113,22 @@ def keyframe_ids(n: int, most: int = DEPTH_KEYFRAMES) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(0, n - 1, most)})
 
 
-def keyframe_depth_l1(slam, ids: list[int], step=None) -> dict:
+def keyframe_depth_l1(slam, ids: list[int], step=None, stride: int = 2) -> dict:
     """Depth L1 (cm) between the depth rendered from each keyframe's own submap at its (refined)
-    pose and the keyframe's observed depth, over valid pixels; mean over keyframes ``ids``.
-    Rays sample around the observed depth, as in NICE-SLAM's protocol. ``step()`` after each."""
+    pose and the keyframe's observed depth, over valid pixels of every ``stride``-th row and column;
+    mean over keyframes ``ids``. Rays sample around the observed depth, as in NICE-SLAM's protocol.
+    ``step()`` after each keyframe."""
     import torch
 
     from .render import render_image
     kf, values = slam.keyframes, []
+    K = slam.K.clone()
+    K[:2] /= stride                    # pixel (u, v) of this camera is pixel (stride u, stride v) of the keyframe's
     with torch.no_grad():
         for k in ids:
             field = slam.submaps.submaps[kf.frames[k].submap].field.to(slam.device)
-            _, depth = kf.image(k)
-            rendered, _ = render_image(field, kf.poses[k], slam.K, depth.shape[0], depth.shape[1],
+            depth = kf.image(k)[1][::stride, ::stride].contiguous()
+            rendered, _ = render_image(field, kf.poses[k], K, depth.shape[0], depth.shape[1],
                                        slam.cfg.render, depth=depth, max_depth=slam.max_depth)
             values.append(ev.depth_l1_cm(rendered, depth))
             if step is not None:
@@ -133,7 +136,8 @@ def keyframe_depth_l1(slam, ids: list[int], step=None) -> dict:
     slam.submaps.release()
     v = np.asarray(values, dtype=np.float64)
     return {"mean_cm": float(np.nanmean(v)) if np.isfinite(v).any() else None,
-            "median_cm": float(np.nanmedian(v)) if np.isfinite(v).any() else None, "keyframes": len(ids)}
+            "median_cm": float(np.nanmedian(v)) if np.isfinite(v).any() else None, "keyframes": len(ids),
+            "pixel_stride": stride}
 
 
 def score(poses, gt_poses, mesh, gt_mesh=None, intrinsics=None, depths=None, slam=None,

@@ -39,6 +39,7 @@ class Viewer:
         self.render_every, self.render_scale = int(render_every), float(render_scale)
         self._events = 0
         self._pinhole = None
+        self._submap_meshes: list[str] = []
 
     def frame(self, i: int, slam, frame) -> None:
         """Log frame ``i`` (a :class:`plgslam.datasets.Frame`) as ``slam`` tracked it, and the mesh of
@@ -87,6 +88,7 @@ class Viewer:
                 left = self._left_submap(events, f)
                 if left is not None:
                     self.mesh(slam, f"submaps/{left}", submap=left)
+                    self._submap_meshes.append(f"submaps/{left}")
         self._events = len(events)
 
     @staticmethod
@@ -107,7 +109,8 @@ class Viewer:
 
     def finish(self, slam, mesh=None) -> None:
         """At the end: the fused mesh (``mesh`` when already made) replaces the per-submap ones."""
-        self.rec.log("world/submaps", self.rr.Clear(recursive=True))
+        for name in self._submap_meshes:
+            self.rec.log(f"world/{name}", self.rr.Clear(recursive=False))
         if mesh is None:
             self.mesh(slam)
         elif len(mesh.faces):

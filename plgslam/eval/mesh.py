@@ -32,11 +32,21 @@ def observed_mask(points, poses, intrinsics, depths, tolerance=0.05, depth_range
     return _seen(points, poses, intrinsics, depth_range, depths, tolerance)
 
 
+def _frustum_planes(K, depth_range) -> tuple[np.ndarray, np.ndarray]:
+    """(normals (3, 6), offsets (6,)) in camera space: a point p is in the view where
+    ``p @ normals + offsets`` is >= 0 in its first four entries (image edges) and > 0 in the
+    last two (near, far)."""
+    N = np.array([[K.fx, 0, K.cx + 0.5], [-K.fx, 0, K.width - 0.5 - K.cx], [0, K.fy, K.cy + 0.5],
+                  [0, -K.fy, K.height - 0.5 - K.cy], [0, 0, 1.0], [0, 0, -1.0]]).T
+    return N, np.array([0, 0, 0, 0, -depth_range[0], depth_range[1]], dtype=np.float64)
+
+
 def _seen(points, poses, intrinsics, depth_range, depths=None, tolerance=0.0) -> np.ndarray:
     K = intrinsics
     pts = np.asarray(points, dtype=np.float64)
     seen = np.zeros(len(pts), bool)
     depths = iter(depths) if depths is not None else None
+    N, off = _frustum_planes(K, depth_range)
     for T in np.asarray(poses, dtype=np.float64):
         depth = None if depths is None else np.asarray(next(depths), dtype=np.float64)
         if depth is not None and depth.shape != (K.height, K.width):
@@ -47,17 +57,16 @@ def _seen(points, poses, intrinsics, depth_range, depths=None, tolerance=0.0) ->
         if not np.isfinite(T).all():
             continue
         R, t = T[:3, :3], T[:3, 3]
-        pc = (pts[todo] - t) @ R  # world -> camera: R^T (p - t)
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = K.fx * pc[:, 0] / z + K.cx
-            v = K.fy * pc[:, 1] / z + K.cy
-        ok = (z > depth_range[0]) & (z < depth_range[1]) & (u >= -0.5) & (u <= K.width - 0.5) \
-            & (v >= -0.5) & (v <= K.height - 0.5)
+        A = R @ N                                  # the planes in world space: (R^T (p - t)) . n = p . (R n) - t . (R n)
+        vals = pts[todo] @ A + (off - t @ A)
+        ok = (vals[:, :4] >= 0).all(1) & (vals[:, 4] > 0) & (vals[:, 5] > 0)
         if depth is not None:
             i = np.flatnonzero(ok)
-            d = depth[np.clip(np.rint(v[i]), 0, K.height - 1).astype(int), np.clip(np.rint(u[i]), 0, K.width - 1).astype(int)]
-            ok[i] = (d > 0) & (z[i] <= d + tolerance)
+            pc = (pts[todo[i]] - t) @ R            # world -> camera: R^T (p - t)
+            z = pc[:, 2]
+            u, v = K.fx * pc[:, 0] / z + K.cx, K.fy * pc[:, 1] / z + K.cy
+            d = depth[np.clip(np.rint(v), 0, K.height - 1).astype(int), np.clip(np.rint(u), 0, K.width - 1).astype(int)]
+            ok[i] = (d > 0) & (z <= d + tolerance)
         seen[todo[ok]] = True
     return seen
 
@@ -120,6 +129,14 @@ def point_metrics(p_est, p_gt, threshold=0.05, p_gt_completion=None) -> dict:
 TIERS = ((0.10, 0.0), (0.50, 0.01), (np.inf, 0.05))
 
 
+def _one_per_voxel(points, voxel: float) -> np.ndarray:
+    """Indices of one of ``points`` (P, 3) in each occupied cube of edge ``voxel``."""
+    c = np.floor(points / voxel).astype(np.int64)
+    c -= c.min(0)
+    span = c.max(0) + 1
+    return np.unique((c[:, 0] * span[1] + c[:, 1]) * span[2] + c[:, 2], return_index=True)[1]
+
+
 def nearest_distances(points, queries) -> np.ndarray:
     """(Q,) distance from each of ``queries`` (Q, 3) to the nearest of ``points`` (P, 3): exact up to
     10 cm, beyond it slightly over (see :data:`TIERS`)."""
@@ -127,8 +144,7 @@ def nearest_distances(points, queries) -> np.ndarray:
     d = np.full(len(queries), np.inf)
     todo = np.arange(len(queries))
     for bound, voxel in TIERS:
-        sub = points if voxel == 0 else points[np.unique(np.floor(points / voxel).astype(np.int64), axis=0,
-                                                        return_index=True)[1]]
+        sub = points if voxel == 0 else points[_one_per_voxel(points, voxel)]
         d[todo] = cKDTree(sub).query(queries[todo], distance_upper_bound=bound, workers=-1)[0]
         todo = todo[~np.isfinite(d[todo])]
         if not len(todo):

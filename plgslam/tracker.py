@@ -9,7 +9,7 @@ gradient and Adam step) is captured once as a CUDA graph and replayed for each f
 (:class:`TrackingGraph`): one launch instead of ~450 torch ops per iteration. The first replay
 is checked against eager execution; a failed capture or a mismatch turns graphs off with a
 warning. Off by default: its tests pass on an H100, but its accuracy on teddy is not yet settled
-(benchmarks/README.md).
+(docs/benchmarks.md).
 """
 from __future__ import annotations
 

@@ -126,3 +126,11 @@ def test_eval_reports_a_missing_run_in_one_line(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("plgslam eval: error:") and "trajectory.txt not found" in err and err.count("\n") == 1
+
+
+def test_associate_takes_the_nearest_gt_stamp_within_the_gap():
+    gt = _path(4)
+    out = scoring.associate([0.101, 0.31, 0.5], [0.3, 0.0, 0.1, 0.2], gt)    # GT stamps out of order
+    np.testing.assert_array_equal(out[0], gt[2])
+    np.testing.assert_array_equal(out[1], gt[0])
+    assert np.isnan(out[2]).all()                                            # 0.2 s from any GT stamp

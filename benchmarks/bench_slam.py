@@ -71,10 +71,10 @@ def run_sequence(slam, data, frames: int) -> dict:
     start = time.perf_counter()
     for i, fr in enumerate(loaded):
         before = dict(slam.timings)
-        H._sync(dev)
+        H.sync(dev)
         t0 = time.perf_counter()
         slam.track(fr.rgb, fr.depth, fr.timestamp)
-        H._sync(dev)
+        H.sync(dev)
         per_frame["total"].append(time.perf_counter() - t0)
         for k in ("track", "map", "global_ba"):
             per_frame[k].append(slam.timings[k] - before[k])
@@ -85,7 +85,7 @@ def run_sequence(slam, data, frames: int) -> dict:
                            "submaps": len(slam.submaps)})
     t0 = time.perf_counter()
     slam.flush()                          # threaded mode: the frames still queued for mapping
-    H._sync(dev)
+    H.sync(dev)
     return {"frames": n, "per_frame_s": per_frame, "memory": memory, "flush_s": time.perf_counter() - t0,
             "wall_s": time.perf_counter() - start, "preloaded_mb": preloaded_mb}
 
@@ -107,11 +107,11 @@ def _timed(dev, fn) -> float:
     """Seconds of one call of ``fn`` (CUDA events on a GPU)."""
     if dev.type == "cuda":
         a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        H._sync(dev)
+        H.sync(dev)
         a.record()
         fn()
         b.record()
-        H._sync(dev)
+        H.sync(dev)
         return a.elapsed_time(b) / 1e3
     t0 = time.perf_counter()
     fn()
@@ -122,7 +122,7 @@ def step_times(slam, data, reps: int = 5, short: int = 4, long: int = 24) -> dic
     """Median seconds of one tracking and one mapping iteration on the final map, measured as
     (time of ``long`` iterations - time of ``short``) / (long - short) through the real calls."""
     dev, fr = slam.device, data[len(slam.refs) - 1]
-    rgb, depth = slam._check_frame(fr.rgb, fr.depth)
+    rgb, depth = slam.frame_tensors(fr.rgb, fr.depth)
     rgb = rgb.float() / 255.0
     T = torch.as_tensor(slam.trajectory()[-1], dtype=torch.float32, device=dev)
     tracker, base_cfg = slam.tracker, slam.tracker.cfg
@@ -163,7 +163,7 @@ def profile(slam, data, start: int, frames: int, rows: int = 40) -> str:
             fr = data[i]
             slam.track(fr.rgb, fr.depth, fr.timestamp)
         slam.flush()                      # threaded mode: their mapping too, and no job left at exit
-        H._sync(slam.device)
+        H.sync(slam.device)
     key = "self_cuda_time_total" if slam.device.type == "cuda" else "self_cpu_time_total"
     return p.key_averages().table(sort_by=key, row_limit=rows)
 

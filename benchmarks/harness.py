@@ -122,7 +122,7 @@ def pack_nchw(planes: list) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------- timing
-def _sync(device: torch.device):
+def sync(device: torch.device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
@@ -133,10 +133,10 @@ def measure(fn, inputs: list, s: Settings, on_first=None, every_set: bool = Fals
     warms up on every input set (torch.compile may recompile for each). On the CPU a
     call slower than ``SLOW_S`` gets 1 warm-up and 3 repetitions at least."""
     dev = s.device
-    _sync(dev)
+    sync(dev)
     t0 = time.perf_counter()
     out = fn(inputs[0])
-    _sync(dev)
+    sync(dev)
     first = (time.perf_counter() - t0) * 1e3
     if on_first is not None:
         on_first(out)
@@ -145,7 +145,7 @@ def measure(fn, inputs: list, s: Settings, on_first=None, every_set: bool = Fals
     warm = 1 if slow else s.warmup
     for i in range(max(warm, len(inputs) - 1) if every_set else warm):
         fn(inputs[(i + 1) % len(inputs)])
-    _sync(dev)
+    sync(dev)
     load0 = _load_snapshot()
     times, k, start = [], 0, time.perf_counter()
     min_reps = min(s.min_reps, 3) if slow else s.min_reps
@@ -344,10 +344,10 @@ def measure_bandwidth(device: torch.device, mbytes: int = 256) -> float:
     b = torch.empty_like(a)
     best = math.inf
     for _ in range(8 if device.type == "cuda" else 4):
-        _sync(device)
+        sync(device)
         t = time.perf_counter()
         b.copy_(a)
-        _sync(device)
+        sync(device)
         best = min(best, time.perf_counter() - t)
     return 2 * a.numel() * 4 / best
 

@@ -46,14 +46,14 @@ def main(argv=None) -> int:
         "device=cpu", f"backend={args.backend}", "mapping.first_iters=5", "mapping.iters=5", "tracking.iters=3"])
     for i in range(9):
         slam.track(scene[i].rgb, scene[i].depth)
-    rgb, depth = slam._check_frame(scene[9].rgb, scene[9].depth)
+    rgb, depth = slam.frame_tensors(scene[9].rgb, scene[9].depth)
     T = torch.as_tensor(slam.trajectory()[-1], dtype=torch.float32)
     counts = {}
     for iters in (1, 3):
         c = _Count()
         with c:
             slam.mapper.run(slam.field, rgb.float() / 255, depth, T, iters, list(range(len(slam.keyframes))),
-                            slam.max_depth, optimize_poses=True, matches=slam.matches)
+                            slam.max_depth, optimize_poses=True, matches=slam.keyframes.matches)
         counts[iters] = c
     per = lambda a, b: {k: (a[k] - b.get(k, 0)) / 2 for k in a if a[k] - b.get(k, 0)}  # noqa: E731
     ops, lines = per(counts[3].ops, counts[1].ops), per(counts[3].lines, counts[1].lines)

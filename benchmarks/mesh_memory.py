@@ -27,14 +27,14 @@ def mesh_at_once(slam):
     """The mesh of every submap fused at once (the rule of :meth:`SLAM.mesh` before b8f4228)."""
     import torch
 
-    from plgslam.mesh import extract_mesh
+    from plgslam.mesh import extract_mesh, visible
     with torch.no_grad():
         f = slam.submaps.fused()
         lo = torch.stack([m.lo for m in f.fields]).min(0).values
         hi = torch.stack([m.hi for m in f.fields]).max(0).values
         tr = slam.cfg.field.truncation
         return extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, slam.cfg.mesh.voxel,
-                            lambda p: slam._visible(f, p, tr))
+                            lambda p: visible(f, p, slam.keyframes, tr, slam.cfg.mesh.surface_share, slam.device))
 
 
 def main(argv=None) -> int:

@@ -57,7 +57,7 @@ def missed_surface(slam, dataset, n_points: int = 200000, threshold: float = 0.0
         sdf = fused.sdf(xt).abs().numpy()
         share = slam.cfg.mesh.surface_share
         masked = (fused.surface_share(xt) < share if share > 0 else ~fused.is_observed(xt)).numpy()
-        w, inside_any = fused._weights(xt)
+        w, inside_any = fused.weights(xt)
         top = torch.where(inside_any, w.argmax(-1), len(subs)).numpy()      # len(subs): in no box
         seen_by = [float((f.seen_weight(xt) > 0.5).float().mean()) for f in fused.fields]
     slam.submaps.release()

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .features import match_pair, sift_features
 from .geometry import invert, transform
 from .render import pixel_dirs
 
@@ -45,6 +46,8 @@ class KeyframeDatabase:
         self.budget = device_budget_bytes
         self.frames: list[Keyframe] = []
         self.poses = torch.zeros(0, 4, 4, device=self.device)
+        self.sift: dict[int, object] = {}                  #: keyframe id -> SIFT features
+        self.matches: dict[tuple[int, int], object] = {}   #: (kf a, kf b) -> geometrically consistent matches
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -53,13 +56,26 @@ class KeyframeDatabase:
     def nbytes(self) -> int:
         return sum(k.nbytes for k in self.frames)
 
-    def add(self, frame: int, rgb_u8: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor, submap: int = 0) -> int:
+    def add(self, frame: int, rgb_u8: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor, submap: int = 0,
+            features: int = 0) -> int:
+        """Add a keyframe (rgb (H, W, 3) uint8, depth (H, W) metres, pose T_wc (4, 4)); returns its id.
+        ``features`` > 0: also its SIFT features (that many at most), matched with the two before it."""
         on_device = self.device.type == "cpu" or self.nbytes < self.budget
         store = self.device if on_device else torch.device("cpu")
-        kf = Keyframe(frame, rgb_u8.to(store), _encode_depth(depth).to(store), submap)
-        self.frames.append(kf)
+        self.frames.append(Keyframe(frame, rgb_u8.to(store), _encode_depth(depth).to(store), submap))
         self.poses = torch.cat([self.poses, T_wc.detach().to(self.device, torch.float32)[None]])
-        return len(self.frames) - 1
+        kf = len(self.frames) - 1
+        if features > 0:
+            self.sift[kf] = sift_features(rgb_u8.cpu().numpy(), depth.cpu().numpy(), features)
+            self.match([(prev, kf) for prev in range(max(0, kf - 2), kf)])
+        return kf
+
+    def match(self, pairs) -> None:
+        """SIFT matches of keyframe ``pairs`` [(a, b)] not yet matched, into :attr:`matches`."""
+        K = self.K.cpu().double().numpy()
+        for a, b in pairs:
+            if (a, b) not in self.matches and (b, a) not in self.matches:
+                self.matches[(a, b)] = match_pair(self.sift[a], self.sift[b], K)
 
     def image(self, i: int):
         """(rgb float (H, W, 3) in [0, 1], depth float (H, W) metres) of keyframe i on the device."""

@@ -43,7 +43,7 @@ class Mapper:
         self.step = 0
         self.recoveries = 0                  #: optimisation calls undone for a non-finite loss
 
-    def _optimizer_for(self, field, scale: float = 1.0):
+    def optimizer_for(self, field, scale: float = 1.0):
         """The Adam of ``field`` at learning-rate ``scale``; after the field grew, its state
         carries over (the features' moments regridded, zero on new texels)."""
         key = (id(field), id(field.features), scale)
@@ -62,7 +62,7 @@ class Mapper:
     def carry_over(self, field) -> None:
         """After ``field`` grew: its optimisers rebuilt over the new planes, their state carried."""
         for scale in {k[2] for k in self.optimizers if k[0] == id(field) and k[1] != id(field.features)}:
-            self._optimizer_for(field, scale)
+            self.optimizer_for(field, scale)
 
     def forget(self, field):
         """Drop the optimiser state of a field that is frozen."""
@@ -113,7 +113,7 @@ class Mapper:
         cfg = self.cfg
         optimize_poses = cfg.optimize_poses if optimize_poses is None else optimize_poses
         dev = depth.device
-        opt = self._optimizer_for(field)
+        opt = self.optimizer_for(field)
         n_w = len(window)
         fixed = [j == 0 or k == 0 or k in fixed_kfs for j, k in enumerate(window)] + [n_w == 0]
         free = ops.upload([[0.0 if f else 1.0] for f in fixed], torch.float32, dev)
@@ -184,7 +184,7 @@ class Mapper:
         slot_of = {i: j for j, i in enumerate(ids)}
         packed = pack_matches(matches, slot_of, dev) if self.ba.reprojection > 0 else None
         trained = list(spans)                                             # the maps the rays see
-        opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
+        opts = [self.optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
         with _guarded(self, [fields[s] for s in trained], opts + [pose_opt]) as finite:
             for _ in range(self.ba.iters):
                 poses = apply_delta(base, delta * free)

@@ -7,6 +7,7 @@ import trimesh
 from skimage import measure
 
 from .geometry import invert, transform
+from .submaps import StreamedBlend
 
 
 def lattice(lo: torch.Tensor, hi: torch.Tensor, voxel: float, within=None):
@@ -117,3 +118,43 @@ def extract_mesh(sdf_fn, color_fn, lo: torch.Tensor, hi: torch.Tensor, voxel: fl
     rgba = np.concatenate([(colors.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8),
                            np.full((len(verts), 1), 255, np.uint8)], 1)
     return trimesh.Trimesh(verts, faces, vertex_colors=rgba, process=False)
+
+
+_SEEN_CHUNK = 1 << 18                 #: points per keyframe-visibility test
+
+
+def visible(fused, p: torch.Tensor, keyframes, truncation: float, surface_share: float, device) -> torch.Tensor:
+    """(M,) bool: points ``p`` (M, 3) where the fusion is carried by submaps that saw a surface
+    (share >= ``surface_share``; with 0, points some submap observed) and that some keyframe saw
+    (the keyframe test, the costly one, only where the first holds). A zero crossing in space that
+    was only crossed by rays, or at the edge of what a submap saw, is no observed surface."""
+    ok = fused.surface_share(p) >= surface_share if surface_share > 0 else fused.is_observed(p)
+    ok = ok.to(p.device)
+    if bool(ok.any()):
+        ok[ok.clone()] = evaluate(lambda q: seen_mask(q.to(device), keyframes, truncation), p[ok],
+                                  _SEEN_CHUNK).to(p.device)
+    return ok
+
+
+def mesh_submaps(submaps, keyframes, cfg, ids: list[int], voxel: float) -> trimesh.Trimesh:
+    """Mesh of submaps ``ids`` of the manager ``submaps`` fused by IDW, limited (with
+    ``cfg.mesh.visibility``) to space seen by a keyframe and observed by a submap. One submap is
+    meshed on the device in chunks; several are blended on the CPU one at a time
+    (:class:`~plgslam.submaps.StreamedBlend`), so meshing holds one of them in memory, not all."""
+    device = submaps.device
+    lo = torch.stack([submaps.submaps[i].lo for i in ids]).min(0).values
+    hi = torch.stack([submaps.submaps[i].hi for i in ids]).max(0).values
+    with torch.no_grad():
+        if len(ids) == 1:
+            f, chunk, lo, hi = submaps.fused(ids), 65536, lo.to(device), hi.to(device)
+            rgb = lambda p: f(p)[1]        # noqa: E731
+        else:
+            f, chunk = StreamedBlend(submaps, ids), None
+            rgb = f.rgb
+        tr, mask_fn, within = cfg.field.truncation, None, None
+        if cfg.mesh.visibility:           # the lattice only where a keyframe saw
+            mask_fn = lambda p: visible(f, p, keyframes, tr, cfg.mesh.surface_share, device)   # noqa: E731
+            within = seen_bounds(keyframes, tr, 2 * voxel)
+        mesh = extract_mesh(f.sdf, rgb, lo, hi, voxel, mask_fn, chunk, within)
+    submaps.release()
+    return mesh

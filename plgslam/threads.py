@@ -1,4 +1,5 @@
-"""The mapping thread of the threaded mode: a daemon worker that runs jobs in order from a bounded queue.
+"""The threaded mode: the mapping thread, a daemon worker that runs jobs in order from a bounded
+queue, and :class:`TrackingView`, what the caller's thread tracks against meanwhile.
 
 The caller's thread puts jobs (blocking while the queue is full) and waits for the queue to
 drain with :meth:`MappingThread.flush`. An exception in a job ends the worker; the next
@@ -8,8 +9,11 @@ drain with :meth:`MappingThread.flush`. An exception in a job ends the worker; t
 from __future__ import annotations
 
 import collections
+import copy
 import threading
 import weakref
+
+import torch
 
 
 class MappingThreadError(RuntimeError):
@@ -33,8 +37,8 @@ class MappingThread:
         self._cond = threading.Condition()
         self._error: tuple | None = None                      # (job, exception) that ended the thread
         self._stopping = False
-        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
-        self._thread.start()
+        self.thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self.thread.start()
 
     # ---- caller's side ---------------------------------------------------------------------
     def put(self, job) -> None:
@@ -70,8 +74,8 @@ class MappingThread:
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
-        if wait and threading.current_thread() is not self._thread:
-            self._thread.join()
+        if wait and threading.current_thread() is not self.thread:
+            self.thread.join()
 
     @property
     def pending(self) -> int:
@@ -111,3 +115,84 @@ class MappingThread:
             self._jobs.popleft()
             self._cond.notify_all()
         return True
+
+
+def frozen_copy(field):
+    """A copy of ``field`` (a torch Module) that tracking may read while the mapper trains the
+    original: its own tensors, no gradients."""
+    params = list(field.parameters())
+    grads = [p.grad for p in params]
+    try:
+        for p in params:                     # keep the gradients out of the copy
+            p.grad = None
+        with torch.no_grad():
+            snap = copy.deepcopy(field)
+    finally:
+        for p, g in zip(params, grads):
+            p.grad = g
+    return snap.requires_grad_(False)
+
+
+class TrackingView:
+    """What the caller's thread tracks against in the threaded mode, guarded by :attr:`lock`: a
+    frozen copy of the active field, the keyframe poses (K, 4, 4) as last mapped, the poses of the
+    two newest mapped frames and the tracked pose of every frame still queued, and the
+    :class:`MappingThread` (:attr:`worker`, None while no thread runs)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.field = None
+        self.kf_poses: torch.Tensor | None = None
+        self.tail: dict[int, torch.Tensor] = {}        #: frame -> T_wc of the two newest mapped frames
+        self.pending: dict[int, torch.Tensor] = {}     #: frame -> tracked T_wc, for every queued frame
+        self.worker: MappingThread | None = None
+
+    def start(self, owner, work, maxsize: int, field, kf_poses: torch.Tensor, refs) -> None:
+        """Snapshot the map, then start the thread running ``work`` (stopped when ``owner`` is collected)."""
+        self.refresh(field)
+        with self.lock:
+            self.publish(kf_poses, refs)
+        self.worker = MappingThread(work, maxsize)
+        weakref.finalize(owner, self.worker.stop, False)
+
+    def refresh(self, field) -> None:
+        snap = frozen_copy(field)
+        with self.lock:
+            self.field = snap
+
+    def publish(self, kf_poses: torch.Tensor, refs, mapped: int | None = None) -> None:
+        """(Holding the lock.) Frame ``mapped`` leaves the queue; the view takes the keyframe poses
+        and the poses of the two newest mapped frames (``refs``: per frame (keyframe, T_kf^-1 T))."""
+        self.pending.pop(mapped, None)
+        self.kf_poses = kf_poses.clone()
+        n = len(refs)
+        self.tail = {j: self.kf_poses[k] @ rel for j, (k, rel) in enumerate(refs[-2:], start=max(0, n - 2))}
+
+    def snapshot(self, index: int):
+        """(field, poses T_wc of frames index-2 and index-1 as known now) for tracking frame ``index``."""
+        with self.lock:
+            field, known = self.field, {**self.tail, **self.pending}
+        return field, [known[j] for j in range(max(0, index - 2), index)]
+
+    def queue(self, index: int, frame, T: torch.Tensor) -> None:
+        """Hand ``frame`` (tracked pose T) to the mapping thread (blocks while its queue is full)."""
+        with self.lock:
+            self.pending[index] = T
+        self.worker.put(frame)
+
+    def stop(self) -> None:
+        """End the thread after the frame in hand; queued frames are dropped."""
+        if self.worker is None:
+            return
+        self.worker.stop()
+        self.worker = None
+        with self.lock:
+            self.pending.clear()
+
+    def wait_idle(self) -> None:
+        if self.worker is not None:
+            self.worker.wait_idle()
+
+    def flush(self) -> None:
+        if self.worker is not None:
+            self.worker.flush()

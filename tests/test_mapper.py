@@ -113,13 +113,13 @@ def test_adam_state_carries_over_a_growth(setup):
     field = TriplaneField(field0.lo.double(), field0.hi.double(), field0.cfg, "torch", generator=seeded(1))
     rgb, depth = kfs.image(1)
     mapper.run(field, rgb, depth, kfs.poses[1].clone(), 3, [0], max_depth)
-    opt = mapper._optimizer_for(field)
+    opt = mapper.optimizer_for(field)
     st = {k: {n: (v.clone() if torch.is_tensor(v) else v) for n, v in opt.state[p].items()}
           for k, p in (("features", field.features), ("decoder", next(field.geo_decoder.parameters())))}
     old_cells = field.cells
     assert field.grow(field.lo.double() - 0.5, field.hi.double())
     mapper.carry_over(field)
-    new = mapper._optimizer_for(field)
+    new = mapper.optimizer_for(field)
     assert new is not opt and [k[1] for k in mapper.optimizers if k[0] == id(field)] == [id(field.features)]
     got = new.state[field.features]
     torch.testing.assert_close(got["exp_avg"], field.regrid(st["features"]["exp_avg"], old_cells), rtol=0, atol=0)

@@ -1,5 +1,4 @@
 """The SLAM system end to end on tiny synthetic sequences (CPU, torch backend, few iterations)."""
-import dataclasses
 
 import numpy as np
 import pytest
@@ -9,6 +8,7 @@ from plgslam import eval as ev
 from plgslam.config import ConfigError, load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
+from plgslam.mesh import visible
 from plgslam.slam import SLAM
 from plgslam.submaps import StreamedBlend
 
@@ -98,14 +98,10 @@ def test_mesh_space_is_where_a_surface_was_seen_not_free_space_rays_crossed(run1
     surface, free = surface @ T[:3, :3].T + T[:3, 3], free @ T[:3, :3].T + T[:3, 3]
     fused = slam.submaps.fused()
     assert near.sum() > 10 and fused.is_observed(free).float().mean() > 0.9      # rays crossed it
-    assert slam._visible(fused, surface, tr).float().mean() > 0.9
-    assert slam._visible(fused, free, tr).float().mean() < 0.1                    # seen as free space only
-    cfg = slam.cfg                                            # the rule before: observed space counted
-    slam.cfg = dataclasses.replace(cfg, mesh=dataclasses.replace(cfg.mesh, surface_share=0.0))
-    try:
-        assert slam._visible(fused, free, tr).float().mean() > 0.9
-    finally:
-        slam.cfg = cfg
+    share = slam.cfg.mesh.surface_share
+    seen = lambda p, share: visible(fused, p, slam.keyframes, tr, share, slam.device).float().mean()  # noqa: E731
+    assert seen(surface, share) > 0.9 and seen(free, share) < 0.1                  # seen as free space only
+    assert seen(free, 0.0) > 0.9                                # the rule before: observed space counted
     with pytest.raises(ConfigError, match="mesh.surface_share"):
         load_config(None, ["mesh.surface_share=1.5"])
 
@@ -278,10 +274,10 @@ def test_config_sources(tmp_path, scene):
 def test_growth_slack_extends_only_the_sides_that_grow():
     slam = SLAM(None, overrides=["device=cpu", "mapping.grow_slack=0.5"])
     f = TriplaneField(torch.zeros(3), torch.full((3,), 2.4), slam.cfg.field, "torch")
-    lo, hi = slam._with_slack(f, torch.tensor([0.5, -0.1, 0.2], dtype=torch.float64),
+    lo, hi = slam.submaps.grow_box(f, torch.tensor([0.5, -0.1, 0.2], dtype=torch.float64),
                               torch.tensor([2.0, 2.0, 2.6], dtype=torch.float64), None, None)
     assert lo.tolist() == [0.5, -0.6, 0.2] and hi.tolist() == [2.0, 2.0, 3.1]
-    lo, hi = slam._with_slack(f, lo, hi, 2.0, torch.full((3,), 1.2, dtype=torch.float64))   # within reach
+    lo, hi = slam.submaps.grow_box(f, lo, hi, 2.0, torch.full((3,), 1.2, dtype=torch.float64))   # within reach
     assert lo.tolist() == pytest.approx([0.5, -0.8, 0.2]) and hi.tolist() == pytest.approx([2.0, 2.0, 3.2])
     with pytest.raises(ConfigError, match="grow_slack"):
         load_config(None, ["mapping.grow_slack=-1"])

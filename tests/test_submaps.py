@@ -193,14 +193,14 @@ def test_fused_equals_the_only_submap_that_contains_the_point():
 def test_idw_weights_normalised():
     a, b, f = _two_fields()
     x = torch.cat([_line(-0.9, 2.4, 200), torch.tensor([[5.0, 0.0, 0.0]])])
-    w, any_in = f._weights(x)
+    w, any_in = f.weights(x)
     assert w.shape == (201, 2)
     torch.testing.assert_close(w[:-1].sum(-1), torch.ones(200))
     assert any_in[:-1].all() and not any_in[-1] and torch.equal(w[-1], torch.zeros(2))
     assert (w >= 0).all()
     # inside the overlap: weights are 1/d^2, tapered to 0 over the last f.taper metres of each box
     ov = _line(0.55, 0.95, 9)
-    wo, _ = f._weights(ov)
+    wo, _ = f.weights(ov)
     da, db = ov.norm(dim=-1), (ov - torch.tensor([1.5, 0.0, 0.0])).norm(dim=-1)
     ta = (torch.minimum(ov - a.lo, a.hi - ov).min(-1).values / f.taper).clamp(0, 1)
     tb = (torch.minimum(ov - b.lo, b.hi - ov).min(-1).values / f.taper).clamp(0, 1)
@@ -221,22 +221,22 @@ def test_fusion_follows_the_submap_that_saw_the_point():
     tb = (torch.minimum(ov - b.lo, b.hi - ov).min(-1).values / f.taper).clamp(0, 1)
     ua, ub = ta / da ** 2, tb / db ** 2                       # the plain IDW weights
     a.mark_seen(ov)                                           # only a observed this surface
-    w, _ = f._weights(ov)
+    w, _ = f.weights(ov)
     torch.testing.assert_close(w.sum(-1), torch.ones(5))
     u = f.unseen
     torch.testing.assert_close(w[:, 1], u * u * ub / (ua + u * u * ub))   # b never observed it: 1e-6 of its weight
     b.mark_seen(_line(0.3, 0.3, 1).expand(50, 3), origin=torch.tensor([2.3, 0.1, -0.2]))  # b's rays crossed it
     assert b.is_observed(ov).all() and not b.is_seen(ov).any()
-    w, _ = f._weights(ov)
+    w, _ = f.weights(ov)
     torch.testing.assert_close(w[:, 1], u * ub / (ua + u * ub))           # free space: 1e-3 of its weight
     assert (w[:, 1] < 1e-2).all()
     with torch.no_grad():
         s, sa, sb = f.sdf(ov), a.sdf(ov), b.sdf(ov)
     assert ((s - sa).abs() <= 1e-2 * (sb - sa).abs() + 1e-7).all()
     plain = FusedField(f.fields, list(f.centres), power=2.0, unseen=1.0)
-    torch.testing.assert_close(plain._weights(ov)[0][:, 0], ua / (ua + ub))   # unseen=1: plain IDW
+    torch.testing.assert_close(plain.weights(ov)[0][:, 0], ua / (ua + ub))   # unseen=1: plain IDW
     b.mark_seen(ov)                                           # both saw it: plain IDW again
-    wo, _ = f._weights(ov)
+    wo, _ = f.weights(ov)
     torch.testing.assert_close(wo[:, 0], ua / (ua + ub))
 
 
@@ -245,7 +245,7 @@ def test_fusion_prefers_the_submap_whose_rays_crossed_the_point_over_an_untraine
     ov = _line(0.65, 0.85, 5)
     b.mark_seen(_line(2.4, 2.4, 1), origin=torch.tensor([0.6, 0.1, -0.2]))  # b saw free space up to x = 2.4
     assert b.is_observed(ov).all() and not a.is_observed(ov).any()
-    w, _ = f._weights(ov)
+    w, _ = f.weights(ov)
     assert (w[:, 1] > 0.99).all()                             # a's untrained features barely count
     fa = FusedField([a], [f.centres[0]])
     assert not f.is_observed(_line(-0.9, 0.3, 10)).any() and f.is_observed(ov).all()
@@ -261,7 +261,7 @@ def test_surface_share_is_the_blend_carried_by_submaps_that_saw_a_surface():
     assert b.is_observed(ov).all() and not f.is_seen(ov).any()
     assert (f.surface_share(ov) == 0).all()                   # b carries the blend, but saw only free space
     a.mark_seen(ov)                                           # a saw a surface at ov
-    w, _ = f._weights(ov)
+    w, _ = f.weights(ov)
     torch.testing.assert_close(f.surface_share(ov), w[:, 0])  # a's weight, b's is 1e-3 of its IDW weight
     assert (f.surface_share(ov) > 0.99).all()
     b.mark_seen(ov)                                           # both saw it
@@ -423,7 +423,7 @@ def test_the_blend_one_submap_at_a_time_equals_the_fused_field(tmp_path):
         share, observed = fused.surface_share(x), fused.is_observed(x)
     m.release()
     blend = StreamedBlend(m, [0, 1, 2], chunk=700)
-    inside = fused._weights(x)[1]
+    inside = fused.weights(x)[1]
     assert 0 < int(inside.sum()) < len(x)                    # points in one, in several and in no box
     # the weights are normalised after the sum, not before: the same up to rounding (measured worst:
     # 1.5e-5 on |sdf| up to 209, i.e. 7e-8 relative; 1.2e-7 on colour; 0 on the share)

@@ -69,7 +69,7 @@ def threaded_run(scene):
 
 def test_threaded_run_gives_finite_rigid_poses(threaded_run, scene):
     slam, res = threaded_run
-    assert slam.mode == "threaded" and slam._mapping is not None and slam._mapping.pending == 0
+    assert slam.mode == "threaded" and slam.view.worker is not None and slam.view.worker.pending == 0
     assert res.poses.shape == (12, 4, 4) and np.isfinite(res.poses).all()
     np.testing.assert_allclose(res.poses[0], np.eye(4), atol=1e-6)
     R = res.poses[:, :3, :3]
@@ -77,7 +77,7 @@ def test_threaded_run_gives_finite_rigid_poses(threaded_run, scene):
     np.testing.assert_allclose(res.poses[:, 3], np.broadcast_to([0, 0, 0, 1], (12, 4)), atol=0)
     np.testing.assert_allclose(res.timestamps, [scene[i].timestamp for i in range(12)])
     assert [k.frame for k in slam.keyframes.frames] == [0, 4, 8]       # the sequential mode's keyframes
-    assert len(slam.refs) == 12 and not slam._pending
+    assert len(slam.refs) == 12 and not slam.view.pending
     np.testing.assert_array_equal(slam.trajectory(), res.poses)
 
 
@@ -92,7 +92,7 @@ def test_threaded_run_ate_bound(threaded_run):
 
 def test_tracker_reads_a_frozen_copy_of_the_active_field(threaded_run):
     slam, _ = threaded_run
-    live, snap = slam.field, slam._track_field
+    live, snap = slam.field, slam.view.field
     assert snap is not live and snap.features.data_ptr() != live.features.data_ptr()
     assert snap.features.grad is None
     torch.testing.assert_close(snap.features, live.features.detach(), rtol=0, atol=0)   # refreshed by the last map
@@ -117,7 +117,7 @@ def test_threaded_submap_updates_reach_the_tracker(scene, extra):
     assert np.isfinite(res.poses).all() and len(slam.refs) == 6
     if "submaps.enabled=false" not in extra:
         assert len([e for e in slam.events if e[1] == "allocated"]) >= 2 and slam.timings["global_ba"] > 0
-    live, snap = slam.field, slam._track_field
+    live, snap = slam.field, slam.view.field
     assert snap.cells == live.cells and torch.equal(snap.lo, live.lo)            # a copy of the active field
     torch.testing.assert_close(snap.features, live.features.detach(), rtol=0, atol=0)
 
@@ -128,7 +128,7 @@ def test_threaded_cuda_run(scene):
     res = slam.run(scene)
     a = ev.ate(res.poses, res.gt_poses)
     assert np.isfinite(res.poses).all() and a["rmse_cm"] < 4.0 and a["max_cm"] < 8.0, a   # the CPU test's bound
-    torch.testing.assert_close(slam._track_field.features, slam.field.features.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(slam.view.field.features, slam.field.features.detach(), rtol=0, atol=0)
 
 
 # ---- the queue: bounded, drained by flush ---------------------------------------------------
@@ -139,7 +139,7 @@ def test_queue_is_bounded_and_flush_drains_it(scene, monkeypatch):
     gate = _gate_mapping(slam, monkeypatch)
     for i in range(1, 7):                                      # frame 4's local BA waits at the gate
         slam.track(scene[i].rgb, scene[i].depth)
-    assert slam._mapping.pending == 3 and len(slam.refs) == 4  # queued: 4 (in hand), 5, 6
+    assert slam.view.worker.pending == 3 and len(slam.refs) == 4  # queued: 4 (in hand), 5, 6
     blocked = threading.Thread(target=slam.track, args=(scene[7].rgb, scene[7].depth))
     blocked.start()
     blocked.join(0.5)
@@ -147,10 +147,10 @@ def test_queue_is_bounded_and_flush_drains_it(scene, monkeypatch):
     gate.set()
     blocked.join(30)
     slam.flush()
-    assert slam._mapping.pending == 0 and len(slam.refs) == 8 and slam.timestamps == list(map(float, range(8)))
+    assert slam.view.worker.pending == 0 and len(slam.refs) == 8 and slam.timestamps == list(map(float, range(8)))
     assert slam.trajectory().shape == (8, 4, 4) and np.isfinite(slam.trajectory()).all()
     slam.close()
-    assert slam._mapping is None
+    assert slam.view.worker is None
     slam.track(scene[8].rgb, scene[8].depth)                   # a new mapping thread takes over
     slam.flush()
     assert len(slam.refs) == 9
@@ -188,7 +188,7 @@ def test_exception_in_the_mapping_thread_surfaces_in_the_caller(scene, monkeypat
             slam.track(scene[i].rgb, scene[i].depth)
         slam.flush()
     assert isinstance(e.value.__cause__, RuntimeError)
-    assert not slam._mapping._thread.is_alive()
+    assert not slam.view.worker.thread.is_alive()
     for call in (lambda: slam.track(scene[0].rgb, scene[0].depth), slam.flush, slam.mesh):
         with pytest.raises(MappingThreadError, match="frame 4"):   # it stays failed, never silent
             call()
@@ -201,7 +201,7 @@ def test_ctrl_c_while_tracking_stops_the_mapping_thread(scene, monkeypatch, tmp_
     gate = _gate_mapping(slam, monkeypatch)
     for i in range(1, 7):
         slam.track(scene[i].rgb, scene[i].depth)               # 4 in hand, 5 and 6 queued
-    worker = slam._mapping._thread
+    worker = slam.view.worker.thread
     track = slam.tracker.track
 
     def interrupted(*a, **k):
@@ -210,7 +210,7 @@ def test_ctrl_c_while_tracking_stops_the_mapping_thread(scene, monkeypatch, tmp_
     monkeypatch.setattr(slam.tracker, "track", interrupted)
     with pytest.raises(KeyboardInterrupt):
         slam.track(scene[7].rgb, scene[7].depth)
-    assert not worker.is_alive() and slam._mapping is None
+    assert not worker.is_alive() and slam.view.worker is None
     assert len(slam.refs) == 5 and slam._frames_in() == 5      # queued frames 5 and 6 dropped
     slam.save(tmp_path / "c.pt")
     monkeypatch.setattr(slam.tracker, "track", track)
@@ -257,8 +257,8 @@ def test_mapping_thread_ends_with_its_owner():
     del owner
     t.put(2)                                                   # no owner: the thread ends, drops the job
     t.wait_idle()
-    t._thread.join(5)
-    assert not t._thread.is_alive()
+    t.thread.join(5)
+    assert not t.thread.is_alive()
     with pytest.raises(ValueError, match="maxsize"):
         MappingThread(Owner().work, 0)
 
@@ -268,7 +268,7 @@ def test_mapping_thread_ends_when_the_slam_is_collected(scene):
     slam = SLAM(_threaded("mapping.first_iters=2"), scene.intrinsics)
     for i in range(2):
         slam.track(scene[i].rgb, scene[i].depth)
-    worker = slam._mapping._thread
+    worker = slam.view.worker.thread
     assert worker.is_alive() and worker.daemon
     del slam
     gc.collect()

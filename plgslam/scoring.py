@@ -191,6 +191,10 @@ def evaluate_folder(run, gt_mesh=None, gt_traj=None, n_points: int = MESH_POINTS
     ``gt_mesh``, else the dataset's (Replica, ScanNet: :func:`find_gt_mesh`; the synthetic scene's).
     Depth L1 needs the run's checkpoint.pt."""
     from .datasets import open_dataset
+    if int(n_points) < 1000:
+        raise ValueError(f"--points must be at least 1000 (sample points per mesh), got {n_points}")
+    if gt_traj is not None and not pathlib.Path(gt_traj).is_file():
+        raise FileNotFoundError(f"GT trajectory {gt_traj} does not exist (expected a TUM-format file)")
     run = pathlib.Path(run)
     traj = run / "trajectory.txt"
     if not traj.is_file():

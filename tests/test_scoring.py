@@ -122,10 +122,12 @@ def test_eval_scores_a_replica_run_against_the_mesh_beside_it(tmp_path, capsys):
     assert "depth_l1" not in m                    # no checkpoint in this run folder
 
 
-def test_eval_reports_a_missing_run_in_one_line(tmp_path, capsys):
-    assert main(["eval", str(tmp_path / "nothing")]) == 2
+@pytest.mark.parametrize("extra, message", [([], "trajectory.txt not found"), (["--points", "10"], "--points must be"),
+                                            (["--gt-traj", "nope.txt"], "GT trajectory nope.txt does not exist")])
+def test_eval_reports_bad_input_in_one_line(tmp_path, capsys, extra, message):
+    assert main(["eval", str(tmp_path / "nothing"), *extra]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("plgslam eval: error:") and "trajectory.txt not found" in err and err.count("\n") == 1
+    assert err.startswith("plgslam eval: error:") and message in err and err.count("\n") == 1
 
 
 def test_associate_takes_the_nearest_gt_stamp_within_the_gap():

@@ -364,7 +364,7 @@ class SLAM:
         ``global_ba.final_rounds`` global BA calls over the whole keyframe database, which train
         the maps further and refine the keyframe poses (their time: ``timings["final_ba"]``).
         Once per frame count: called again without new frames, it does nothing.
-        ``progress(done, total)`` after each step (the final mapping, then each round)."""
+        ``progress(done, total)`` at the start and after each step (the final mapping, then each round)."""
         g = self.cfg.global_ba
         self.flush()
         n = self._frames_in()
@@ -374,6 +374,8 @@ class SLAM:
         t0 = time.perf_counter()
         with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
             steps = g.final_rounds + (self.cfg.mapping.final_iters > 0)
+            if progress is not None:
+                progress(0, steps)
             self.stage.final_mapping(self.max_depth)
             if steps > g.final_rounds and progress is not None:
                 progress(1, steps)

@@ -31,7 +31,7 @@ def mesh_at_once(slam):
         hi = torch.stack([m.hi for m in f.fields]).max(0).values
         tr = slam.cfg.field.truncation
         return extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, slam.cfg.mesh.voxel,
-                            lambda p: slam._visible(f, p, tr))
+                            lambda p: visible(f, p, slam.keyframes, tr, slam.cfg.mesh.surface_share, slam.device))
 
 
 @pytest.fixture(scope="module")

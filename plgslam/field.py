@@ -8,12 +8,39 @@ gamma is the one-blob encoding of x normalised to [0, 1] of the field's encoding
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import torch
 from torch import nn
 
 from . import ops
 from .config import FieldConfig
+
+
+class Field(Protocol):
+    """What rendering, tracking and meshing read of a field: a :class:`TriplaneField`, or several
+    submaps fused (:class:`~plgslam.submaps.FusedField`). Points are world coordinates (N, 3)."""
+
+    backend: str                     #: kernel backend of its ops
+
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(sdf (N,) in truncation units, rgb (N, 3) in [0, 1])."""
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) SDF in truncation units."""
+
+    @property
+    def beta(self) -> torch.Tensor:
+        """The SDF-to-density sharpness."""
+
+    def contains(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: inside the field's box."""
+
+    def is_seen(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: near a surface the field has seen."""
+
+    def is_observed(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: observed as surface or as free space."""
 
 
 def one_blob(u: torch.Tensor, bins: int) -> torch.Tensor:

@@ -5,6 +5,7 @@ import torch
 
 from . import ops
 from .config import RenderConfig
+from .field import Field
 
 
 def pixel_dirs(uv: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -33,7 +34,7 @@ def sample_depths(depth, cfg: RenderConfig, seed: int = 0, jitter: bool = True, 
                                  band=cfg.surface_band, seed=seed, jitter=jitter, backend=backend)
 
 
-def render_samples(field, origins, dirs, z):
+def render_samples(field: Field, origins, dirs, z):
     """Render rays (R, 3) of ``field`` at sample depths ``z`` (R, K).
 
     Returns:
@@ -47,7 +48,7 @@ def render_samples(field, origins, dirs, z):
     return {"depth": d, "color": c, "sdf": sdf, "z": z}
 
 
-def render_rays(field, origins, dirs, depth, cfg: RenderConfig, seed: int = 0, jitter: bool = True,
+def render_rays(field: Field, origins, dirs, depth, cfg: RenderConfig, seed: int = 0, jitter: bool = True,
                 max_depth: float = 10.0):
     """Render R rays of ``field``: :func:`sample_depths` then :func:`render_samples`.
 
@@ -61,7 +62,7 @@ def render_rays(field, origins, dirs, depth, cfg: RenderConfig, seed: int = 0, j
 
 
 @torch.no_grad()
-def render_image(field, T_wc: torch.Tensor, K: torch.Tensor, height: int, width: int, cfg: RenderConfig,
+def render_image(field: Field, T_wc: torch.Tensor, K: torch.Tensor, height: int, width: int, cfg: RenderConfig,
                  depth: torch.Tensor | None = None, chunk: int = 8192, max_depth: float = 10.0):
     """Dense rendering of a whole image (for evaluation and viewing).
 

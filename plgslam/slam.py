@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .config import SLAMConfig, load_config
+from .datasets.base import Intrinsics
 from .field import TriplaneField
 from .geometry import invert, orthonormalize
 from .mapping import MappingStage
@@ -85,7 +86,7 @@ def _restore_device_generator(gen: torch.Generator, state: torch.Tensor) -> None
 
 def _intrinsics_tuple(intr):
     """(fx, fy, cx, cy, width, height) from an Intrinsics or a 6-sequence."""
-    if hasattr(intr, "fx"):
+    if isinstance(intr, Intrinsics):
         return float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), int(intr.width), int(intr.height)
     vals = tuple(intr)
     if len(vals) != 6:
@@ -347,7 +348,7 @@ class SLAM:
             if progress is not None:
                 progress(i, n, self)
         self.finish()
-        gt = dataset.gt_poses() if getattr(dataset, "has_gt", False) else None
+        gt = dataset.gt_poses() if dataset.has_gt else None
         return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(), {},
                           list(self.failures), None if gt is None else np.asarray(gt)[:n])
 
@@ -471,7 +472,9 @@ class SLAM:
         kfs.poses = st["kf_poses"].to(slam.device)
         slam.refs = [(k, rel.to(slam.device)) for k, rel in st["refs"]]
         slam.timestamps, slam.failures = st["timestamps"], st["failures"]
-        slam.max_depth, slam.timings, slam.events = st["max_depth"], st["timings"], st["events"]
+        slam.max_depth = st["max_depth"]
+        slam.timings.update(st["timings"])       # in place: the mapping stage shares them
+        slam.events[:] = st["events"]
         kfs.sift, kfs.matches, slam.stage.kf_since_gba = st["sift"], st["matches"], st["kf_since_gba"]
         slam._finished_at = st.get("finished_at")
         slam.gen.set_state(st["rng"]["slam"])

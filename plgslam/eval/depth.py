@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 __all__ = ["depth_l1_cm"]
 
@@ -23,6 +24,6 @@ def depth_l1_cm(rendered, observed) -> float:
 
 
 def _np(x) -> np.ndarray:
-    if hasattr(x, "detach"):
+    if isinstance(x, torch.Tensor):
         x = x.detach().cpu().numpy()
     return np.asarray(x, dtype=np.float64)

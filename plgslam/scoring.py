@@ -38,7 +38,7 @@ def load_mesh(path):
     if not path.is_file():
         raise FileNotFoundError(f"mesh file {path} does not exist")
     mesh = trimesh.load(str(path), force="mesh", process=False)
-    if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"mesh file {path} holds no triangles")
     return mesh
 
@@ -46,7 +46,8 @@ def load_mesh(path):
 def gt_mesh_of(dataset):
     """The GT mesh of an opened dataset: its own (the synthetic scene's) or :func:`find_gt_mesh`
     of its folder; None if it has none."""
-    if hasattr(dataset, "gt_mesh"):
+    from .datasets import SyntheticScene
+    if isinstance(dataset, SyntheticScene):
         return dataset.gt_mesh()
     path = find_gt_mesh(getattr(dataset, "root", ""))
     return load_mesh(path) if path is not None else None

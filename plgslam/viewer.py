@@ -99,10 +99,13 @@ class Viewer:
 
     def mesh(self, slam, name: str = "mesh", submap: int | None = None) -> None:
         """Log ``slam``'s fused mesh (or one ``submap``'s) as ``world/<name>``."""
-        m = slam.mesh(submap=submap)
+        self._log_mesh(name, slam.mesh(submap=submap))
+
+    def _log_mesh(self, name: str, m) -> None:
+        """A trimesh (vertex colours where it has them) as ``world/<name>``."""
         if not len(m.faces):
             return
-        colors = np.asarray(m.visual.vertex_colors)[:, :3] if hasattr(m.visual, "vertex_colors") else None
+        colors = np.asarray(m.visual.vertex_colors)[:, :3] if m.visual.kind == "vertex" else None
         self.rec.log(f"world/{name}", self.rr.Mesh3D(vertex_positions=np.asarray(m.vertices, np.float32),
                                                      triangle_indices=np.asarray(m.faces, np.uint32),
                                                      vertex_colors=colors))
@@ -113,10 +116,8 @@ class Viewer:
             self.rec.log(f"world/{name}", self.rr.Clear(recursive=False))
         if mesh is None:
             self.mesh(slam)
-        elif len(mesh.faces):
-            self.rec.log("world/mesh", self.rr.Mesh3D(vertex_positions=np.asarray(mesh.vertices, np.float32),
-                                                      triangle_indices=np.asarray(mesh.faces, np.uint32),
-                                                      vertex_colors=np.asarray(mesh.visual.vertex_colors)[:, :3]))
+        else:
+            self._log_mesh("mesh", mesh)
 
     def close(self) -> None:
         self.rec.flush()

@@ -21,7 +21,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/plgslam bench --device cpu --quick
+	$(BIN)/python -m benchmarks --device cpu --quick
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

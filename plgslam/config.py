@@ -5,6 +5,7 @@ Unknown or mistyped keys are an error that suggests the closest valid key.
 from __future__ import annotations
 
 import difflib
+import math
 import pathlib
 from dataclasses import dataclass, field as dc_field, fields, is_dataclass, replace
 
@@ -248,6 +249,31 @@ class SLAMConfig:
                               f"{_suggest(str(self.mode), MODES)}")
         if self.mapping_queue < 1:
             raise ConfigError(f"mapping_queue must be >= 1, got {self.mapping_queue}")
+        check_ranges(self)
+
+
+#: settings that must be > 0 (counts, intervals, sizes, spacings); every other number but ``seed``
+#: must be finite and >= 0 (checked when a config is made, so a bad value stops before any work)
+POSITIVE = {"field": "geo_voxels app_voxels channels oneblob_bins hidden truncation beta_init",
+            "render": "n_stratified far_factor surface_band",
+            "tracking": "pixels", "mapping": "every iters pixels keyframe_every window",
+            "submaps": "size init_frames", "global_ba": "every_keyframes keyframes max_submaps pixels sift_features",
+            "mesh": "voxel"}
+
+
+def check_ranges(cfg, prefix: str = "") -> None:
+    """ConfigError naming the first number of ``cfg`` (a config dataclass) out of its range."""
+    for f in fields(cfg):
+        v, name = getattr(cfg, f.name), f"{prefix}{f.name}"
+        if is_dataclass(v):
+            check_ranges(v, name + ".")
+            continue
+        values = v if isinstance(v, tuple) else (v,)
+        if name == "seed" or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in values):
+            continue
+        positive = f.name in POSITIVE.get(prefix[:-1], "").split()
+        if not all(math.isfinite(x) and (x > 0 if positive else x >= 0) for x in values):
+            raise ConfigError(f"{name} must be {'> 0' if positive else '>= 0'} and finite, got {v!r}")
 
 
 #: SLAMConfig.mode values. sequential: track then map each frame in the caller's thread (deterministic);

@@ -1,30 +1,43 @@
 """Run SLAM on a dataset into a run folder: trajectory (TUM), mesh (PLY), metrics, plots, config, log.
 
     plgslam.runner.run_to_folder("demo", "runs/demo")
+
+A run folder belongs to one run: a lock (``.lock``, released by the system when the process
+ends, however it ends) refuses a second live run into it; a new run refuses a folder holding
+files unless ``overwrite`` (which removes the files a run writes, :data:`RUN_FILES`). Ctrl-C
+stops after the frame in flight and writes the checkpoint; a second Ctrl-C quits at once
+without writing. ``config.yaml`` is rewritten with each checkpoint, so the two always agree.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import pathlib
+import shutil
+import signal
 import sys
+import threading
 import time
 
 import numpy as np
+import yaml
 from tqdm import tqdm
 
+from . import checkpoint as ckpt
 from . import eval as ev
-from .config import SLAMConfig, load_config, save_config
+from .config import SLAMConfig, load_config, to_dict
 from .datasets import open_dataset
 from .slam import SLAM
 
 
-def _loggers(out: pathlib.Path, quiet: bool) -> tuple[logging.Logger, logging.Logger]:
-    """(messages: log file + stderr unless quiet, progress: log file only)."""
+def _loggers(out: pathlib.Path, quiet: bool, verbose: bool = False) -> tuple[logging.Logger, logging.Logger]:
+    """(messages: log file + stderr unless quiet, progress: log file only, and stderr if verbose)."""
     fh = logging.FileHandler(out / "log.txt", mode="a")
     fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     loggers = []
-    for name, to_stderr in ((f"plgslam.run.{out}", not quiet), (f"plgslam.run.{out}.progress", False)):
+    for name, to_stderr in ((f"plgslam.run.{out}", not quiet), (f"plgslam.run.{out}.progress", verbose and not quiet)):
         log = logging.getLogger(name)
         log.handlers.clear()
         log.setLevel(logging.INFO)
@@ -52,6 +65,9 @@ def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 20000
     ``ate`` is :func:`trajectory_error` of the run, when already computed."""
     metrics: dict = {"frames": int(len(result.poses)), "tracking_failures": len(result.tracking_failures),
                      "bad_frames_skipped": len(getattr(dataset, "bad_frames", []))}
+    if slam is not None:                  # frames whose depth was ignored as off in unit or scale
+        metrics["depth_outliers"] = len(slam.depth_outliers)
+        metrics["depth_outlier_frames"] = list(slam.depth_outliers)
     a = trajectory_error(result) if ate is None else ate
     if a is not None:
         metrics["ate"] = {k: a[k] for k in ("rmse_cm", "mean_cm", "median_cm", "max_cm")}
@@ -74,11 +90,14 @@ def evaluate(result, dataset, slam: SLAM | None = None, mesh_points: int = 20000
     return metrics
 
 
-def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = None) -> None:
-    """Trajectory (TUM), mesh (PLY), metrics (JSON) and plots; ``ate`` as in :func:`evaluate`."""
+def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = None) -> list[str]:
+    """Trajectory (TUM), mesh (PLY), metrics (JSON) and plots; ``ate`` as in :func:`evaluate`.
+    Returns the names of the files written."""
+    names = ["trajectory.txt", "metrics.json", "trajectory.png"]
     ev.save_trajectory_tum(out / "trajectory.txt", result.timestamps, result.poses)
     if len(result.mesh.faces):
         ev.save_mesh_ply(out / "mesh.ply", result.mesh)
+        names.append("mesh.ply")
     ev.save_metrics_json(out / "metrics.json", metrics)
     a = trajectory_error(result) if ate is None else ate
     if a is not None:
@@ -86,54 +105,204 @@ def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = N
         ev.save_trajectory_tum(out / "groundtruth.txt", result.timestamps, result.gt_poses)
         ev.plot_trajectory(out / "trajectory.png", aligned, result.gt_poses, a["errors_cm"])
         ev.plot_errors(out / "ate_over_time.png", result.timestamps, a["errors_cm"])
+        names += ["groundtruth.txt", "ate_over_time.png"]
     else:
         ev.plot_trajectory(out / "trajectory.png", result.poses, None, None)
+    return names
 
 
 CHECKPOINT = "checkpoint.pt"
+LOCK = ".lock"
+SPILL = "spill"                      #: the run's spill files (submaps.spill with no spill_dir), removed at its end
+#: the files a run writes: ``overwrite`` removes these (and SPILL, leftover temporary files) only
+RUN_FILES = ("checkpoint.pt", "run.json", "config.yaml", "log.txt", "trajectory.txt", "groundtruth.txt",
+             "mesh.ply", "metrics.json", "trajectory.png", "ate_over_time.png")
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used: not writable, a file, busy with another run, or holding one."""
+
+
+def _open_folder(out: pathlib.Path):
+    """Create ``out`` and take its lock: the open lock file (None where the system has no flock)."""
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        f = open(out / LOCK, "a+")
+    except OSError as e:
+        raise RunFolderError(f"cannot write the run folder {out}: {e.strerror or e}") from None
+    try:
+        import fcntl
+    except ImportError:                   # no flock (Windows): no guard against a second run
+        return f
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        pid = f.read().strip() or "?"
+        f.close()
+        raise RunFolderError(f"{out} is in use by another plgslam run (pid {pid}); wait for it to end "
+                             "or choose another --out") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def _clear(out: pathlib.Path, names=RUN_FILES) -> list[str]:
+    """Remove ``names``, the spill folder and temporary files of an earlier run from ``out``
+    (under its lock); returns what was removed."""
+    gone = []
+    for p in out.iterdir():
+        if p.name in names or p.name == SPILL or (p.name.startswith(".") and p.name.endswith(".tmp")):
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+            gone.append(p.name)
+    return sorted(gone)
+
+
+def _prepare(out: pathlib.Path, resume: bool, overwrite: bool) -> list[str]:
+    """Check ``out`` for the kind of run (under its lock); returns the old files removed."""
+    if resume:
+        if not (out / CHECKPOINT).is_file() or not (out / "run.json").is_file():
+            raise RunFolderError(f"{out} holds no run to resume ({CHECKPOINT} and run.json)")
+        return _clear(out, ())                        # leftovers of a killed run only
+    held = sorted(p.name for p in out.iterdir() if p.name != LOCK)
+    if held and not overwrite:
+        shown = ", ".join(held[:6]) + (", ..." if len(held) > 6 else "")
+        raise RunFolderError(f"{out} is not empty ({shown}); continue its run with --resume, replace it "
+                             "with --overwrite, or choose another --out")
+    return _clear(out)
+
+
+@contextlib.contextmanager
+def _interrupts(log):
+    """While frames run, the first Ctrl-C sets ``stop["asked"]`` (the loop stops after the frame
+    in flight); a second one, or one after the frames, raises KeyboardInterrupt at once."""
+    stop = {"asked": False, "frames": True}
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame):
+        if stop["asked"] or not stop["frames"]:
+            raise KeyboardInterrupt
+        stop["asked"] = True
+        log.warning("interrupt: stopping after this frame to write the checkpoint (Ctrl-C again: quit without it)")
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+class _Stop(Exception):
+    """Raised between frames when Ctrl-C asked the run to stop."""
+
+
+def _write_config(cfg: SLAMConfig, path: pathlib.Path) -> None:
+    ckpt.atomic_write(path, lambda f: f.write(yaml.safe_dump(to_dict(cfg), sort_keys=False).encode()))
 
 
 def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=None, quiet: bool = False,
                   max_frames: int | None = None, dataset_options: dict | None = None,
-                  checkpoint_every: int = 25, resume: bool = False) -> dict:
+                  checkpoint_every: int = 25, resume: bool = False, overwrite: bool = False,
+                  verbose: bool = False) -> dict:
     """Run SLAM on ``data`` (a dataset folder, 'demo', or an RGBDDataset) and write ``out``.
 
-    A checkpoint is written every ``checkpoint_every`` frames, on Ctrl-C and on an error, so
-    a stopped run loses at most that many frames; ``resume=True`` continues the run in ``out``
-    (``data`` and the config then come from the run folder)."""
+    A checkpoint is written every ``checkpoint_every`` frames, after the last frame, on Ctrl-C
+    (after the frame in flight) and on an error between frames, so a stopped run loses at most
+    that many frames; ``resume=True`` continues the run in ``out`` (``data`` comes from the run
+    folder; ``config`` and ``overrides`` change settings on top of the checkpoint's, which the log
+    lists). A new run needs an empty ``out`` or ``overwrite``."""
     out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    log, file_log = _loggers(out, quiet)
-    meta_path = out / "run.json"
-    if resume:
-        if not (out / CHECKPOINT).is_file() or not meta_path.is_file():
-            raise FileNotFoundError(f"{out} holds no checkpoint to resume ({CHECKPOINT} and run.json)")
-        meta = json.loads(meta_path.read_text())
-        data, dataset_options, max_frames = meta["data"], meta["dataset_options"], meta["max_frames"]
-        slam = SLAM.load(out / CHECKPOINT, overrides)
-        cfg = slam.cfg
-        log.info(f"resuming {out} at frame {len(slam.refs)}")
-    else:
+    if checkpoint_every < 0 or (max_frames is not None and max_frames < 1):
+        raise ValueError(f"checkpoint_every must be >= 0 and max_frames >= 1, got {checkpoint_every} and {max_frames}")
+    if not resume:                         # bad settings and data stop before the folder is touched
         cfg = config if isinstance(config, SLAMConfig) else load_config(config, overrides)
         if isinstance(config, SLAMConfig) and overrides:
             cfg = load_config(None, overrides, base=config)
-        slam = SLAM(cfg)
-        if isinstance(data, (str, pathlib.Path)):
-            meta_path.write_text(json.dumps({"data": str(data), "dataset_options": dataset_options or {},
-                                             "max_frames": max_frames}))
-    save_config(cfg, out / "config.yaml")
-    dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
+        dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
+    lock = _open_folder(out)
+    try:
+        removed = _prepare(out, resume, overwrite)
+        log, file_log = _loggers(out, quiet, verbose)
+        if removed:
+            log.info(f"removed the files of the earlier run in {out}: {', '.join(removed)}")
+        if resume:
+            slam, dataset, max_frames = _resume(out, config, overrides, log, max_frames, dataset_options)
+        else:
+            slam = SLAM(cfg)
+            if isinstance(data, (str, pathlib.Path)):
+                (out / "run.json").write_text(json.dumps({"data": str(data), "dataset_options": dataset_options or {},
+                                                          "max_frames": max_frames}))
+            _write_config(cfg, out / "config.yaml")
+        _keep_spill_inside(slam, out)
+        return _run(slam, dataset, out, log, file_log, quiet, max_frames, checkpoint_every)
+    finally:
+        shutil.rmtree(out / SPILL, ignore_errors=True)
+        lock.close()
+
+
+def _resume(out, config, overrides, log, max_frames, options):
+    """(slam, dataset, max_frames) of the run in ``out``, ``config`` and ``overrides`` applied;
+    ``max_frames`` and dataset ``options``, where given, must be the run's."""
+    try:
+        meta = json.loads((out / "run.json").read_text())
+        data, saved_opts, saved_max = meta["data"], meta["dataset_options"], meta["max_frames"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise RunFolderError(f"{out / 'run.json'} is damaged ({e}); the run cannot be resumed") from None
+    differ = [f"{k}={v!r} (the run's: {saved_opts.get(k)!r})" for k, v in (options or {}).items() if saved_opts.get(k) != v]
+    if max_frames is not None and max_frames != saved_max:
+        differ.append(f"frames={max_frames} (the run's: {saved_max})")
+    if differ:
+        raise RunFolderError(f"a resumed run keeps its data options; these differ: {', '.join(differ)}")
+    saved = ckpt.saved_config(ckpt.read_meta(out / CHECKPOINT)[0]["config"])
+    _write_config(saved, out / "config.yaml")             # the checkpoint's, until the next one is written
+    spill = out / SPILL if saved.submaps.spill and not saved.submaps.spill_dir else None
+    slam = SLAM.load(out / CHECKPOINT, overrides, config_file=config, spill_dir=spill)
+    for change in ckpt.config_changes(saved, slam.cfg):
+        log.warning(f"resume: setting changed from the checkpoint's: {change}")
+    dataset = open_dataset(data, **saved_opts)
+    log.info(f"resuming {out} at frame {len(slam.refs)}")
+    return slam, dataset, saved_max
+
+
+def _keep_spill_inside(slam: SLAM, out: pathlib.Path) -> None:
+    """With ``submaps.spill`` and no ``spill_dir``, the run's spill files go to ``out/spill``."""
+    c = slam.cfg.submaps
+    if c.spill and not c.spill_dir and slam.submaps.spill_dir is None:
+        (out / SPILL).mkdir(exist_ok=True)
+        slam.submaps.spill_dir = out / SPILL
+
+
+def _run(slam, dataset, out, log, file_log, quiet, max_frames, checkpoint_every) -> dict:
+    cfg = slam.cfg
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     log.info(f"plgslam: {dataset!r}, {n} frames -> {out}")
     log.info(f"device {slam.device}, backend {cfg.backend}")
     t0, start = time.perf_counter(), len(slam.refs)
+    saved = {"frames": start if (out / CHECKPOINT).is_file() else None}
+
+    def save():
+        try:
+            slam.save(out / CHECKPOINT)
+        except OSError as e:
+            kept = (f"the checkpoint of frame {saved['frames']} is kept (continue with --resume)"
+                    if saved["frames"] is not None else "no checkpoint was written")
+            err = ckpt.WriteError(f"{e}; {kept}")
+            err.errno = e.errno
+            raise err from None
+        _write_config(slam.cfg, out / "config.yaml")
+        saved["frames"] = len(slam.refs)
 
     gt = dataset.gt_poses() if getattr(dataset, "has_gt", False) else None
     bar = None if quiet else tqdm(total=n, initial=start, unit="frame", dynamic_ncols=True, file=sys.stderr)
 
     def progress(i, total, s):
-        if checkpoint_every and (i + 1) % checkpoint_every == 0:
-            s.save(out / CHECKPOINT)
+        if checkpoint_every and ((i + 1) % checkpoint_every == 0 or i + 1 == total):
+            save()
         status = {"submap": s.submaps.active, "kf": len(s.keyframes), "fail": len(s.failures)}
         if gt is not None and (i + 1) % 10 == 0 and i > 0 and np.isfinite(gt[:i + 1]).all():
             status["ATE_cm"] = f"{ev.ate(s.trajectory(), gt[:i + 1])['rmse_cm']:.2f}"
@@ -144,24 +313,46 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
             fps = (i + 1 - start) / (time.perf_counter() - t0)
             file_log.info(f"frame {i + 1}/{total}  {fps:.2f} frames/s  "
                           + "  ".join(f"{k} {v}" for k, v in status.items()))
+        if stop["asked"]:
+            raise _Stop
+        if i + 1 == total:
+            stop["frames"] = False          # the final global BA and meshing: Ctrl-C quits at once
 
-    try:
-        result = slam.run(dataset, max_frames=n, progress=progress)
-        if bar is not None:
-            bar.close()
-    except KeyboardInterrupt:
-        slam.save(out / CHECKPOINT)
-        log.info(f"interrupted at frame {len(slam.refs)}; checkpoint saved, continue with --resume")
-        raise
-    except Exception as e:
-        slam.save(out / CHECKPOINT)
-        log.error(f"stopped at frame {len(slam.refs)}: {e}; checkpoint saved, continue with --resume")
-        raise
-    slam.save(out / CHECKPOINT)
+    with _interrupts(log) as stop:
+        stop["frames"] = start < n
+        try:
+            result = slam.run(dataset, max_frames=n, progress=progress)
+        except _Stop:
+            save()
+            log.info(f"interrupted after frame {len(slam.refs)}; checkpoint saved, continue with --resume")
+            raise KeyboardInterrupt from None
+        except KeyboardInterrupt:
+            log.info("quit without saving; " + (f"the checkpoint of frame {saved['frames']} is kept"
+                                                  if saved["frames"] is not None else "no checkpoint was written"))
+            raise
+        except ckpt.WriteError as e:
+            log.error(f"stopped: {e}")
+            raise
+        except Exception as e:
+            note = ("the checkpoint was not updated (the error broke off a frame or the final steps); "
+                    + (f"the one of frame {saved['frames']} is kept" if saved["frames"] is not None else "there is none"))
+            if slam.resumable and stop["frames"]:
+                try:
+                    save()
+                    note = "checkpoint saved, continue with --resume"
+                except OSError as e2:
+                    note = str(e2)
+            log.error(f"stopped at frame {len(slam.refs)}: {e}; {note}")
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+    save()
     log.info(f"tracked {n} frames in {time.perf_counter() - t0:.1f} s; evaluating")
     a = trajectory_error(result)
     metrics = evaluate(result, dataset, slam, ate=a)
-    write_outputs(out, result, metrics, ate=a)
+    written = write_outputs(out, result, metrics, ate=a)
     log.info("metrics: " + json.dumps({k: v for k, v in metrics.items() if k in ("ate", "mesh", "mesh_observed")}))
-    log.info(f"wrote {', '.join(sorted(p.name for p in out.iterdir()))}")
+    kept = [name for name in ("run.json", "config.yaml", CHECKPOINT, "log.txt") if (out / name).is_file()]
+    log.info(f"wrote {', '.join(sorted(written + kept))}")
     return metrics

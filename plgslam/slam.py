@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import io
 import pathlib
 import threading
 import time
 import warnings
 import weakref
-import zipfile
 from dataclasses import dataclass, field as dc_field, replace
 
 import numpy as np
@@ -120,27 +118,9 @@ def _intrinsics_tuple(intr):
     return (*map(float, vals[:4]), int(vals[4]), int(vals[5]))
 
 
-_STATE = "state.pt"                   #: the run's state in a checkpoint; the fields are submap-NNNN.pt
 _SEEN_CHUNK = 1 << 18                 #: points per keyframe-visibility test when meshing
-
-
-def _submap_member(i: int) -> str:
-    return f"submap-{i:04d}.pt"
-
-
-def _read_checkpoint(path: pathlib.Path):
-    """(state, field_of): the run's state of a checkpoint, and i -> submap i's {"cells", "state"},
-    read when asked for. Also reads the single-file checkpoints written before session 32."""
-    with zipfile.ZipFile(path) as z:
-        names = set(z.namelist())
-    if _STATE not in names:                                   # torch.save of the whole state
-        st = torch.load(path, map_location="cpu", weights_only=False)
-        return st, lambda i: st["submaps"][i]
-
-    def member(name):                  # one member's bytes at a time: 3-4x faster than reading through the zip
-        with zipfile.ZipFile(path) as z:
-            return torch.load(io.BytesIO(z.read(name)), map_location="cpu", weights_only=False)
-    return member(_STATE), lambda i: member(_submap_member(i))
+DEPTH_OUTLIER = 10.0                  #: a frame whose median depth is this many times off the running median
+                                      #: of the frames before (or 1 / this) has its depth ignored, with a warning
 
 
 class SLAM:
@@ -192,6 +172,10 @@ class SLAM:
         self._handoff = Handoff(self.device, self.mode == "threaded" and config.tracking_stream)
         self._view_ready = self._field_ready = None     # threaded: events after _kf_view/_tail, _track_field
         self._adopted: TriplaneField | None = None      # the _track_field the tracking stream has adopted
+        self.depth_outliers: list[int] = []            # frames whose depth was ignored (DEPTH_OUTLIER)
+        self._depth_medians: list[float] = []           # median depth (m) of each frame with depth used
+        self._depth_unit = 1.0                          # 1000 when the first frame's depth was millimetres
+        self._in_frame = False                          # inside track(): a raise there leaves a half frame
         self.intrinsics = None
         if intrinsics is not None:
             self._setup(intrinsics)
@@ -229,20 +213,53 @@ class SLAM:
         if not np.issubdtype(depth.dtype, np.floating):
             raise ValueError(f"depth must be floating-point metres, got {depth.dtype} (divide raw sensor "
                              "values by the depth scale, e.g. 1000 or 5000)")
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-        valid = depth[depth > 0]
-        if valid.size and float(np.median(valid)) > 20.0:
-            warnings.warn(f"frame {self._frames_in()}: median depth {float(np.median(valid)):.0f} looks like "
-                          "millimetres, not metres; dividing by 1000", stacklevel=3)
-            depth = depth / 1000.0
+        depth = self._depth_in_metres(np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32))
         return (torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device),
                 torch.from_numpy(depth).to(self.device))
+
+    def _depth_in_metres(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) depth in metres. The first frame with depth decides the unit: a median above
+        20 means millimetres (a warning; every frame is then divided by 1000). A later frame whose
+        median is more than DEPTH_OUTLIER times off the running median of the frames before
+        is never rescaled: a warning names it, it joins :attr:`depth_outliers`, and its depth is
+        not used (the frame becomes a tracking failure: the pose is predicted, nothing mapped)."""
+        valid = depth[depth > 0]
+        if not valid.size:
+            return depth
+        i, med = self._frames_in(), float(np.median(valid))
+        if not self._depth_medians and self._depth_unit == 1.0 and med > 20.0:
+            warnings.warn(f"frame {i}: median depth {med:.0f} looks like millimetres, not metres; dividing "
+                          "this and every later frame by 1000", stacklevel=4)
+            self._depth_unit = 1000.0
+        med /= self._depth_unit
+        if self._depth_medians:
+            ref = float(np.median(self._depth_medians[-30:]))
+            if not 1 / DEPTH_OUTLIER <= med / ref <= DEPTH_OUTLIER:
+                self.depth_outliers.append(i)
+                warnings.warn(f"frame {i}: median depth {med:.3g} m is {med / ref:.3g} times the running median "
+                              f"{ref:.3g} m (a depth unit or scale error?); its depth is ignored", stacklevel=4)
+                return np.zeros_like(depth)
+        self._depth_medians.append(med)
+        return depth / np.float32(self._depth_unit) if self._depth_unit != 1.0 else depth
+
+    @property
+    def resumable(self) -> bool:
+        """Whether the run stands between two frames (no :meth:`track` call broke off inside a frame),
+        so that a checkpoint of it continues exactly."""
+        return not self._in_frame
 
     # ---- the per-frame loop ------------------------------------------------------------
     def track(self, rgb, depth, timestamp: float | None = None) -> np.ndarray:
         """Process one frame: rgb (H, W, 3) uint8, depth (H, W) metres (0 = missing).
         Returns the estimated pose T_wc (4, 4): after local BA in sequential mode, as tracked
-        in threaded mode (mapping refines it later; see :meth:`trajectory`)."""
+        in threaded mode (mapping refines it later; see :meth:`trajectory`). If it raises,
+        the run is no longer :attr:`resumable`."""
+        self._in_frame = True
+        T = self._track(rgb, depth, timestamp)
+        self._in_frame = False
+        return T
+
+    def _track(self, rgb, depth, timestamp) -> np.ndarray:
         if self.keyframes is None:
             raise RuntimeError("SLAM.track needs intrinsics: SLAM(config, intrinsics)")
         if self._mapping is not None:
@@ -776,7 +793,8 @@ class SLAM:
 
     # ---- checkpoints -----------------------------------------------------------------------
     def state_dict(self, fields: bool = True) -> dict:
-        """Everything needed to continue the run exactly (CPU tensors, numpy, plain Python);
+        """Everything needed to continue the run exactly, as CPU tensors, numbers, strings and
+        lists/tuples/dicts of them (what ``torch.load(weights_only=True)`` reads back);
         ``fields=False``: without the submaps' fields (:meth:`save` writes them one by one).
         In threaded mode it first waits for the mapping thread to map the queued frames."""
         from .config import to_dict
@@ -787,83 +805,83 @@ class SLAM:
         if active is not None:
             optim = [(k[2], opt.state_dict()) for k, (opt, _) in self.mapper.optimizers.items()
                      if k[:2] == (id(active), id(active.features))]    # not those of planes since grown
+        ready = self.keyframes is not None
         return {
-            "version": 1, "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
+            "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
             "submaps": [{**(s.saved_state() if fields else {}), "centre": s.centre, "half": s.half}
                         for s in self.submaps.submaps],
             "active": self.submaps.active,
             "keyframes": [(k.frame, cpu(k.rgb), cpu(k.depth_mm), k.submap) for k in self.keyframes.frames]
-            if self.keyframes is not None else [],
-            "kf_poses": cpu(self.keyframes.poses) if self.keyframes is not None else None,
+            if ready else [],
+            "kf_poses": cpu(self.keyframes.poses) if ready else None,
             "refs": [(k, cpu(rel)) for k, rel in self.refs], "timestamps": list(self.timestamps),
             "failures": list(self.failures), "max_depth": self.max_depth, "timings": dict(self.timings),
-            "events": list(self.events), "sift": self.sift, "matches": self.matches,
+            "events": list(self.events),
+            "sift": {k: tuple(torch.from_numpy(a) for a in (f.uv, f.desc, f.depth)) for k, f in self.sift.items()},
+            "matches": dict(self.matches),
             "kf_since_gba": self._kf_since_gba, "finished_at": self._finished_at,
+            "depth": {"medians": list(self._depth_medians), "unit": self._depth_unit,
+                      "outliers": list(self.depth_outliers)},
             "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state(),
-                    "tracker": self.tracker.gen.get_state() if self.keyframes is not None else None,
-                    "mapper": self.mapper.gen.get_state() if self.keyframes is not None else None,
-                    "mapper_rays": self.mapper.dgen.get_state() if self.keyframes is not None else None},
-            "steps": (self.tracker.step, self.mapper.step) if self.keyframes is not None else (0, 0),
+                    "tracker": self.tracker.gen.get_state() if ready else None,
+                    "mapper": self.mapper.gen.get_state() if ready else None,
+                    "mapper_rays": self.mapper.dgen.get_state() if ready else None},
+            "steps": (self.tracker.step, self.mapper.step) if ready else (0, 0),
             "optim": optim,
         }
 
+    def load_state_dict(self, st: dict, field_of=None) -> None:
+        """Restore :meth:`state_dict` into this fresh SLAM (made with the config it was saved
+        with, or one of the same field sizes); ``field_of``: i -> submap i's ``{"cells", "state"}``
+        when ``st`` was saved without the fields."""
+        from .features import SiftFeatures
+        from .keyframes import Keyframe
+        if st["intrinsics"] is None:
+            return
+        cfg = self.cfg
+        self._setup(st["intrinsics"])
+        self.submaps.active = st["active"]
+        for i, sm in enumerate(st["submaps"]):
+            saved = sm if field_of is None else field_of(i)
+            f = TriplaneField.from_state(saved["cells"], saved["state"], cfg.field, cfg.backend)
+            self.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
+            if i != st["active"]:
+                self.submaps.put_away(i)          # one at a time to host memory, or with submaps.spill to its file
+        self.submaps.field.to(self.device)
+        kfs = self.keyframes
+        kfs.frames = [Keyframe(fr, rgb.to(self.device), d.to(self.device), sub) for fr, rgb, d, sub in st["keyframes"]]
+        kfs.poses = st["kf_poses"].to(self.device)
+        self.refs = [(k, rel.to(self.device)) for k, rel in st["refs"]]
+        self.timestamps, self.failures = list(st["timestamps"]), list(st["failures"])
+        self.max_depth, self.timings, self.events = st["max_depth"], dict(st["timings"]), list(st["events"])
+        self.sift = {k: SiftFeatures(*(a.numpy() for a in v)) for k, v in st["sift"].items()}
+        self.matches, self._kf_since_gba = dict(st["matches"]), st["kf_since_gba"]
+        self._finished_at = st.get("finished_at")
+        d = st.get("depth", {})
+        self._depth_medians, self._depth_unit = list(d.get("medians", [])), d.get("unit", 1.0)
+        self.depth_outliers = list(d.get("outliers", []))
+        self.gen.set_state(st["rng"]["slam"])
+        torch.set_rng_state(st["rng"]["torch"])
+        self.tracker.gen.set_state(st["rng"]["tracker"])
+        self.mapper.gen.set_state(st["rng"]["mapper"])
+        if st["rng"].get("mapper_rays") is not None:
+            _restore_device_generator(self.mapper.dgen, st["rng"]["mapper_rays"])
+        self.tracker.step, self.mapper.step = st["steps"]
+        for scale, sd in st["optim"]:
+            self.mapper._optimizer_for(self.field, scale).load_state_dict(sd)
+
     def save(self, path) -> None:
-        """Write a checkpoint atomically (a crash while saving keeps the previous one): a zip of the
-        run's state and of each submap's field, written one after the other (a spilled one copied
-        from its file), so that saving holds no more in memory than the run itself."""
-        path = pathlib.Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
-            with z.open(_STATE, "w", force_zip64=True) as f:
-                torch.save(self.state_dict(fields=False), f)
-            for i, s in enumerate(self.submaps.submaps):
-                if s.in_memory:
-                    with z.open(_submap_member(i), "w", force_zip64=True) as f:
-                        torch.save(s.saved_state(), f)
-                else:
-                    z.write(s.path, _submap_member(i))
-        tmp.replace(path)
+        """Write a checkpoint (:mod:`plgslam.checkpoint`): atomically (a crash or a full disk while
+        saving keeps the previous one), a spilled submap copied from its file, so that saving holds
+        no more in memory than the run itself."""
+        from . import checkpoint
+        checkpoint.save(self, path)
 
     @classmethod
-    def load(cls, path, overrides=None) -> "SLAM":
-        """A SLAM restored from :meth:`save`; ``overrides`` may change e.g. the device."""
-        from .config import SLAMConfig, merge
-        path = pathlib.Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint {path} does not exist")
-        try:
-            st, field_of = _read_checkpoint(path)
-        except Exception as e:  # noqa: BLE001 - a truncated or foreign file
-            raise ValueError(f"checkpoint {path} cannot be read: {e}") from None
-        cfg = load_config(None, overrides, base=merge(SLAMConfig(), st["config"]))
-        slam = cls(cfg)
-        if st["intrinsics"] is None:
-            return slam
-        slam._setup(st["intrinsics"])
-        slam.submaps.active = st["active"]
-        for i, sm in enumerate(st["submaps"]):
-            saved = field_of(i)
-            f = TriplaneField.from_state(saved["cells"], saved["state"], cfg.field, cfg.backend)
-            slam.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
-            if i != st["active"]:
-                slam.submaps.put_away(i)          # one at a time to host memory, or with submaps.spill to its file
-        slam.submaps.field.to(slam.device)
-        kfs = slam.keyframes
-        from .keyframes import Keyframe
-        kfs.frames = [Keyframe(fr, rgb.to(slam.device), d.to(slam.device), sub) for fr, rgb, d, sub in st["keyframes"]]
-        kfs.poses = st["kf_poses"].to(slam.device)
-        slam.refs = [(k, rel.to(slam.device)) for k, rel in st["refs"]]
-        slam.timestamps, slam.failures = st["timestamps"], st["failures"]
-        slam.max_depth, slam.timings, slam.events = st["max_depth"], st["timings"], st["events"]
-        slam.sift, slam.matches, slam._kf_since_gba = st["sift"], st["matches"], st["kf_since_gba"]
-        slam._finished_at = st.get("finished_at")
-        slam.gen.set_state(st["rng"]["slam"])
-        torch.set_rng_state(st["rng"]["torch"])
-        slam.tracker.gen.set_state(st["rng"]["tracker"])
-        slam.mapper.gen.set_state(st["rng"]["mapper"])
-        if st["rng"].get("mapper_rays") is not None:
-            _restore_device_generator(slam.mapper.dgen, st["rng"]["mapper_rays"])
-        slam.tracker.step, slam.mapper.step = st["steps"]
-        for scale, sd in st["optim"]:
-            slam.mapper._optimizer_for(slam.field, scale).load_state_dict(sd)
-        return slam
+    def load(cls, path, overrides=None, config_file=None, spill_dir=None) -> "SLAM":
+        """A SLAM restored from :meth:`save`; ``config_file`` (YAML or preset) and ``overrides``
+        change settings on top of the saved config, e.g. the device (not the field sizes);
+        ``spill_dir``: the folder for the spill files of its frozen submaps. Loading runs no code
+        from the file (:mod:`plgslam.checkpoint`); CheckpointError for a foreign or old file."""
+        from . import checkpoint
+        return checkpoint.load(cls, path, overrides, config_file, spill_dir)

@@ -11,6 +11,7 @@ read back whenever it is used (fusion, global BA, re-activation, meshing).
 from __future__ import annotations
 
 import pathlib
+import pickle
 import shutil
 import tempfile
 import time
@@ -83,8 +84,8 @@ class Submap:
 
     def _read(self) -> dict:
         try:
-            return torch.load(self.path, map_location="cpu", weights_only=False)
-        except (OSError, RuntimeError) as e:
+            return torch.load(self.path, map_location="cpu", weights_only=True)    # tensors and containers only
+        except (OSError, RuntimeError, pickle.UnpicklingError) as e:
             raise OSError(f"submaps.spill: cannot read the spilled submap {self.path} ({e})") from None
 
 

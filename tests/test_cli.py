@@ -86,8 +86,9 @@ def test_missing_dataset_folder_returns_2(tmp_path, capsys):
 
 def test_parser_usage():
     p = build_parser()
-    args = p.parse_args(["run", "demo", "--out", "x", "--frames", "3", "--set", "a=1", "b=2"])
-    assert args.set == ["a=1", "b=2"] and args.frames == 3 and args.demo_frames == 100
+    args = p.parse_args(["run", "demo", "--out", "x", "--frames", "3", "--set", "a=1", "b=2", "--set", "c=3"])
+    assert args.set == ["a=1", "b=2", "c=3"] and args.frames == 3     # --set repeatable
+    assert args.demo_frames is None                 # 100 for a new run, the run's own for --resume
     with pytest.raises(SystemExit) as e:
         p.parse_args(["run", "demo"])               # --out is required
     assert e.value.code == 2

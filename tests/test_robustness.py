@@ -111,12 +111,15 @@ def test_resumed_run_equals_an_uninterrupted_run(tmp_path, scene, extra):
 def test_a_checkpoint_saved_on_another_device_loads_and_runs_on(tmp_path, scene):
     """A CUDA run's ray generator state (16 bytes, not the CPU's 5056) used to stop SLAM.load
     with a RuntimeError from torch; it now seeds the CPU generator, and the run continues."""
+    from plgslam import checkpoint
     slam = SLAM(load_config(None, FAST), scene.intrinsics)
     for i in range(3):
         slam.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
-    st = slam.state_dict()                               # saved whole, as checkpoints were before session 32
+    slam.save(tmp_path / "cpu.pt")
+    meta, st, field_of = checkpoint.read(tmp_path / "cpu.pt")
     st["rng"]["mapper_rays"] = torch.arange(16, dtype=torch.uint8)       # the size of a CUDA generator's state
-    torch.save(st, tmp_path / "cuda.pt")
+    del st["config"], st["intrinsics"]                                    # kept in meta.json
+    checkpoint.write(tmp_path / "cuda.pt", meta, st, [field_of(i) for i in range(meta["submaps"])])
     back = SLAM.load(tmp_path / "cuda.pt")
     for i in range(3, 5):
         back.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)

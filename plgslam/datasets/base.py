@@ -87,8 +87,8 @@ def resize_target(size, factor_or_size) -> tuple[int, int]:
     """(w, h) after resizing an image of ``size=(w, h)`` by a factor or to an explicit ``(w, h)``."""
     if np.isscalar(factor_or_size):
         f = float(factor_or_size)
-        if not f > 0:
-            raise ValueError(f"resize factor must be positive, got {factor_or_size!r}")
+        if not (math.isfinite(f) and f > 0):
+            raise ValueError(f"resize factor must be positive and finite, got {factor_or_size!r}")
         w, h = round(size[0] * f), round(size[1] * f)
     else:
         w, h = (int(v) for v in factor_or_size)

@@ -11,7 +11,7 @@ freiburg1/2 images are distorted; this loader does not undistort them.
 from __future__ import annotations
 
 import re
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 
@@ -27,11 +27,14 @@ TUM_INTRINSICS = {  # fx, fy, cx, cy of the 640x480 images (TUM RGB-D "calibrate
 }
 
 
-def read_tum_list(path: Path, min_cols: int) -> list[list[str]]:
-    """Rows of a TUM text file (comments and blank lines dropped); DatasetError if malformed."""
+def read_tum_list(path: Path, min_cols: int, files: tuple[int, ...] = ()) -> list[list[str]]:
+    """Rows of a TUM text file (comments and blank lines dropped); DatasetError naming the line if
+    malformed. With ``files`` (the columns holding file names): the timestamps of column 0 must be
+    numbers that increase down the file, and each file name must be a relative path inside the
+    dataset folder (no absolute path, no '..')."""
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
-    rows = []
+    rows, last = [], [None]
     for n, line in enumerate(path.read_text().splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -39,8 +42,27 @@ def read_tum_list(path: Path, min_cols: int) -> list[list[str]]:
         cols = line.replace(",", " ").split()
         if len(cols) < min_cols:
             raise DatasetError(f"{path}:{n}: expected {min_cols} columns, got {len(cols)}")
+        if files:
+            _check_row(path, n, cols[0], [cols[c] for c in files], last)
         rows.append(cols)
     return rows
+
+
+def _check_row(path: Path, n: int, stamp: str, names: list[str], last: list) -> None:
+    """A list line's timestamp (after ``last[0]``, then stored there) and file names (confined)."""
+    try:
+        t = float(stamp)
+    except ValueError:
+        raise DatasetError(f"{path}:{n}: timestamp {stamp!r} is not a number") from None
+    if last[0] is not None and not t > last[0]:
+        raise DatasetError(f"{path}:{n}: timestamp {stamp} is not after the line before ({last[0]!r}); the "
+                           "list must be in time order (sort it by its first column)")
+    last[0] = t
+    for name in names:
+        p = PurePosixPath(name.replace("\\", "/"))
+        if p.is_absolute() or ".." in p.parts or PureWindowsPath(name).drive:
+            raise DatasetError(f"{path}:{n}: {name} is outside the dataset folder (file names must be "
+                               "relative paths inside it)")
 
 
 def associate(t_a: np.ndarray, t_b: np.ndarray, max_diff: float) -> list[tuple[int, int]]:
@@ -97,13 +119,13 @@ class TUMDataset(FileRGBDDataset):
     def _pairs(self, use_associations):
         assoc = self.root / "associations.txt"
         if use_associations and assoc.is_file():
-            rows = read_tum_list(assoc, 4)
+            rows = read_tum_list(assoc, 4, files=(1, 3))
             if rows and "depth" in rows[0][1] and "rgb" in rows[0][3]:  # depth-first file
                 rows = [[r[2], r[3], r[0], r[1]] for r in rows]
             return (np.array([float(r[0]) for r in rows]), [r[1] for r in rows],
                     np.array([float(r[2]) for r in rows]), [r[3] for r in rows])
-        rgb = read_tum_list(self.root / "rgb.txt", 2)
-        dep = read_tum_list(self.root / "depth.txt", 2)
+        rgb = read_tum_list(self.root / "rgb.txt", 2, files=(1,))
+        dep = read_tum_list(self.root / "depth.txt", 2, files=(1,))
         t_rgb = np.array([float(r[0]) for r in rgb])
         t_dep = np.array([float(r[0]) for r in dep])
         pairs = associate(t_rgb, t_dep, self.max_time_diff)

@@ -187,6 +187,8 @@ POSITIVE = {"field": "geo_voxels app_voxels channels oneblob_bins hidden truncat
             "tracking": "pixels", "mapping": "every iters pixels keyframe_every window",
             "submaps": "size init_frames", "global_ba": "every_keyframes keyframes max_submaps pixels sift_features",
             "mesh": "voxel"}
+#: settings that are fractions, in [0, 1]
+FRACTIONS = {"tracking": "min_valid_fraction min_known_fraction"}
 
 
 def check_ranges(cfg, prefix: str = "") -> None:
@@ -202,6 +204,8 @@ def check_ranges(cfg, prefix: str = "") -> None:
         positive = f.name in POSITIVE.get(prefix[:-1], "").split()
         if not all(math.isfinite(x) and (x > 0 if positive else x >= 0) for x in values):
             raise ConfigError(f"{name} must be {'> 0' if positive else '>= 0'} and finite, got {v!r}")
+        if f.name in FRACTIONS.get(prefix[:-1], "").split() and not all(x <= 1 for x in values):
+            raise ConfigError(f"{name} must be in [0, 1], got {v!r}")
 
 
 #: SLAMConfig.mode values. sequential: track then map each frame in the caller's thread (deterministic);

@@ -173,3 +173,27 @@ def test_to_dict_is_plain():
 def test_unseen_weight_out_of_range_is_refused():
     with pytest.raises(ConfigError, match="submaps.unseen_weight must be in"):
         load_config(None, ["submaps.unseen_weight=0"])
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("mapping.every=0", "mapping.every must be > 0"),                 # a ZeroDivisionError mid-run before
+    ("mapping.keyframe_every=-2", "mapping.keyframe_every must be > 0"),
+    ("mesh.voxel=0", "mesh.voxel must be > 0"),                       # failed after all the tracking before
+    ("field.geo_voxels=[0.24, 0]", "field.geo_voxels must be > 0"),
+    ("submaps.size=inf", "submaps.size must be > 0 and finite"),
+    ("render.near=-0.1", "render.near must be >= 0"),
+    ("loss.depth=nan", "loss.depth must be >= 0 and finite"),
+    ("global_ba.every_keyframes=0", "global_ba.every_keyframes must be > 0"),
+    ("tracking.min_valid_fraction=1.5", "tracking.min_valid_fraction must be in [0, 1]"),
+    ("mapping_queue=0", "mapping_queue must be >= 1"),
+])
+def test_numbers_out_of_range_are_refused_when_the_config_is_made(setting, message):
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")) as e:
+        load_config(None, [setting])
+    assert "\n" not in str(e.value)
+
+
+def test_numbers_at_the_edge_of_their_range_are_accepted():
+    cfg = load_config(None, ["render.near=0", "loss.smooth=0", "seed=-3", "tracking.min_valid_fraction=1",
+                             "global_ba.final_rounds=0"])
+    assert cfg.render.near == 0 and cfg.seed == -3

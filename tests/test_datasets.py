@@ -353,3 +353,29 @@ def test_on_bad_frame_skip_and_mm_warning(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         open_dataset(root)[0]
+
+
+def test_tum_lines_out_of_time_order_are_refused_with_the_line(tmp_path):
+    root = make_tum(tmp_path / "tum", n=4)
+    lines = (root / "rgb.txt").read_text().splitlines()
+    lines[4], lines[5] = lines[5], lines[4]                 # frames 1 and 2 swapped (lines 5 and 6)
+    (root / "rgb.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match=r"rgb\.txt:6: timestamp 100\.100000 is not after the line before") as e:
+        open_dataset(root)
+    assert "\n" not in str(e.value)
+    (root / "rgb.txt").write_text("\n".join(lines[:4] + ["soon rgb/x.png"]) + "\n")
+    with pytest.raises(DatasetError, match=r"rgb\.txt:5: timestamp 'soon' is not a number"):
+        open_dataset(root)
+
+
+@pytest.mark.parametrize("name", ["/etc/passwd", "../outside.png", "rgb/../../outside.png", "C:\\x.png"])
+def test_tum_file_names_outside_the_dataset_are_refused(tmp_path, name):
+    root = make_tum(tmp_path / "tum", n=3)
+    _write(tmp_path / "outside.png", _rgb(0))               # a readable image beside the dataset
+    lines = (root / "rgb.txt").read_text().splitlines()
+    lines[4] = f"{lines[4].split()[0]} {name}"
+    (root / "rgb.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match=r"rgb\.txt:5: .* is outside the dataset folder"):
+        open_dataset(root)
+    (root / "rgb.txt").write_text("\n".join(lines[:4] + lines[5:]) + "\n")
+    assert len(open_dataset(root)) == 2                     # the other lines are fine

@@ -123,8 +123,8 @@ class RunFolderError(ValueError):
     """A run folder that cannot be used: not writable, a file, busy with another run, or holding one."""
 
 
-def _open_folder(out: pathlib.Path):
-    """Create ``out`` and take its lock: the open lock file (None where the system has no flock)."""
+def lock_run_folder(out: pathlib.Path):
+    """Create ``out`` and take its lock; returns the open lock file (not locked where the system has no flock)."""
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"--out {out} is a file, not a folder")
     try:
@@ -224,7 +224,7 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         if isinstance(config, SLAMConfig) and overrides:
             cfg = load_config(None, overrides, base=config)
         dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
-    lock = _open_folder(out)
+    lock = lock_run_folder(out)
     try:
         removed = _prepare(out, resume, overwrite)
         log, file_log = _loggers(out, quiet, verbose)

@@ -1,5 +1,7 @@
 """The runner and the ``plgslam`` command: run (demo and a dataset object), eval, errors."""
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -105,3 +107,55 @@ def test_run_to_folder_on_a_dataset_object(tmp_path):
     assert (tmp_path / "r" / "groundtruth.txt").is_file()
     _, gt = ev.load_trajectory_tum(tmp_path / "r" / "groundtruth.txt")
     np.testing.assert_allclose(gt, ds.gt_poses()[:4], atol=1e-6)
+
+
+@pytest.mark.parametrize("arg, value, message", [
+    ("--resize", "0", "must be > 0"), ("--resize", "inf", "must be > 0 and finite"), ("--resize", "-1", "must be > 0"),
+    ("--stride", "0", "must be > 0"), ("--frames", "0", "must be > 0"), ("--frames", "2.5", "expected an integer"),
+    ("--demo-frames", "-3", "must be > 0"), ("--checkpoint-every", "-1", "must be >= 0"),
+])
+def test_numbers_out_of_range_are_refused_when_parsed(capsys, arg, value, message):
+    with pytest.raises(SystemExit) as e:
+        main(["run", "demo", "--out", "x", arg, value])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1
+    assert err.startswith(f"plgslam run: error: argument {arg}: {message}") and "--help" in err
+
+
+def test_version_and_python_m(capsys):
+    from plgslam import __version__
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"plgslam {__version__}"
+    done = subprocess.run([sys.executable, "-m", "plgslam", "--version"], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == f"plgslam {__version__}"
+
+
+def test_bench_is_not_a_command(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["bench"])
+    assert e.value.code == 2 and "invalid choice: 'bench'" in capsys.readouterr().err
+
+
+def test_errors_are_one_line_and_debug_shows_the_traceback(tmp_path, capsys):
+    (tmp_path / "foreign.pt").write_bytes(b"not a checkpoint")
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.json").write_text(json.dumps({"data": "demo", "dataset_options": {}, "max_frames": None}))
+    (out / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    argv = ["run", "demo", "--out", str(out), "--resume", "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err == f"plgslam run: error: {out / 'checkpoint.pt'} is not a plgslam checkpoint (not a zip archive)\n"
+    from plgslam.checkpoint import CheckpointError
+    with pytest.raises(CheckpointError):
+        main(argv + ["--debug"])
+
+
+def test_verbose_shows_the_progress_lines(tmp_path, capsys):
+    from plgslam.runner import _loggers
+    for verbose, shown in ((False, False), (True, True)):
+        _, progress = _loggers(tmp_path, quiet=False, verbose=verbose)
+        progress.info("frame 3/9")
+        assert ("frame 3/9" in capsys.readouterr().err) == shown
+    assert (tmp_path / "log.txt").read_text().count("frame 3/9") == 2      # always in the log

@@ -17,7 +17,7 @@ from plgslam import checkpoint
 from plgslam.cli import main
 from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
-from plgslam.runner import CHECKPOINT, RunFolderError, _open_folder, run_to_folder
+from plgslam.runner import CHECKPOINT, RunFolderError, lock_run_folder, run_to_folder
 from plgslam.slam import SLAM
 
 TINY = ["device=cpu", "backend=torch", "field.channels=8", "field.geo_voxels=[0.24, 0.12]",
@@ -179,7 +179,7 @@ def test_depth_in_another_unit_mid_run_is_flagged_and_counted(tmp_path):
 
 def test_a_second_live_run_into_the_folder_is_refused(tmp_path, capsys):
     out = tmp_path / "run"
-    lock = _open_folder(out)
+    lock = lock_run_folder(out)
     try:
         assert main(["run", "demo", "--out", str(out), "--quiet", "--set", *TINY]) == 2
         err = capsys.readouterr().err
@@ -191,17 +191,17 @@ def test_a_second_live_run_into_the_folder_is_refused(tmp_path, capsys):
 
 def test_the_lock_of_a_killed_run_does_not_block_its_resume(tmp_path):
     out = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from plgslam.runner import _open_folder; "
-                               "f = _open_folder(__import__('pathlib').Path(sys.argv[1])); print('held', flush=True); "
-                               "time.sleep(60)", str(out)], stdout=subprocess.PIPE, text=True)
+    hold = ("import pathlib, sys, time\nfrom plgslam.runner import lock_run_folder\n"
+            "f = lock_run_folder(pathlib.Path(sys.argv[1]))\nprint('held', flush=True)\ntime.sleep(60)\n")
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(out)], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(RunFolderError, match=f"pid {holder.pid}"):
-            _open_folder(out)
+            lock_run_folder(out)
     finally:
         holder.kill()                                          # kill -9: no clean-up of its own
         holder.wait()
-    _open_folder(out).close()                                  # the system released its lock
+    lock_run_folder(out).close()                                  # the system released its lock
 
 
 def test_a_new_run_into_a_folder_holding_files_is_refused(tmp_path, capsys):

@@ -125,7 +125,7 @@ def save(slam, path) -> None:
                               "state cannot be continued exactly (the last checkpoint is kept)")
     state = slam.state_dict(fields=False)
     meta = {"plgslam": __version__, "config": state.pop("config"), "intrinsics": state.pop("intrinsics"),
-            "frames": len(state["refs"]), "submaps": len(state["submaps"])}
+            "frames": len(state["refs"]), "submaps": len(state["submaps"]["submaps"])}
     write(path, meta, state, [s.saved_state() if s.in_memory else s.path for s in slam.submaps.submaps])
 
 

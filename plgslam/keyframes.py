@@ -53,6 +53,15 @@ class KeyframeDatabase:
     def nbytes(self) -> int:
         return sum(k.nbytes for k in self.frames)
 
+    def state_dict(self) -> dict:
+        """``{"frames": [(frame, rgb (H, W, 3) uint8, depth_mm (H, W), submap)], "poses": (N, 4, 4)}`` on the CPU."""
+        return {"frames": [(k.frame, k.rgb.cpu(), k.depth_mm.cpu(), k.submap) for k in self.frames],
+                "poses": self.poses.detach().cpu()}
+
+    def load_state_dict(self, st: dict) -> None:
+        self.frames = [Keyframe(fr, rgb.to(self.device), d.to(self.device), sub) for fr, rgb, d, sub in st["frames"]]
+        self.poses = st["poses"].to(self.device)
+
     def add(self, frame: int, rgb_u8: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor, submap: int = 0) -> int:
         on_device = self.device.type == "cpu" or self.nbytes < self.budget
         store = self.device if on_device else torch.device("cpu")

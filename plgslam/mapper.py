@@ -43,6 +43,26 @@ class Mapper:
         self.step = 0
         self.recoveries = 0                  #: optimisation calls undone for a non-finite loss
 
+    def state_dict(self, field) -> dict:
+        """The generators, the step counter and the optimiser state of the active ``field``
+        (only those of its current planes): ``{"gen", "rays", "step", "optim": [(scale, state)]}``."""
+        optim = [(k[2], opt.state_dict()) for k, (opt, _) in self.optimizers.items()
+                 if k[:2] == (id(field), id(field.features))]
+        return {"gen": self.gen.get_state(), "rays": self.dgen.get_state(), "step": self.step, "optim": optim}
+
+    def load_state_dict(self, st: dict, field) -> None:
+        """Restore :meth:`state_dict`, its optimisers over ``field`` (the restored active one).
+        A ray generator state of another device kind (a CUDA run on the CPU) seeds this one."""
+        self.gen.set_state(st["gen"])
+        rays = st["rays"]
+        if rays.numel() == self.dgen.get_state().numel():
+            self.dgen.set_state(rays)
+        else:
+            self.dgen.manual_seed(int.from_bytes(bytes(rays[:8].tolist()), "little") & (2**63 - 1))
+        self.step = st["step"]
+        for scale, sd in st["optim"]:
+            self._optimizer_for(field, scale).load_state_dict(sd)
+
     def _optimizer_for(self, field, scale: float = 1.0):
         """The Adam of ``field`` at learning-rate ``scale``; after the field grew, its state
         carries over (the features' moments regridded, zero on new texels)."""

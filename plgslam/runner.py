@@ -179,14 +179,16 @@ def _prepare(out: pathlib.Path, resume: bool, overwrite: bool) -> list[str]:
 @contextlib.contextmanager
 def _interrupts(log):
     """While frames run, the first Ctrl-C sets ``stop["asked"]`` (the loop stops after the frame
-    in flight); a second one, or one after the frames, raises KeyboardInterrupt at once."""
-    stop = {"asked": False, "frames": True}
+    in flight); a second one, or one after the frames, sets ``stop["quit"]`` and raises
+    KeyboardInterrupt at once."""
+    stop = {"asked": False, "frames": True, "quit": False}
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
 
     def handler(signum, frame):
         if stop["asked"] or not stop["frames"]:
+            stop["quit"] = True
             raise KeyboardInterrupt
         stop["asked"] = True
         log.warning("interrupt: stopping after this frame to write the checkpoint (Ctrl-C again: quit without it)")
@@ -213,8 +215,8 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
 
     A checkpoint is written every ``checkpoint_every`` frames, after the last frame, on Ctrl-C
     (after the frame in flight) and on an error between frames, so a stopped run loses at most
-    that many frames; ``resume=True`` continues the run in ``out`` (``data`` comes from the run
-    folder; ``config`` and ``overrides`` change settings on top of the checkpoint's, which the log
+    that many frames; ``resume=True`` continues the run in ``out`` (on the run's data: ``data``
+    may be None, else it must name the same; ``config`` and ``overrides`` change settings on top of the checkpoint's, which the log
     lists). A new run needs an empty ``out`` or ``overwrite``."""
     out = pathlib.Path(out)
     if checkpoint_every < 0 or (max_frames is not None and max_frames < 1):
@@ -231,7 +233,7 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         if removed:
             log.info(f"removed the files of the earlier run in {out}: {', '.join(removed)}")
         if resume:
-            slam, dataset, max_frames = _resume(out, config, overrides, log, max_frames, dataset_options)
+            slam, dataset, max_frames = _resume(out, data, config, overrides, log, max_frames, dataset_options)
         else:
             slam = SLAM(cfg)
             if isinstance(data, (str, pathlib.Path)):
@@ -245,14 +247,16 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         lock.close()
 
 
-def _resume(out, config, overrides, log, max_frames, options):
+def _resume(out, given, config, overrides, log, max_frames, options):
     """(slam, dataset, max_frames) of the run in ``out``, ``config`` and ``overrides`` applied;
-    ``max_frames`` and dataset ``options``, where given, must be the run's."""
+    the data ``given``, ``max_frames`` and dataset ``options``, where given, must be the run's."""
     try:
         meta = json.loads((out / "run.json").read_text())
         data, saved_opts, saved_max = meta["data"], meta["dataset_options"], meta["max_frames"]
     except (ValueError, KeyError, TypeError) as e:
         raise RunFolderError(f"{out / 'run.json'} is damaged ({e}); the run cannot be resumed") from None
+    if isinstance(given, (str, pathlib.Path)) and not _same_data(given, data):
+        raise RunFolderError(f"{out} holds a run on {data}, not on {given}; a resumed run keeps its data")
     differ = [f"{k}={v!r} (the run's: {saved_opts.get(k)!r})" for k, v in (options or {}).items() if saved_opts.get(k) != v]
     if max_frames is not None and max_frames != saved_max:
         differ.append(f"frames={max_frames} (the run's: {saved_max})")
@@ -267,6 +271,13 @@ def _resume(out, config, overrides, log, max_frames, options):
     dataset = open_dataset(data, **saved_opts)
     log.info(f"resuming {out} at frame {len(slam.refs)}")
     return slam, dataset, saved_max
+
+
+def _same_data(a, b) -> bool:
+    """Whether dataset arguments ``a`` and ``b`` ('demo' or folders) name the same data."""
+    if str(a) == str(b):
+        return True
+    return "demo" not in (str(a), str(b)) and pathlib.Path(a).resolve() == pathlib.Path(b).resolve()
 
 
 def _keep_spill_inside(slam: SLAM, out: pathlib.Path) -> None:
@@ -327,6 +338,10 @@ def _run(slam, dataset, out, log, file_log, quiet, max_frames, checkpoint_every)
             log.info(f"interrupted after frame {len(slam.refs)}; checkpoint saved, continue with --resume")
             raise KeyboardInterrupt from None
         except KeyboardInterrupt:
+            if not stop["quit"] and stop["frames"] and slam.resumable:     # raised between frames, not by us
+                save()
+                log.info(f"interrupted after frame {len(slam.refs)}; checkpoint saved, continue with --resume")
+                raise
             log.info("quit without saving; " + (f"the checkpoint of frame {saved['frames']} is kept"
                                                   if saved["frames"] is not None else "no checkpoint was written"))
             raise

@@ -97,15 +97,6 @@ class _Frame:
         return f"frame {self.index}"
 
 
-def _restore_device_generator(gen: torch.Generator, state: torch.Tensor) -> None:
-    """Set ``gen`` to a saved state; a state saved from another kind of device (a CUDA run loaded
-    on the CPU, or back) cannot continue its stream, so ``gen`` is seeded from it instead."""
-    if state.numel() == gen.get_state().numel():
-        gen.set_state(state)
-    else:
-        gen.manual_seed(int.from_bytes(bytes(state[:8].tolist()), "little") & (2**63 - 1))
-
-
 def _intrinsics_tuple(intr):
     """(fx, fy, cx, cy, width, height) from an Intrinsics or a 6-sequence."""
     if hasattr(intr, "fx"):
@@ -673,27 +664,20 @@ class SLAM:
     # ---- checkpoints -----------------------------------------------------------------------
     def state_dict(self, fields: bool = True) -> dict:
         """Everything needed to continue the run exactly, as CPU tensors, numbers, strings and
-        lists/tuples/dicts of them (what ``torch.load(weights_only=True)`` reads back);
+        lists/tuples/dicts of them (what ``torch.load(weights_only=True)`` reads back): this
+        object's own state and that of its submap manager, keyframe database, tracker and mapper;
         ``fields=False``: without the submaps' fields (:meth:`save` writes them one by one).
         In threaded mode it first waits for the mapping thread to map the queued frames."""
         from .config import to_dict
         self._wait_idle()
-        cpu = lambda t: t.detach().cpu()  # noqa: E731
-        active = self.field
-        optim = []
-        if active is not None:
-            optim = [(k[2], opt.state_dict()) for k, (opt, _) in self.mapper.optimizers.items()
-                     if k[:2] == (id(active), id(active.features))]    # not those of planes since grown
         ready = self.keyframes is not None
         return {
             "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
-            "submaps": [{**(s.saved_state() if fields else {}), "centre": s.centre, "half": s.half}
-                        for s in self.submaps.submaps],
-            "active": self.submaps.active,
-            "keyframes": [(k.frame, cpu(k.rgb), cpu(k.depth_mm), k.submap) for k in self.keyframes.frames]
-            if ready else [],
-            "kf_poses": cpu(self.keyframes.poses) if ready else None,
-            "refs": [(k, cpu(rel)) for k, rel in self.refs], "timestamps": list(self.timestamps),
+            "submaps": self.submaps.state_dict(fields),
+            "keyframes": self.keyframes.state_dict() if ready else None,
+            "tracker": self.tracker.state_dict() if ready else None,
+            "mapper": self.mapper.state_dict(self.field) if ready and self.field is not None else None,
+            "refs": [(k, rel.detach().cpu()) for k, rel in self.refs], "timestamps": list(self.timestamps),
             "failures": list(self.failures), "max_depth": self.max_depth, "timings": dict(self.timings),
             "events": list(self.events),
             "sift": {k: tuple(torch.from_numpy(a) for a in (f.uv, f.desc, f.depth)) for k, f in self.sift.items()},
@@ -701,12 +685,7 @@ class SLAM:
             "kf_since_gba": self._kf_since_gba, "finished_at": self._finished_at,
             "depth": {"medians": list(self._depth_medians), "unit": self._depth_unit,
                       "outliers": list(self.depth_outliers)},
-            "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state(),
-                    "tracker": self.tracker.gen.get_state() if ready else None,
-                    "mapper": self.mapper.gen.get_state() if ready else None,
-                    "mapper_rays": self.mapper.dgen.get_state() if ready else None},
-            "steps": (self.tracker.step, self.mapper.step) if ready else (0, 0),
-            "optim": optim,
+            "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state()},
         }
 
     def load_state_dict(self, st: dict, field_of=None) -> None:
@@ -714,40 +693,24 @@ class SLAM:
         with, or one of the same field sizes); ``field_of``: i -> submap i's ``{"cells", "state"}``
         when ``st`` was saved without the fields."""
         from .features import SiftFeatures
-        from .keyframes import Keyframe
         if st["intrinsics"] is None:
             return
-        cfg = self.cfg
         self._setup(st["intrinsics"])
-        self.submaps.active = st["active"]
-        for i, sm in enumerate(st["submaps"]):
-            saved = sm if field_of is None else field_of(i)
-            f = TriplaneField.from_state(saved["cells"], saved["state"], cfg.field, cfg.backend)
-            self.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
-            if i != st["active"]:
-                self.submaps.put_away(i)          # one at a time to host memory, or with submaps.spill to its file
-        self.submaps.field.to(self.device)
-        kfs = self.keyframes
-        kfs.frames = [Keyframe(fr, rgb.to(self.device), d.to(self.device), sub) for fr, rgb, d, sub in st["keyframes"]]
-        kfs.poses = st["kf_poses"].to(self.device)
+        self.submaps.load_state_dict(st["submaps"], field_of)
+        self.keyframes.load_state_dict(st["keyframes"])
         self.refs = [(k, rel.to(self.device)) for k, rel in st["refs"]]
         self.timestamps, self.failures = list(st["timestamps"]), list(st["failures"])
         self.max_depth, self.timings, self.events = st["max_depth"], dict(st["timings"]), list(st["events"])
         self.sift = {k: SiftFeatures(*(a.numpy() for a in v)) for k, v in st["sift"].items()}
         self.matches, self._kf_since_gba = dict(st["matches"]), st["kf_since_gba"]
-        self._finished_at = st.get("finished_at")
-        d = st.get("depth", {})
-        self._depth_medians, self._depth_unit = list(d.get("medians", [])), d.get("unit", 1.0)
-        self.depth_outliers = list(d.get("outliers", []))
+        self._finished_at = st["finished_at"]
+        d = st["depth"]
+        self._depth_medians, self._depth_unit, self.depth_outliers = list(d["medians"]), d["unit"], list(d["outliers"])
         self.gen.set_state(st["rng"]["slam"])
         torch.set_rng_state(st["rng"]["torch"])
-        self.tracker.gen.set_state(st["rng"]["tracker"])
-        self.mapper.gen.set_state(st["rng"]["mapper"])
-        if st["rng"].get("mapper_rays") is not None:
-            _restore_device_generator(self.mapper.dgen, st["rng"]["mapper_rays"])
-        self.tracker.step, self.mapper.step = st["steps"]
-        for scale, sd in st["optim"]:
-            self.mapper._optimizer_for(self.field, scale).load_state_dict(sd)
+        self.tracker.load_state_dict(st["tracker"])
+        if st["mapper"] is not None:
+            self.mapper.load_state_dict(st["mapper"], self.field)
 
     def save(self, path) -> None:
         """Write a checkpoint (:mod:`plgslam.checkpoint`): atomically (a crash or a full disk while

@@ -6,7 +6,10 @@ neighbouring submaps overlap. When the tracked camera leaves the active core (by
 ``hysteresis``), the active submap is frozen (moved to host memory, no optimiser state) and
 a submap whose core contains the camera is re-activated, or a new one is allocated. With
 ``spill``, a frozen submap that is not in use lives in a file instead of host memory, and is
-read back whenever it is used (fusion, global BA, re-activation, meshing).
+read back whenever it is used (fusion, global BA, re-activation, meshing). A run's spill folder
+is removed when its manager goes; one left by a killed process is removed by the next manager
+that makes a spill folder in the same place (each live folder holds a lock that the system
+releases when its process ends).
 """
 from __future__ import annotations
 
@@ -270,6 +273,25 @@ class SubmapManager:
     def field(self) -> TriplaneField:
         return self.submaps[self.active].field
 
+    def state_dict(self, fields: bool = True) -> dict:
+        """``{"submaps": [{"centre", "half"} (with ``fields``: and "cells", "state")], "active"}``."""
+        return {"submaps": [{**(s.saved_state() if fields else {}), "centre": s.centre, "half": s.half}
+                            for s in self.submaps], "active": self.active}
+
+    def load_state_dict(self, st: dict, field_of=None) -> None:
+        """Restore :meth:`state_dict` into this empty manager; ``field_of``: i -> submap i's
+        ``{"cells", "state"}`` when ``st`` holds no fields. The frozen submaps are put away one
+        at a time (to host memory, or with ``spill`` to their files), the active one is on the device."""
+        self.active = st["active"]
+        for i, sm in enumerate(st["submaps"]):
+            saved = sm if field_of is None else field_of(i)
+            f = TriplaneField.from_state(saved["cells"], saved["state"], self.field_cfg, self.backend)
+            self.submaps.append(Submap(f, sm["centre"], sm["half"]))
+            if i != self.active:
+                self.put_away(i)
+        if self.submaps:
+            self.field.to(self.device)
+
     def allocate(self, position: torch.Tensor) -> int:
         """A new submap centred at ``position`` (3,); returns its index (now active). With
         ``inherit`` it starts from the active one (:meth:`TriplaneField.inherit`)."""
@@ -345,14 +367,60 @@ class SubmapManager:
 
     def _spill_folder(self) -> pathlib.Path:
         """This run's own folder under ``spill_dir`` (default: the system's temporary folder),
-        removed when the manager is garbage-collected or the interpreter exits."""
+        removed when the manager is garbage-collected or the interpreter exits; abandoned ones
+        beside it (:func:`remove_abandoned_spill`) are removed first."""
         if self.spill_dir is None:
-            parent = self.cfg.spill_dir or None
+            parent = pathlib.Path(self.cfg.spill_dir or tempfile.gettempdir())
             try:
-                if parent:
-                    pathlib.Path(parent).mkdir(parents=True, exist_ok=True)
-                self.spill_dir = pathlib.Path(tempfile.mkdtemp(prefix="plgslam-submaps-", dir=parent))
+                parent.mkdir(parents=True, exist_ok=True)
+                remove_abandoned_spill(parent)
+                folder = pathlib.Path(tempfile.mkdtemp(prefix=SPILL_PREFIX, dir=parent))
+                lock = _hold_lock(folder)
             except OSError as e:
-                raise OSError(f"submaps.spill_dir: cannot make a folder in {parent or tempfile.gettempdir()} ({e})") from None
-            weakref.finalize(self, shutil.rmtree, self.spill_dir, ignore_errors=True)
+                raise OSError(f"submaps.spill_dir: cannot make a folder in {parent} ({e})") from None
+            self.spill_dir = folder
+            weakref.finalize(self, _remove_spill, folder, lock)
         return self.spill_dir
+
+
+SPILL_PREFIX = "plgslam-submaps-"         #: spill folders are named this plus a random suffix
+_SPILL_LOCK = ".lock"
+
+
+def _hold_lock(folder: pathlib.Path):
+    """Lock ``folder`` for this process (an exclusive flock on ``folder/.lock``, taken before the
+    file gets its name, so that no other process sees it unlocked); the open file, or None
+    where the system has no flock (such folders are never taken for abandoned)."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    f = open(folder / (_SPILL_LOCK + ".new"), "w")
+    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    (folder / (_SPILL_LOCK + ".new")).rename(folder / _SPILL_LOCK)
+    return f
+
+
+def _remove_spill(folder: pathlib.Path, lock) -> None:
+    shutil.rmtree(folder, ignore_errors=True)
+    if lock is not None:
+        lock.close()
+
+
+def remove_abandoned_spill(parent: pathlib.Path) -> list[pathlib.Path]:
+    """Remove the spill folders in ``parent`` whose process has ended without removing them
+    (killed): their lock can be taken. Returns the folders removed."""
+    try:
+        import fcntl
+    except ImportError:
+        return []
+    gone = []
+    for folder in pathlib.Path(parent).glob(SPILL_PREFIX + "*"):
+        try:
+            with open(folder / _SPILL_LOCK) as f:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)       # taken: nobody holds it
+                shutil.rmtree(folder, ignore_errors=True)
+                gone.append(folder)
+        except OSError:                    # held by a live run, no lock file (not ours, or too new), gone
+            continue
+    return gone

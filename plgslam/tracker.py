@@ -77,6 +77,14 @@ class Tracker:
         self.graph_checked = False               #: a replay has matched eager execution
         self.blocks = 0                          #: blocks of ``iters`` iterations run so far (see max_iters)
 
+    def state_dict(self) -> dict:
+        """What continues its random stream exactly: the pixel generator and the step counter."""
+        return {"gen": self.gen.get_state(), "step": self.step}
+
+    def load_state_dict(self, st: dict) -> None:
+        self.gen.set_state(st["gen"])
+        self.step = st["step"]
+
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
         """Optimise the pose of one frame (rgb (H, W, 3) in [0, 1], depth (H, W) metres)."""

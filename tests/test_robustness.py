@@ -117,7 +117,7 @@ def test_a_checkpoint_saved_on_another_device_loads_and_runs_on(tmp_path, scene)
         slam.track(scene[i].rgb, scene[i].depth, scene[i].timestamp)
     slam.save(tmp_path / "cpu.pt")
     meta, st, field_of = checkpoint.read(tmp_path / "cpu.pt")
-    st["rng"]["mapper_rays"] = torch.arange(16, dtype=torch.uint8)       # the size of a CUDA generator's state
+    st["mapper"]["rays"] = torch.arange(16, dtype=torch.uint8)       # the size of a CUDA generator's state
     del st["config"], st["intrinsics"]                                    # kept in meta.json
     checkpoint.write(tmp_path / "cuda.pt", meta, st, [field_of(i) for i in range(meta["submaps"])])
     back = SLAM.load(tmp_path / "cuda.pt")

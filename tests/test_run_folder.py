@@ -239,3 +239,11 @@ def test_the_depth_outlier_frame_is_a_failure_and_the_run_goes_on():
             slam.track(f.rgb, f.depth * (0.01 if i == 3 else 1.0), f.timestamp)   # one frame 100x too near
     assert slam.depth_outliers == [3] and 3 in slam.failures and 4 not in slam.failures
     assert np.isfinite(slam.trajectory()).all()
+
+
+def test_resume_on_other_data_is_refused(tmp_path, interrupted, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(interrupted, out)
+    assert main(["run", str(tmp_path), "--out", str(out), "--resume", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"holds a run on demo, not on {tmp_path}" in err and err.count("\n") == 1

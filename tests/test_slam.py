@@ -404,7 +404,7 @@ def test_spilling_frozen_submaps_changes_where_they_live_not_the_run(scene, tmp_
     assert np.array_equal(ra.poses, rb.poses) and a.events == b.events
     assert torch.equal(a.keyframes.poses, b.keyframes.poses)
     assert np.array_equal(ra.mesh.vertices, rb.mesh.vertices)
-    sa, sb = a.state_dict()["submaps"], b.state_dict()["submaps"]
+    sa, sb = a.submaps.state_dict()["submaps"], b.submaps.state_dict()["submaps"]
     assert [s["cells"] for s in sa] == [s["cells"] for s in sb]
     assert all(torch.equal(x["state"][k], y["state"][k]) for x, y in zip(sa, sb) for k in x["state"])
     b.save(tmp_path / "ckpt.pt")              # the spilled submaps are copied in from their files, not read back

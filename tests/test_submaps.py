@@ -1,5 +1,8 @@
 """Progressive submaps: allocation, the switching rule with hysteresis, freezing, spilling, and IDW fusion."""
 import gc
+import pathlib
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -385,10 +388,36 @@ def test_the_spill_folder_goes_with_the_manager(tmp_path):
     m.allocate(torch.zeros(3))
     m.allocate(torch.tensor([2.0, 0.0, 0.0]))
     folder = m.spill_dir
-    assert folder.is_dir() and len(list(folder.iterdir())) == 1
+    assert folder.is_dir() and len(list(folder.glob("*.pt"))) == 1
     del m
     gc.collect()
     assert not folder.exists() and tmp_path.is_dir()        # the run's folder only, not the one it was given
+
+
+def test_the_spill_folder_of_a_killed_run_goes_at_the_next_spill(tmp_path):
+    """kill -9 runs no clean-up; the next manager spilling into the same place removes what it
+    left, and not the folder of a live one."""
+    spill = ("import sys, time, torch\nfrom plgslam.config import FieldConfig, SubmapConfig\n"
+             "from plgslam.submaps import SubmapManager\n"
+             "m = SubmapManager(SubmapConfig(size=2.0, margin=0.5, spill=True, spill_dir=sys.argv[1]),\n"
+             "                  FieldConfig(channels=4, geo_voxels=(0.5,), app_voxels=(0.5,)), 'torch', 'cpu')\n"
+             "m.allocate(torch.zeros(3)); m.allocate(torch.tensor([2.0, 0.0, 0.0]))\n"
+             "print(m.spill_dir, flush=True); time.sleep(60)\n")
+    killed = subprocess.Popen([sys.executable, "-c", spill, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        left = pathlib.Path(killed.stdout.readline().strip())
+    finally:
+        killed.kill()
+        killed.wait()
+    assert left.parent == tmp_path and list(left.glob("*.pt"))
+    live = _manager(spill=True, spill_dir=str(tmp_path))
+    live.allocate(torch.zeros(3))
+    live.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    assert not left.exists() and live.spill_dir.is_dir()
+    later = _manager(spill=True, spill_dir=str(tmp_path))
+    later.allocate(torch.zeros(3))
+    later.allocate(torch.tensor([2.0, 0.0, 0.0]))
+    assert live.spill_dir.is_dir() and later.spill_dir.is_dir()      # a live run's folder stays
 
 
 def test_an_unwritable_spill_dir_is_named_in_the_error(tmp_path):

@@ -2,18 +2,16 @@
 
     plgslam.runner.run_to_folder("demo", "runs/demo")
 
-A run folder belongs to one run: a lock (``.lock``, released by the system when the process
-ends, however it ends) refuses a second live run into it; a new run refuses a folder holding
-files unless ``overwrite`` (which removes the files a run writes, :data:`RUN_FILES`). Ctrl-C
-stops after the frame in flight and writes the checkpoint; a second Ctrl-C quits at once
-without writing. ``config.yaml`` is rewritten with each checkpoint, so the two always agree.
+A run folder belongs to one run (:mod:`plgslam.run_folder`: locked, refused when it holds
+another run unless ``overwrite``). Ctrl-C stops after the frame in flight and writes the
+checkpoint; a second Ctrl-C quits at once without writing. ``config.yaml`` is rewritten with
+each checkpoint, so the two always agree.
 """
 from __future__ import annotations
 
 import contextlib
 import json
 import logging
-import os
 import pathlib
 import shutil
 import signal
@@ -27,6 +25,7 @@ from tqdm import tqdm
 
 from . import checkpoint as ckpt
 from . import eval as ev
+from . import run_folder
 from .config import SLAMConfig, load_config, to_dict
 from .datasets import open_dataset
 from .slam import SLAM
@@ -111,69 +110,8 @@ def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = N
     return names
 
 
-CHECKPOINT = "checkpoint.pt"
-LOCK = ".lock"
-SPILL = "spill"                      #: the run's spill files (submaps.spill with no spill_dir), removed at its end
-#: the files a run writes: ``overwrite`` removes these (and SPILL, leftover temporary files) only
-RUN_FILES = ("checkpoint.pt", "run.json", "config.yaml", "log.txt", "trajectory.txt", "groundtruth.txt",
-             "mesh.ply", "metrics.json", "trajectory.png", "ate_over_time.png")
-
-
-class RunFolderError(ValueError):
-    """A run folder that cannot be used: not writable, a file, busy with another run, or holding one."""
-
-
-def lock_run_folder(out: pathlib.Path):
-    """Create ``out`` and take its lock; returns the open lock file (not locked where the system has no flock)."""
-    if out.exists() and not out.is_dir():
-        raise RunFolderError(f"--out {out} is a file, not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        f = open(out / LOCK, "a+")
-    except OSError as e:
-        raise RunFolderError(f"cannot write the run folder {out}: {e.strerror or e}") from None
-    try:
-        import fcntl
-    except ImportError:                   # no flock (Windows): no guard against a second run
-        return f
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.seek(0)
-        pid = f.read().strip() or "?"
-        f.close()
-        raise RunFolderError(f"{out} is in use by another plgslam run (pid {pid}); wait for it to end "
-                             "or choose another --out") from None
-    f.seek(0)
-    f.truncate()
-    f.write(f"{os.getpid()}\n")
-    f.flush()
-    return f
-
-
-def _clear(out: pathlib.Path, names=RUN_FILES) -> list[str]:
-    """Remove ``names``, the spill folder and temporary files of an earlier run from ``out``
-    (under its lock); returns what was removed."""
-    gone = []
-    for p in out.iterdir():
-        if p.name in names or p.name == SPILL or (p.name.startswith(".") and p.name.endswith(".tmp")):
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
-            gone.append(p.name)
-    return sorted(gone)
-
-
-def _prepare(out: pathlib.Path, resume: bool, overwrite: bool) -> list[str]:
-    """Check ``out`` for the kind of run (under its lock); returns the old files removed."""
-    if resume:
-        if not (out / CHECKPOINT).is_file() or not (out / "run.json").is_file():
-            raise RunFolderError(f"{out} holds no run to resume ({CHECKPOINT} and run.json)")
-        return _clear(out, ())                        # leftovers of a killed run only
-    held = sorted(p.name for p in out.iterdir() if p.name != LOCK)
-    if held and not overwrite:
-        shown = ", ".join(held[:6]) + (", ..." if len(held) > 6 else "")
-        raise RunFolderError(f"{out} is not empty ({shown}); continue its run with --resume, replace it "
-                             "with --overwrite, or choose another --out")
-    return _clear(out)
+CHECKPOINT = run_folder.CHECKPOINT
+SPILL = run_folder.SPILL
 
 
 @contextlib.contextmanager
@@ -226,9 +164,9 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         if isinstance(config, SLAMConfig) and overrides:
             cfg = load_config(None, overrides, base=config)
         dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
-    lock = lock_run_folder(out)
+    lock = run_folder.lock(out)
     try:
-        removed = _prepare(out, resume, overwrite)
+        removed = run_folder.prepare(out, resume, overwrite)
         log, file_log = _loggers(out, quiet, verbose)
         if removed:
             log.info(f"removed the files of the earlier run in {out}: {', '.join(removed)}")
@@ -254,14 +192,14 @@ def _resume(out, given, config, overrides, log, max_frames, options):
         meta = json.loads((out / "run.json").read_text())
         data, saved_opts, saved_max = meta["data"], meta["dataset_options"], meta["max_frames"]
     except (ValueError, KeyError, TypeError) as e:
-        raise RunFolderError(f"{out / 'run.json'} is damaged ({e}); the run cannot be resumed") from None
+        raise run_folder.RunFolderError(f"{out / 'run.json'} is damaged ({e}); the run cannot be resumed") from None
     if isinstance(given, (str, pathlib.Path)) and not _same_data(given, data):
-        raise RunFolderError(f"{out} holds a run on {data}, not on {given}; a resumed run keeps its data")
+        raise run_folder.RunFolderError(f"{out} holds a run on {data}, not on {given}; a resumed run keeps its data")
     differ = [f"{k}={v!r} (the run's: {saved_opts.get(k)!r})" for k, v in (options or {}).items() if saved_opts.get(k) != v]
     if max_frames is not None and max_frames != saved_max:
         differ.append(f"frames={max_frames} (the run's: {saved_max})")
     if differ:
-        raise RunFolderError(f"a resumed run keeps its data options; these differ: {', '.join(differ)}")
+        raise run_folder.RunFolderError(f"a resumed run keeps its data options; these differ: {', '.join(differ)}")
     saved = ckpt.saved_config(ckpt.read_meta(out / CHECKPOINT)[0]["config"])
     _write_config(saved, out / "config.yaml")             # the checkpoint's, until the next one is written
     spill = out / SPILL if saved.submaps.spill and not saved.submaps.spill_dir else None

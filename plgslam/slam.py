@@ -235,7 +235,7 @@ class SLAM:
         """Process one frame: rgb (H, W, 3) uint8, depth (H, W) metres (0 = missing).
         Returns the estimated pose T_wc (4, 4): after local BA in sequential mode, as tracked
         in threaded mode (mapping refines it later; see :meth:`trajectory`). If it raises,
-        the run is no longer :attr:`resumable`."""
+        the run is no longer :attr:`resumable` (but for a KeyboardInterrupt in threaded mode)."""
         self._in_frame = True
         T = self._track(rgb, depth, timestamp)
         self._in_frame = False
@@ -250,7 +250,8 @@ class SLAM:
             try:
                 return self._track_threaded(self._new_frame(rgb, depth, timestamp))
             except KeyboardInterrupt:
-                self._stop_mapping()
+                self._stop_mapping()              # the frames not mapped are dropped: the run stands
+                self._in_frame = False            # after its last mapped frame, and may be saved
                 raise
         frame = self._new_frame(rgb, depth, timestamp)
         i = frame.index

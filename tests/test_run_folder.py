@@ -17,7 +17,8 @@ from plgslam import checkpoint
 from plgslam.cli import main
 from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
-from plgslam.runner import CHECKPOINT, RunFolderError, lock_run_folder, run_to_folder
+from plgslam.run_folder import RunFolderError, lock
+from plgslam.runner import CHECKPOINT, run_to_folder
 from plgslam.slam import SLAM
 
 TINY = ["device=cpu", "backend=torch", "field.channels=8", "field.geo_voxels=[0.24, 0.12]",
@@ -179,29 +180,29 @@ def test_depth_in_another_unit_mid_run_is_flagged_and_counted(tmp_path):
 
 def test_a_second_live_run_into_the_folder_is_refused(tmp_path, capsys):
     out = tmp_path / "run"
-    lock = lock_run_folder(out)
+    held = lock(out)
     try:
         assert main(["run", "demo", "--out", str(out), "--quiet", "--set", *TINY]) == 2
         err = capsys.readouterr().err
         assert f"is in use by another plgslam run (pid {os.getpid()})" in err and err.count("\n") == 1
     finally:
-        lock.close()
+        held.close()
     assert not (out / "run.json").exists()
 
 
 def test_the_lock_of_a_killed_run_does_not_block_its_resume(tmp_path):
     out = tmp_path / "run"
-    hold = ("import pathlib, sys, time\nfrom plgslam.runner import lock_run_folder\n"
-            "f = lock_run_folder(pathlib.Path(sys.argv[1]))\nprint('held', flush=True)\ntime.sleep(60)\n")
+    hold = ("import pathlib, sys, time\nfrom plgslam.run_folder import lock\n"
+            "f = lock(pathlib.Path(sys.argv[1]))\nprint('held', flush=True)\ntime.sleep(60)\n")
     holder = subprocess.Popen([sys.executable, "-c", hold, str(out)], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(RunFolderError, match=f"pid {holder.pid}"):
-            lock_run_folder(out)
+            lock(out)
     finally:
         holder.kill()                                          # kill -9: no clean-up of its own
         holder.wait()
-    lock_run_folder(out).close()                                  # the system released its lock
+    lock(out).close()                                  # the system released its lock
 
 
 def test_a_new_run_into_a_folder_holding_files_is_refused(tmp_path, capsys):

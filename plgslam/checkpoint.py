@@ -21,6 +21,7 @@ import os
 import pathlib
 import pickle
 import tempfile
+import warnings
 import zipfile
 from dataclasses import fields, is_dataclass
 
@@ -191,15 +192,21 @@ def _meta(path, raw: bytes) -> dict:
 
 
 def saved_config(config: dict):
-    """The SLAMConfig of a checkpoint's config dict; keys this version does not know are dropped
-    (a setting retired since the file was written)."""
+    """The SLAMConfig of a checkpoint's config dict. Keys this version does not know (a setting
+    retired since the file was written) are dropped with a warning naming them."""
     from .config import SLAMConfig, merge
-    return merge(SLAMConfig(), _known(SLAMConfig(), config))
+    dropped: list[str] = []
+    cfg = merge(SLAMConfig(), _known(SLAMConfig(), config, dropped))
+    if dropped:
+        warnings.warn(f"the checkpoint's settings {', '.join(sorted(dropped))} are not settings of this plgslam; ignored",
+                      stacklevel=2)
+    return cfg
 
 
-def _known(cfg, d: dict) -> dict:
+def _known(cfg, d: dict, dropped: list, prefix: str = "") -> dict:
     names = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
-    return {k: (_known(names[k], v) if is_dataclass(names[k]) and isinstance(v, dict) else v)
+    dropped += [prefix + k for k in d if k not in names]
+    return {k: (_known(names[k], v, dropped, f"{prefix}{k}.") if is_dataclass(names[k]) and isinstance(v, dict) else v)
             for k, v in d.items() if k in names}
 
 

@@ -161,3 +161,11 @@ def test_atomic_write_syncs_before_the_rename_and_cleans_up(tmp_path, monkeypatc
     assert e.value.errno == errno.ENOSPC
     assert (tmp_path / "checkpoint.pt").read_bytes() == b"new"                     # the last good one kept
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]       # no temporary file left
+
+
+def test_a_retired_setting_in_a_checkpoint_is_named_when_dropped(saved):
+    meta, _, _ = checkpoint.read(saved[0])
+    old = {**meta["config"], "tracking": {**meta["config"]["tracking"], "fused": True}, "loop_closure": 1}
+    with pytest.warns(UserWarning, match=r"settings loop_closure, tracking\.fused are not settings of this plgslam"):
+        cfg = checkpoint.saved_config(old)
+    assert cfg == load_config(None, FAST)

@@ -159,3 +159,14 @@ def test_verbose_shows_the_progress_lines(tmp_path, capsys):
         progress.info("frame 3/9")
         assert ("frame 3/9" in capsys.readouterr().err) == shown
     assert (tmp_path / "log.txt").read_text().count("frame 3/9") == 2      # always in the log
+
+
+def test_ctrl_c_returns_130_with_the_resume_command(monkeypatch, capsys):
+    import plgslam.runner
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(plgslam.runner, "run_to_folder", interrupted)
+    assert main(["run", "data/seq", "--out", "runs/x", "--quiet"]) == 130
+    assert capsys.readouterr().err == ("plgslam run: interrupted; continue with: "
+                                       "plgslam run data/seq --out runs/x --resume\n")

@@ -27,7 +27,8 @@ def _number(kind, low: float, strict: bool):
             raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
                                              f"got {text!r}") from None
         if not math.isfinite(v) or (v <= low if strict else v < low):
-            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low:g} and finite, got {text}")
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low:g}"
+                                             f"{' and finite' if kind is float else ''}, got {text}")
         return v
     parse.__name__ = kind.__name__
     return parse

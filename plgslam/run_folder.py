@@ -60,11 +60,16 @@ def clear(out: pathlib.Path, names=RUN_FILES) -> list[str]:
     return sorted(gone)
 
 
+def check_resumable(out: pathlib.Path) -> None:
+    """RunFolderError unless ``out`` holds a run to resume."""
+    if not (out / CHECKPOINT).is_file() or not (out / "run.json").is_file():
+        raise RunFolderError(f"{out} holds no run to resume ({CHECKPOINT} and run.json)")
+
+
 def prepare(out: pathlib.Path, resume: bool, overwrite: bool) -> list[str]:
     """Check ``out`` for the kind of run (under its lock); returns the old files removed."""
     if resume:
-        if not (out / CHECKPOINT).is_file() or not (out / "run.json").is_file():
-            raise RunFolderError(f"{out} holds no run to resume ({CHECKPOINT} and run.json)")
+        check_resumable(out)
         return clear(out, ())                        # leftovers of a killed run only
     held = sorted(p.name for p in out.iterdir() if p.name != LOCK)
     if held and not overwrite:

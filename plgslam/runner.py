@@ -153,13 +153,15 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
 
     A checkpoint is written every ``checkpoint_every`` frames, after the last frame, on Ctrl-C
     (after the frame in flight) and on an error between frames, so a stopped run loses at most
-    that many frames; ``resume=True`` continues the run in ``out`` (on the run's data: ``data``
-    may be None, else it must name the same; ``config`` and ``overrides`` change settings on top of the checkpoint's, which the log
-    lists). A new run needs an empty ``out`` or ``overwrite``."""
+    that many frames; ``resume=True`` continues the run in ``out`` on the run's data (``data``
+    may be None, else it must name the same), ``config`` and ``overrides`` changing settings on
+    top of the checkpoint's (the log lists them). A new run needs an empty ``out`` or ``overwrite``."""
     out = pathlib.Path(out)
     if checkpoint_every < 0 or (max_frames is not None and max_frames < 1):
         raise ValueError(f"checkpoint_every must be >= 0 and max_frames >= 1, got {checkpoint_every} and {max_frames}")
-    if not resume:                         # bad settings and data stop before the folder is touched
+    if resume:
+        run_folder.check_resumable(out)    # again under the lock; not making a folder to refuse it
+    else:                                  # bad settings and data stop before the folder is touched
         cfg = config if isinstance(config, SLAMConfig) else load_config(config, overrides)
         if isinstance(config, SLAMConfig) and overrides:
             cfg = load_config(None, overrides, base=config)

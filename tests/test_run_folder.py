@@ -228,6 +228,8 @@ def test_an_unusable_out_is_one_line(tmp_path, capsys, where):
 def test_resume_of_a_folder_without_a_run_is_one_line(tmp_path, capsys):
     assert main(["run", "demo", "--out", str(tmp_path), "--resume", "--quiet"]) == 2
     assert "holds no run to resume" in capsys.readouterr().err
+    assert main(["run", "demo", "--out", str(tmp_path / "typo"), "--resume", "--quiet"]) == 2
+    assert "holds no run to resume" in capsys.readouterr().err and not (tmp_path / "typo").exists()
 
 
 def test_the_depth_outlier_frame_is_a_failure_and_the_run_goes_on():

@@ -31,9 +31,23 @@ from .datasets import open_dataset
 from .slam import SLAM
 
 
+class _LogFile(logging.FileHandler):
+    """log.txt; a record it cannot write (a full disk) is dropped, said once in one line on stderr,
+    instead of a traceback per record."""
+
+    said = False
+
+    def handleError(self, record):
+        err = sys.exc_info()[1]
+        if not self.said:
+            self.said = True
+            print(f"plgslam: cannot write {self.baseFilename} ({getattr(err, 'strerror', None) or err}); "
+                  "its messages are dropped", file=sys.stderr)
+
+
 def _loggers(out: pathlib.Path, quiet: bool, verbose: bool = False) -> tuple[logging.Logger, logging.Logger]:
     """(messages: log file + stderr unless quiet, progress: log file only, and stderr if verbose)."""
-    fh = logging.FileHandler(out / "log.txt", mode="a")
+    fh = _LogFile(out / "log.txt", mode="a")
     fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     loggers = []
     for name, to_stderr in ((f"plgslam.run.{out}", not quiet), (f"plgslam.run.{out}.progress", verbose and not quiet)):

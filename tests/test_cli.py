@@ -170,3 +170,23 @@ def test_ctrl_c_returns_130_with_the_resume_command(monkeypatch, capsys):
     assert main(["run", "data/seq", "--out", "runs/x", "--quiet"]) == 130
     assert capsys.readouterr().err == ("plgslam run: interrupted; continue with: "
                                        "plgslam run data/seq --out runs/x --resume\n")
+
+
+def test_a_log_file_that_cannot_be_written_is_said_once(tmp_path, capsys):
+    import errno
+    from plgslam.runner import _loggers
+
+    class FullDisk:
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def flush(self):
+            pass
+    log, progress = _loggers(tmp_path, quiet=True)
+    log.handlers[0].stream.close()
+    log.handlers[0].stream = FullDisk()
+    for _ in range(3):
+        log.info("a message")
+        progress.info("frame 1/2")
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "log.txt (No space left on device); its messages are dropped" in err

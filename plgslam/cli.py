@@ -102,9 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-v", "--verbose", action="store_true", help="also the periodic progress lines of log.txt on stderr")
     r.add_argument("--checkpoint-every", type=count_or_zero, default=25, metavar="N",
                    help="checkpoint every N frames and after the last (0: only on Ctrl-C or an error)")
-    r.add_argument("--resume", action="store_true", help="continue the stopped run in --out from its checkpoint")
-    r.add_argument("--overwrite", action="store_true",
-                   help="--out may hold an earlier run: its files are removed first")
+    which = r.add_mutually_exclusive_group()
+    which.add_argument("--resume", action="store_true", help="continue the stopped run in --out from its checkpoint")
+    which.add_argument("--overwrite", action="store_true",
+                       help="--out may hold an earlier run: its files are removed first")
     r.set_defaults(fn=_run)
     e = sub.add_parser("eval", help="print the metrics of a finished run folder")
     e.add_argument("run", help="run folder")

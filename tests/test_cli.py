@@ -109,17 +109,21 @@ def test_run_to_folder_on_a_dataset_object(tmp_path):
     np.testing.assert_allclose(gt, ds.gt_poses()[:4], atol=1e-6)
 
 
-@pytest.mark.parametrize("arg, value, message", [
-    ("--resize", "0", "must be > 0"), ("--resize", "inf", "must be > 0 and finite"), ("--resize", "-1", "must be > 0"),
-    ("--stride", "0", "must be > 0"), ("--frames", "0", "must be > 0"), ("--frames", "2.5", "expected an integer"),
-    ("--demo-frames", "-3", "must be > 0"), ("--checkpoint-every", "-1", "must be >= 0"),
+@pytest.mark.parametrize("args, message", [
+    ("--resize 0", "argument --resize: must be > 0 and finite, got 0"),
+    ("--resize inf", "argument --resize: must be > 0 and finite, got inf"),
+    ("--resize -1", "argument --resize: must be > 0"), ("--stride 0", "argument --stride: must be > 0, got 0"),
+    ("--frames 0", "argument --frames: must be > 0"), ("--frames 2.5", "argument --frames: expected an integer"),
+    ("--demo-frames -3", "argument --demo-frames: must be > 0"),
+    ("--checkpoint-every -1", "argument --checkpoint-every: must be >= 0"),
+    ("--resume --overwrite", "argument --overwrite: not allowed with argument --resume"),
 ])
-def test_numbers_out_of_range_are_refused_when_parsed(capsys, arg, value, message):
+def test_bad_arguments_are_refused_when_parsed(capsys, args, message):
     with pytest.raises(SystemExit) as e:
-        main(["run", "demo", "--out", "x", arg, value])
+        main(["run", "demo", "--out", "x", *args.split()])
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.count("\n") == 1
-    assert err.startswith(f"plgslam run: error: argument {arg}: {message}") and "--help" in err
+    assert err.startswith(f"plgslam run: error: {message}") and "--help" in err
 
 
 def test_version_and_python_m(capsys):

@@ -82,7 +82,7 @@ def interrupted(tmp_path_factory):
 def test_overwrite_replaces_the_earlier_run(whole):
     out, metrics = whole
     assert metrics["frames"] == 4
-    assert "removed the files of the earlier run" in (out / "log.txt").read_text()
+    assert f"removed the files of the earlier run in {out}: checkpoint.pt, mesh.ply\n" in (out / "log.txt").read_text()
     assert len(SLAM.load(out / CHECKPOINT).refs) == 4            # the new checkpoint, not the old text
     assert not (out / "mesh.ply").is_file() or (out / "mesh.ply").read_bytes()[:3] == b"ply"
 

@@ -27,7 +27,7 @@ def command(name: str, frames: int, out: pathlib.Path, extra: list[str], data: s
             resize: float | None = None) -> list[str]:
     length = ["--demo-frames", str(frames)] if data == "demo" else ["--frames", str(frames)]
     scale = [] if resize is None else ["--resize", str(resize)]
-    return [sys.executable, "-m", "plgslam.cli", "run", data, "--out", str(out / name), "--quiet",
+    return [sys.executable, "-m", "plgslam", "run", data, "--out", str(out / name), "--quiet", "--overwrite",
             *length, *scale, "--set", *SETTINGS[name], *extra]
 
 

@@ -61,9 +61,9 @@ class Mapper:
             self.dgen.manual_seed(int.from_bytes(bytes(rays[:8].tolist()), "little") & (2**63 - 1))
         self.step = st["step"]
         for scale, sd in st["optim"]:
-            self._optimizer_for(field, scale).load_state_dict(sd)
+            self.optimizer_for(field, scale).load_state_dict(sd)
 
-    def _optimizer_for(self, field, scale: float = 1.0):
+    def optimizer_for(self, field, scale: float = 1.0):
         """The Adam of ``field`` at learning-rate ``scale``; after the field grew, its state
         carries over (the features' moments regridded, zero on new texels)."""
         key = (id(field), id(field.features), scale)
@@ -82,7 +82,7 @@ class Mapper:
     def carry_over(self, field) -> None:
         """After ``field`` grew: its optimisers rebuilt over the new planes, their state carried."""
         for scale in {k[2] for k in self.optimizers if k[0] == id(field) and k[1] != id(field.features)}:
-            self._optimizer_for(field, scale)
+            self.optimizer_for(field, scale)
 
     def forget(self, field):
         """Drop the optimiser state of a field that is frozen."""
@@ -133,7 +133,7 @@ class Mapper:
         cfg = self.cfg
         optimize_poses = cfg.optimize_poses if optimize_poses is None else optimize_poses
         dev = depth.device
-        opt = self._optimizer_for(field)
+        opt = self.optimizer_for(field)
         n_w = len(window)
         fixed = [j == 0 or k == 0 or k in fixed_kfs for j, k in enumerate(window)] + [n_w == 0]
         free = ops.upload([[0.0 if f else 1.0] for f in fixed], torch.float32, dev)
@@ -204,7 +204,7 @@ class Mapper:
         slot_of = {i: j for j, i in enumerate(ids)}
         packed = pack_matches(matches, slot_of, dev) if self.ba.reprojection > 0 else None
         trained = list(spans)                                             # the maps the rays see
-        opts = [self._optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
+        opts = [self.optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
         with _guarded(self, [fields[s] for s in trained], opts + [pose_opt]) as finite:
             for _ in range(self.ba.iters):
                 poses = apply_delta(base, delta * free)

@@ -23,16 +23,16 @@ $(TESTED): $(STAMP)
 	touch $(TESTED)
 
 demo: $(STAMP)
-	$(BIN)/plgslam run demo --out $(OUT) --config demo_quick --demo-frames 40
+	$(BIN)/plgslam run demo --out $(OUT) --config demo_quick --demo-frames 40 --overwrite
 
 demo-full: $(STAMP)
-	$(BIN)/plgslam run demo --out runs/demo-full
+	$(BIN)/plgslam run demo --out runs/demo-full --overwrite
 
 test: $(TESTED)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/plgslam bench --device cpu --quick
+	$(BIN)/python -m benchmarks --device cpu --quick
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pathlib
+import pickle
 import time
 
 import torch
@@ -71,6 +72,6 @@ class Submap:
     def _read(self) -> dict:
         try:
             return torch.load(self.path, map_location="cpu", weights_only=True)
-        except (OSError, RuntimeError) as e:
+        except (OSError, RuntimeError, pickle.UnpicklingError) as e:
             raise OSError(f"submaps.spill: cannot read the spilled submap {self.path} ({e})") from None
 

@@ -122,7 +122,7 @@ def step_times(slam, data, reps: int = 5, short: int = 4, long: int = 24) -> dic
     """Median seconds of one tracking and one mapping iteration on the final map, measured as
     (time of ``long`` iterations - time of ``short``) / (long - short) through the real calls."""
     dev, fr = slam.device, data[len(slam.refs) - 1]
-    rgb, depth = slam.frame_tensors(fr.rgb, fr.depth)
+    rgb, depth = slam.frames.preview(fr.rgb, fr.depth)
     rgb = rgb.float() / 255.0
     T = torch.as_tensor(slam.trajectory()[-1], dtype=torch.float32, device=dev)
     tracker, base_cfg = slam.tracker, slam.tracker.cfg

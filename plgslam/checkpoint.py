@@ -27,6 +27,8 @@ from dataclasses import fields, is_dataclass
 
 import torch
 
+from .config import to_dict
+
 FORMAT, VERSION = "plgslam-checkpoint", 2
 META, STATE = "meta.json", "state.pt"
 
@@ -128,6 +130,52 @@ def save(slam, path) -> None:
     meta = {"plgslam": __version__, "config": state.pop("config"), "intrinsics": state.pop("intrinsics"),
             "frames": len(state["refs"]), "submaps": len(state["submaps"]["submaps"])}
     write(path, meta, state, [s.saved_state() if s.in_memory else s.path for s in slam.submaps.submaps])
+
+
+def run_state(slam, fields: bool = True) -> dict:
+    """Everything needed to continue the run of ``slam`` exactly, as CPU tensors, numbers, strings and
+    lists/tuples/dicts of them (what ``torch.load(weights_only=True)`` reads back): its
+    own state and that of its submap manager, keyframe database, tracker and mapper;
+    ``fields=False``: without the submaps' fields (:func:`save` writes them one by one).
+    In threaded mode it first waits for the mapping thread to map the queued frames."""
+    slam.view.wait_idle()
+    ready = slam.stage is not None
+    return {
+        "config": to_dict(slam.cfg), "intrinsics": slam.intrinsics,
+        "submaps": slam.submaps.state_dict(fields),
+        "keyframes": slam.keyframes.state_dict() if ready else None,
+        "tracker": slam.tracker.state_dict() if ready else None,
+        "mapper": slam.mapper.state_dict(slam.field) if ready and slam.field is not None else None,
+        "refs": [(k, rel.detach().cpu()) for k, rel in slam.refs], "timestamps": list(slam.timestamps),
+        "failures": list(slam.failures), "max_depth": slam.max_depth, "timings": dict(slam.timings),
+        "events": list(slam.events),
+        "kf_since_gba": slam.stage.kf_since_gba if ready else 0, "finished_at": slam.finished_at,
+        "depth": slam.frames.state_dict() if ready else None,
+        "rng": {"slam": slam.gen.get_state(), "torch": torch.get_rng_state()},
+    }
+
+
+def restore(slam, st: dict, field_of=None) -> None:
+    """Restore :func:`run_state` into the fresh SLAM ``slam`` (made with the config it was saved
+    with, or one of the same field sizes); ``field_of``: i -> submap i's ``{"cells", "state"}``
+    when ``st`` was saved without the fields."""
+    if st["intrinsics"] is None:
+        return
+    slam.set_intrinsics(st["intrinsics"])
+    slam.submaps.load_state_dict(st["submaps"], field_of)
+    slam.keyframes.load_state_dict(st["keyframes"])
+    slam.refs = [(k, rel.to(slam.device)) for k, rel in st["refs"]]
+    slam.timestamps, slam.failures = list(st["timestamps"]), list(st["failures"])
+    slam.max_depth = st["max_depth"]
+    slam.timings.update(st["timings"])       # in place: the mapping stage shares them
+    slam.events[:] = st["events"]
+    slam.stage.kf_since_gba, slam.finished_at = st["kf_since_gba"], st["finished_at"]
+    slam.frames.load_state_dict(st["depth"])
+    slam.gen.set_state(st["rng"]["slam"])
+    torch.set_rng_state(st["rng"]["torch"])
+    slam.tracker.load_state_dict(st["tracker"])
+    if st["mapper"] is not None:
+        slam.mapper.load_state_dict(st["mapper"], slam.field)
 
 
 # ---- reading ---------------------------------------------------------------------------------

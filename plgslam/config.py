@@ -358,3 +358,19 @@ def to_dict(cfg) -> dict:
 
 def save_config(cfg: SLAMConfig, path) -> None:
     pathlib.Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def resolve_device(name: str):
+    """The torch.device of config ``device`` ('auto': CUDA where present)."""
+    import torch
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("config device='cuda' but no CUDA GPU is available; use device='cpu' or 'auto'")
+    return dev
+
+
+def threaded_mode(mode: str, device) -> bool:
+    """Whether SLAMConfig ``mode`` means the threaded mode on ``device``."""
+    return mode == "threaded" or (mode == "auto" and device.type == "cuda")

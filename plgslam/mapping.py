@@ -28,16 +28,17 @@ class MappingStage:
         cfg: the run's configuration. K: (3, 3) intrinsics on ``device``; height, width: image size.
         generator: the run's CPU generator (ray and keyframe draws). events: the run's event list,
         appended (frame, what happened, submap). timings: the run's seconds per part, added to.
+        phases: phase -> [seconds, calls], added to.
     """
 
     def __init__(self, cfg: SLAMConfig, K: torch.Tensor, height: int, width: int, device,
-                 generator: torch.Generator, submaps: SubmapManager, events: list, timings: dict):
+                 generator: torch.Generator, submaps: SubmapManager, events: list, timings: dict, phases: dict):
         self.cfg, self.K, self.device, self.gen = cfg, K, device, generator
         self.submaps, self.events, self.timings = submaps, events, timings
         self.keyframes = KeyframeDatabase(K, height, width, device)
         self.mapper = Mapper(cfg.mapping, cfg.loss, cfg.render, cfg.field.truncation, self.keyframes,
                              cfg.global_ba, seed=cfg.seed)
-        self.phases: dict[str, list] = {}      #: phase -> [seconds, calls]
+        self.phases = phases
         self.kf_since_gba = 0                  #: keyframes added since the last global BA
 
     @contextlib.contextmanager
@@ -77,6 +78,18 @@ class MappingStage:
             self.mapper.carry_over(self.submaps.field)
         self.add_phase("grow" if grew else "grow_check", time.perf_counter() - t0)
         return event
+
+    def map_frame(self, frame) -> torch.Tensor:
+        """The mapping side of a tracked :class:`~plgslam.frames.Frame`: a tracking failure noted in
+        the events, :meth:`update_submaps` (not for the first frame), then :meth:`map`."""
+        i, event = frame.index, None
+        if frame.failure is not None:             # the pose is the constant-velocity prediction
+            self.events.append((i, f"tracking failed: {frame.failure}", self.submaps.active))
+        if not frame.starts_map:
+            t0 = time.perf_counter()
+            event = self.update_submaps(i, frame.depth, frame.pose)
+            self.timings["map"] += time.perf_counter() - t0
+        return self.map(i, frame.rgb_u8, frame.rgb, frame.depth, frame.pose, event, frame.max_depth)
 
     def map(self, i, rgb_u8, rgb_f, depth, T, event, max_depth) -> torch.Tensor:
         """Keyframe selection, new-submap training, local BA and global BA for frame ``i``
@@ -166,3 +179,18 @@ class MappingStage:
             rgb, depth = self.keyframes.image(last)
             self.mapper.run(self.submaps.field, rgb, depth, self.keyframes.poses[last],
                             min(mc.iters, mc.final_iters - done), sorted(window), max_depth, optimize_poses=False)
+
+    def finish(self, max_depth: float, progress=None) -> None:
+        """The end of a run: :meth:`final_mapping`, then ``global_ba.final_rounds`` global BA calls;
+        ``progress(done, total)`` at the start and after each step."""
+        rounds = self.cfg.global_ba.final_rounds
+        steps = rounds + (self.cfg.mapping.final_iters > 0)
+        if progress is not None:
+            progress(0, steps)
+        self.final_mapping(max_depth)
+        if steps > rounds and progress is not None:
+            progress(1, steps)
+        for r in range(rounds):
+            self.global_ba(max_depth)
+            if progress is not None:
+                progress(steps - rounds + r + 1, steps)

@@ -13,6 +13,7 @@ import copy
 import threading
 import weakref
 
+import numpy as np
 import torch
 
 
@@ -196,3 +197,14 @@ class TrackingView:
     def flush(self) -> None:
         if self.worker is not None:
             self.worker.flush()
+
+    def trajectory(self, refs, kf_poses: torch.Tensor | None):
+        """(N, 4, 4) float64 numpy T_wc of the mapped frames (``refs``: (keyframe, T_kf^-1 T) each,
+        over ``kf_poses``, or over the view's keyframe poses while the thread runs), then the
+        tracked poses of the queued ones."""
+        with self.lock:
+            if not refs:
+                return np.zeros((0, 4, 4))
+            kf = kf_poses if self.worker is None else self.kf_poses
+            poses = [kf[k] @ rel for k, rel in refs] + [self.pending[j] for j in sorted(self.pending)]
+        return torch.stack(poses).cpu().numpy().astype(np.float64)

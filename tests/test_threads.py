@@ -9,7 +9,8 @@ from plgslam import eval as ev
 from plgslam.config import ConfigError, load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.runner import CHECKPOINT, run_to_folder
-from plgslam.slam import SLAM, _resolve_threaded
+from plgslam.config import threaded_mode
+from plgslam.slam import SLAM
 from plgslam.threads import MappingThread, MappingThreadError
 
 from _common import FAST_SLAM
@@ -44,8 +45,8 @@ def test_sequential_is_the_default_on_cpu():
     assert load_config().mode == "auto"
     assert SLAM(load_config(None, FAST)).mode == "sequential"
     assert SLAM(load_config(None, FAST + ["mode=threaded"])).mode == "threaded"
-    assert _resolve_threaded("auto", torch.device("cuda")) and not _resolve_threaded("auto", torch.device("cpu"))
-    assert not _resolve_threaded("sequential", torch.device("cuda"))
+    assert threaded_mode("auto", torch.device("cuda")) and not threaded_mode("auto", torch.device("cpu"))
+    assert not threaded_mode("sequential", torch.device("cuda"))
 
 
 @pytest.mark.parametrize("override, message", [

@@ -188,7 +188,7 @@ def test_tracking_goes_on_while_the_pose_still_moves():
     slam.track(scene[0].rgb, scene[0].depth)                 # maps frame 0 (the world frame)
     gt = scene.gt_poses()
     want = (np.linalg.inv(gt[0]) @ gt[3])[:3, 3]
-    rgb, depth = slam.frame_tensors(scene[3].rgb, scene[3].depth)
+    rgb, depth = slam.frames.preview(scene[3].rgb, scene[3].depth)
     tracker, errors, blocks = slam.tracker, {}, {}
     for max_iters in (0, 60):
         tracker.cfg = replace(tracker.cfg, max_iters=max_iters)

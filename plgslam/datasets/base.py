@@ -84,6 +84,16 @@ class Intrinsics:
         return Intrinsics(self.fx, self.fy, self.cx - e, self.cy - e, self.width - 2 * e, self.height - 2 * e)
 
 
+def intrinsics_tuple(intr) -> tuple:
+    """(fx, fy, cx, cy, width, height) from an Intrinsics or a 6-sequence."""
+    if isinstance(intr, Intrinsics):
+        return float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), int(intr.width), int(intr.height)
+    vals = tuple(intr)
+    if len(vals) != 6:
+        raise ValueError(f"intrinsics must be an Intrinsics or (fx, fy, cx, cy, width, height), got {intr!r}")
+    return (*map(float, vals[:4]), int(vals[4]), int(vals[5]))
+
+
 def resize_target(size, factor_or_size) -> tuple[int, int]:
     """(w, h) after resizing an image of ``size=(w, h)`` by a factor or to an explicit ``(w, h)``."""
     if np.isscalar(factor_or_size):

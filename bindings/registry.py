@@ -16,6 +16,7 @@ OPS = {  # op function name -> module name (the same in kernels/*/ and bindings/
     "sample_along_rays": "raysample",
     "composite": "composite",
     "smoothness_loss": "smoothness",
+    "odometry_normal_equations": "odometry",
 }
 _PACKAGE = __name__.rsplit(".", 1)[0]                     # plgslam.bindings
 _KERNELS = _PACKAGE.rsplit(".", 1)[0] + ".kernels"         # plgslam.kernels
@@ -28,7 +29,8 @@ _INSTALL_HINT = {
 #: measured benchmarks (benchmarks/README.md); override with PLGSLAM_BACKEND
 AUTO_ORDER = {
     "cuda": {"triplane_sample": ("taichi", "warp", "torch"), "*": ("warp", "taichi", "torch")},
-    "cpu": {"triplane_sample": ("warp", "torch"), "sample_along_rays": ("warp", "torch"), "*": ("torch",)},
+    "cpu": {"triplane_sample": ("warp", "torch"), "sample_along_rays": ("warp", "torch"),
+            "odometry_normal_equations": ("warp", "torch"), "*": ("torch",)},
 }
 _cache: dict = {}
 

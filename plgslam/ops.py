@@ -1,4 +1,4 @@
-"""The four kernel ops of plgslam, each with ``backend="auto" | "torch" | "warp" | "taichi"``.
+"""The kernel ops of plgslam, each with ``backend="auto" | "torch" | "warp" | "taichi"``.
 
 Every op checks its inputs (shape, dtype, device, finiteness) and raises a ``ValueError`` or
 ``TypeError`` naming the argument, then runs the chosen backend. Inside :func:`trusted_inputs`
@@ -22,13 +22,14 @@ import torch
 
 from .bindings.registry import available_backends, get_op, resolve_backend
 from .kernels.layout import PLANE_AXES, PLANE_NAMES, PlaneLayout
+from .kernels.reference.odometry import unpack as unpack_normal_equations
 from .kernels.reference.smoothness import random_regions
 from .kernels.transfer import upload
 
 __all__ = [
     "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
     "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
-    "trusted_inputs", "upload",
+    "trusted_inputs", "upload", "odometry_normal_equations", "unpack_normal_equations",
 ]
 _FLOATS = (torch.float32, torch.float64)
 _local = threading.local()
@@ -214,3 +215,58 @@ def smoothness_loss(features: torch.Tensor, layout: PlaneLayout, regions: torch.
         raise ValueError(f"regions[{p}] = {regions[p].tolist()} does not fit plane {p} of shape "
                          f"{layout.plane_shapes[p]} (need r0 + h <= H - 1 and c0 + w <= W - 1)")
     return get_op("smoothness_loss", backend, features.device)(features, layout, regions)
+
+
+def _check_image(name: str, x, ref: torch.Tensor, shape: tuple):
+    _check_tensor(name, x, finite=False)
+    _check_same(name, x, "points", ref)
+    if tuple(x.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
+
+
+def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: torch.Tensor, K: torch.Tensor,
+                              ref_depth: torch.Tensor, ref_normals: torch.Tensor, ref_intensity: torch.Tensor,
+                              ref_gradient: torch.Tensor, weight_geo: float = 1.0, weight_photo: float = 0.1,
+                              huber_geo: float = 0.01, huber_photo: float = 0.05, max_dist: float = 0.1,
+                              backend: str = "auto"):
+    """The Gauss-Newton normal equations of dense RGB-D odometry (projective ICP + photometric),
+    reduced over all points in one launch. Not differentiable (a solver step, not a loss).
+
+    Args:
+        points: (N, 3) current-frame points in its camera coordinates; intensity: (N,) theirs.
+        T: (4, 4) guess of T_ref_cur (current camera -> reference camera).
+        K: (3, 3) intrinsics of the reference images.
+        ref_depth: (H, W) metres, 0 where missing; ref_normals: (H, W, 3) unit normals in the
+            reference camera (0 where missing); ref_intensity: (H, W); ref_gradient: (H, W, 2)
+            d intensity / d u (column) and / d v (row) per pixel.
+        weight_geo, weight_photo: weights of the point-to-plane and photometric terms.
+        huber_geo (m), huber_photo: Huber thresholds; max_dist (m): association distance.
+    Returns:
+        H (6, 6), b (6,), cost (), count () on the device, for the left update
+        T <- exp(xi) T with xi = [rotation, translation]: the step is xi = -H^{-1} b.
+
+    .. math:: H = \\sum \\lambda w J J^T,\\ b = \\sum \\lambda w J r,\\
+              r_g = n \\cdot (T p - v),\\ r_p = I_{ref}(\\pi(T p)) - I
+    """
+    _check_tensor("points", points, ndim=2)
+    if points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+    _check_image("intensity", intensity, points, (points.shape[0],))
+    _check_image("T", T, points, (4, 4))
+    _check_image("K", K, points, (3, 3))
+    _check_tensor("ref_depth", ref_depth, ndim=2, finite=False)
+    h, w = ref_depth.shape
+    _check_image("ref_depth", ref_depth, points, (h, w))
+    _check_image("ref_normals", ref_normals, points, (h, w, 3))
+    _check_image("ref_intensity", ref_intensity, points, (h, w))
+    _check_image("ref_gradient", ref_gradient, points, (h, w, 2))
+    for name, v in (("weight_geo", weight_geo), ("weight_photo", weight_photo), ("huber_geo", huber_geo),
+                    ("huber_photo", huber_photo), ("max_dist", max_dist)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name.startswith("h") and v == 0):
+            raise ValueError(f"{name} must be a finite number >= 0 (> 0 for a Huber threshold), got {v!r}")
+    fn = get_op("odometry_normal_equations", backend, points.device)
+    with torch.no_grad():
+        packed = fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
+                    ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), float(weight_geo),
+                    float(weight_photo), float(huber_geo), float(huber_photo), float(max_dist))
+    return unpack_normal_equations(packed)

@@ -1,0 +1,14 @@
+"""Warp dense RGB-D odometry normal equations (see :mod:`plgslam.kernels.warp.odometry`).
+
+A solver step, not a loss: no autograd (the result carries no gradient)."""
+from __future__ import annotations
+
+import torch
+
+from ...kernels.warp import odometry as K
+
+
+@torch.no_grad()
+def odometry_normal_equations(*args) -> torch.Tensor:
+    """Same contract as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
+    return K.normal_equations(*args)

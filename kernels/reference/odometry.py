@@ -1,0 +1,114 @@
+"""Dense RGB-D odometry normal equations (projective ICP + photometric), pure torch.
+
+Each current-frame point p_i (camera coordinates, intensity I_i) is moved into the reference
+camera by the guess T = T_ref_cur, q_i = R p_i + t, and projected with the reference intrinsics.
+The nearest reference pixel gives the vertex v (its depth back-projected) and normal n; the
+photometric term reads the reference intensity J and its pixel gradients bilinearly at the
+projection. With the left update T <- exp(xi) T, xi = [omega, upsilon], dq = omega x q + upsilon:
+
+.. math::
+    r_g = n \\cdot (q - v), \\quad J_g = [q \\times n, n] \\\\
+    r_p = J(\\pi(q)) - I_i, \\quad J_p = [q \\times g, g], \\quad
+    g = \\nabla J^T \\frac{\\partial \\pi}{\\partial q} \\\\
+    H = \\sum \\lambda w(r) J J^T, \\quad b = \\sum \\lambda w(r) J r, \\quad
+    c = \\sum \\lambda \\rho(r)
+
+with Huber weights w(r) = min(1, delta / |r|) and Huber cost rho. A point is associated when
+q_z > 0, its nearest pixel lies in the image with depth > 0 and a unit normal, and
+|q - v| < max_dist; its photometric term also needs the four bilinear neighbours in the image.
+"""
+from __future__ import annotations
+
+import torch
+
+#: layout of the packed per-launch sums: 21 upper-triangular entries of H, 6 of b, cost, count
+TRIU = torch.triu_indices(6, 6)
+PACKED = 21 + 6 + 2
+
+
+def huber(r: torch.Tensor, delta: float):
+    """(weight w(r), cost rho(r)) of the Huber loss of threshold ``delta``."""
+    a = r.abs()
+    inside = a <= delta
+    w = torch.where(inside, torch.ones_like(r), delta / a.clamp_min(1e-30))
+    rho = torch.where(inside, 0.5 * r * r, delta * (a - 0.5 * delta))
+    return w, rho
+
+
+def unpack(packed: torch.Tensor):
+    """(29,) packed sums -> H (6, 6), b (6,), cost (), count ()."""
+    H = packed.new_zeros(6, 6)
+    H[TRIU[0], TRIU[1]] = packed[:21]
+    H = H + H.triu(1).T
+    return H, packed[21:27], packed[27], packed[28]
+
+
+def _bilinear(img: torch.Tensor, u: torch.Tensor, v: torch.Tensor):
+    """img (H, W, C) at float pixel (u, v) (both (N,), all in bounds) -> (N, C)."""
+    u0, v0 = u.floor(), v.floor()
+    a, b = (u - u0)[:, None], (v - v0)[:, None]
+    x0, y0 = u0.long(), v0.long()
+    return ((1 - a) * (1 - b) * img[y0, x0] + a * (1 - b) * img[y0, x0 + 1]
+            + (1 - a) * b * img[y0 + 1, x0] + a * b * img[y0 + 1, x0 + 1])
+
+
+def terms(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, max_dist):
+    """Per-point residuals and Jacobians.
+
+    Returns (r_g (N,), J_g (N, 6), valid_g (N,) bool, r_p (N,), J_p (N, 6), valid_p (N,) bool);
+    invalid entries are zero."""
+    h, w = ref_depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    q = points @ T[:3, :3].T + T[:3, 3]
+    z = q[:, 2]
+    zs = torch.where(z > 0, z, torch.ones_like(z))
+    u, v = fx * q[:, 0] / zs + cx, fy * q[:, 1] / zs + cy
+    ui, vi = torch.floor(u + 0.5), torch.floor(v + 0.5)
+    inside = (z > 0) & (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
+    xi = torch.where(inside, ui, torch.zeros_like(ui)).long()
+    yi = torch.where(inside, vi, torch.zeros_like(vi)).long()
+    d = ref_depth[yi, xi]
+    n = ref_normals[yi, xi]
+    vert = torch.stack([(xi.to(d.dtype) - cx) / fx * d, (yi.to(d.dtype) - cy) / fy * d, d], -1)
+    diff = q - vert
+    valid_g = inside & (d > 0) & ((n * n).sum(-1) > 0.5) & ((diff * diff).sum(-1) < max_dist * max_dist)
+    r_g = torch.where(valid_g, (n * diff).sum(-1), torch.zeros_like(z))
+    J_g = torch.cat([torch.cross(q, n, dim=-1), n], -1) * valid_g[:, None]
+
+    valid_p = valid_g & (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1)
+    us = torch.where(valid_p, u, torch.zeros_like(u))
+    vs = torch.where(valid_p, v, torch.zeros_like(v))
+    img = torch.cat([ref_intensity[..., None], ref_gradient], -1)
+    s = _bilinear(img, us, vs)
+    r_p = torch.where(valid_p, s[:, 0] - intensity, torch.zeros_like(z))
+    gu, gv = s[:, 1], s[:, 2]
+    g = torch.stack([gu * fx / zs, gv * fy / zs, -(gu * fx * q[:, 0] + gv * fy * q[:, 1]) / (zs * zs)], -1)
+    J_p = torch.cat([torch.cross(q, g, dim=-1), g], -1) * valid_p[:, None]
+    return r_g, J_g, valid_g, r_p, J_p, valid_p
+
+
+def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
+                              weight_geo: float, weight_photo: float, huber_geo: float, huber_photo: float,
+                              max_dist: float) -> torch.Tensor:
+    """Args:
+        points: (N, 3) current-frame points (camera coordinates); intensity: (N,) their intensity.
+        T: (4, 4) guess of T_ref_cur; K: (3, 3) reference intrinsics.
+        ref_depth: (H, W) metres (0: missing); ref_normals: (H, W, 3) unit normals in reference
+            camera coordinates (0: missing); ref_intensity: (H, W); ref_gradient: (H, W, 2) its
+            derivatives along u (columns) and v (rows) per pixel.
+        weight_geo, weight_photo: lambda of the two terms; huber_*: their Huber thresholds;
+        max_dist: association distance (m).
+    Returns:
+        (29,) packed sums: H's upper triangle (row-major), b, cost, inlier count (see :func:`unpack`).
+    """
+    r_g, J_g, valid_g, r_p, J_p, valid_p = terms(points, intensity, T, K, ref_depth, ref_normals,
+                                                 ref_intensity, ref_gradient, max_dist)
+    wg, rho_g = huber(r_g, huber_geo)
+    wp, rho_p = huber(r_p, huber_photo)
+    wg = weight_geo * wg * valid_g
+    wp = weight_photo * wp * valid_p
+    H = (J_g * wg[:, None]).T @ J_g + (J_p * wp[:, None]).T @ J_p
+    b = (J_g * (wg * r_g)[:, None]).sum(0) + (J_p * (wp * r_p)[:, None]).sum(0)
+    cost = weight_geo * (rho_g * valid_g).sum() + weight_photo * (rho_p * valid_p).sum()
+    count = valid_g.sum().to(points.dtype)
+    return torch.cat([H[TRIU[0], TRIU[1]], b, cost[None], count[None]])

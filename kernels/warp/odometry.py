@@ -1,0 +1,144 @@
+"""Dense RGB-D odometry normal equations in Warp: one launch, per-thread partial sums.
+
+Thread t of P walks the points t, t + P, t + 2P, ... (coalesced on CUDA), accumulates its share
+of H (upper triangle), b, the cost and the inlier count in registers and writes them to row t of
+a (P, 29) buffer that torch sums: no atomics, the same result on every run. The terms are those
+of :mod:`plgslam.kernels.reference.odometry`.
+"""
+
+import functools
+
+import torch
+import warp as wp
+
+from . import _runtime as R
+
+PACKED = 29
+
+
+@functools.lru_cache(maxsize=None)
+def reduce_kernel(D):
+    """Kernel (points (N,3), intensity (N,), T (4,4), K (3,3), ref_depth (H,W), ref_normals (H,W,3),
+    ref_intensity (H,W), ref_gradient (H,W,2), 5 scalars, n threads) -> partial (P, 29); dim P."""
+    vec6 = wp.types.vector(length=6, dtype=D)
+    mat6 = wp.types.matrix(shape=(6, 6), dtype=D)
+    vec3 = wp.types.vector(length=3, dtype=D)
+
+    @wp.func
+    def huber_weight(r: D, delta: D):
+        a = wp.abs(r)
+        if a <= delta:
+            return D(1.0), D(0.5) * r * r
+        return delta / a, delta * (a - D(0.5) * delta)
+
+    @wp.kernel(enable_backward=False, module="unique", name=f"odometry_reduce_{D.__name__}")
+    def odometry_reduce(points: wp.array2d(dtype=D), intensity: wp.array(dtype=D), T: wp.array2d(dtype=D),
+                        K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
+                        ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D),
+                        w_geo: D, w_photo: D, d_geo: D, d_photo: D, max_dist: D, threads: int,
+                        partial: wp.array2d(dtype=D)):
+        t = wp.tid()
+        n_pts = points.shape[0]
+        h = ref_depth.shape[0]
+        w = ref_depth.shape[1]
+        fx = K[0, 0]
+        fy = K[1, 1]
+        cx = K[0, 2]
+        cy = K[1, 2]
+        Hm = mat6()
+        b = vec6()
+        cost = D(0.0)
+        count = D(0.0)
+        i = t
+        while i < n_pts:
+            px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+            q = vec3(T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3],
+                     T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3],
+                     T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3])
+            i += threads
+            z = q[2]
+            if z <= D(0.0):
+                continue
+            u = fx * q[0] / z + cx
+            v = fy * q[1] / z + cy
+            uf = wp.floor(u + D(0.5))
+            vf = wp.floor(v + D(0.5))
+            if uf < D(0.0) or uf > D(w - 1) or vf < D(0.0) or vf > D(h - 1):
+                continue
+            xi = int(uf)
+            yi = int(vf)
+            d = ref_depth[yi, xi]
+            if d <= D(0.0):
+                continue
+            nrm = vec3(ref_normals[yi, xi, 0], ref_normals[yi, xi, 1], ref_normals[yi, xi, 2])
+            if wp.dot(nrm, nrm) <= D(0.5):
+                continue
+            diff = q - vec3((uf - cx) / fx * d, (vf - cy) / fy * d, d)
+            if wp.dot(diff, diff) >= max_dist * max_dist:
+                continue
+            count += D(1.0)
+            r = wp.dot(nrm, diff)
+            c = wp.cross(q, nrm)
+            J = vec6(c[0], c[1], c[2], nrm[0], nrm[1], nrm[2])
+            wr, rho = huber_weight(r, d_geo)
+            Hm += (w_geo * wr) * wp.outer(J, J)
+            b += (w_geo * wr * r) * J
+            cost += w_geo * rho
+            if u < D(0.0) or u >= D(w - 1) or v < D(0.0) or v >= D(h - 1):
+                continue
+            u0 = wp.floor(u)
+            v0 = wp.floor(v)
+            a = u - u0
+            e = v - v0
+            x0 = int(u0)
+            y0 = int(v0)
+            k00 = (D(1.0) - a) * (D(1.0) - e)
+            k01 = a * (D(1.0) - e)
+            k10 = (D(1.0) - a) * e
+            k11 = a * e
+            s = (k00 * ref_intensity[y0, x0] + k01 * ref_intensity[y0, x0 + 1]
+                 + k10 * ref_intensity[y0 + 1, x0] + k11 * ref_intensity[y0 + 1, x0 + 1])
+            gu = (k00 * ref_gradient[y0, x0, 0] + k01 * ref_gradient[y0, x0 + 1, 0]
+                  + k10 * ref_gradient[y0 + 1, x0, 0] + k11 * ref_gradient[y0 + 1, x0 + 1, 0])
+            gv = (k00 * ref_gradient[y0, x0, 1] + k01 * ref_gradient[y0, x0 + 1, 1]
+                  + k10 * ref_gradient[y0 + 1, x0, 1] + k11 * ref_gradient[y0 + 1, x0 + 1, 1])
+            rp = s - intensity[i - threads]
+            g = vec3(gu * fx / z, gv * fy / z, -(gu * fx * q[0] + gv * fy * q[1]) / (z * z))
+            cg = wp.cross(q, g)
+            Jp = vec6(cg[0], cg[1], cg[2], g[0], g[1], g[2])
+            wpr, rhop = huber_weight(rp, d_photo)
+            Hm += (w_photo * wpr) * wp.outer(Jp, Jp)
+            b += (w_photo * wpr * rp) * Jp
+            cost += w_photo * rhop
+        k = int(0)
+        for r6 in range(6):
+            for c6 in range(r6, 6):
+                partial[t, k] = Hm[r6, c6]
+                k += 1
+        for r6 in range(6):
+            partial[t, 21 + r6] = b[r6]
+        partial[t, 27] = cost
+        partial[t, 28] = count
+
+    return odometry_reduce
+
+
+def threads_for(n: int, device: torch.device) -> int:
+    """Threads of one launch: enough to fill a GPU (a few points each), few on the CPU (one thread)."""
+    if device.type == "cuda":
+        return max(1, min(n, 16384))
+    return max(1, min(n, 64))
+
+
+def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
+                     weight_geo, weight_photo, huber_geo, huber_photo, max_dist) -> torch.Tensor:
+    """(29,) packed sums, as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
+    D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient)
+    dev = points.device
+    threads = threads_for(points.shape[0], dev)
+    partial = torch.zeros(threads, PACKED, dtype=points.dtype, device=dev)
+    R.launch(reduce_kernel(D), threads,
+             [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
+              R.arr(ref_intensity), R.arr(ref_gradient),
+              D(weight_geo), D(weight_photo), D(huber_geo), D(huber_photo), D(max_dist), threads, R.arr(partial)], dev)
+    return partial.sum(0)

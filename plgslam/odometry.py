@@ -1,0 +1,211 @@
+"""Dense RGB-D odometry: image pyramids and coarse-to-fine Gauss-Newton on the odometry op.
+
+A frame becomes a :class:`Pyramid` (per level: depth, normals from depth, intensity and its
+gradients, intrinsics, and the valid pixels as camera-frame points); :func:`align` estimates
+T_ref_cur, the current camera in the reference camera, from a guess by Gauss-Newton steps on
+:func:`plgslam.ops.odometry_normal_equations` (projective point-to-plane ICP plus a photometric
+term), coarsest level first. Each step is one op launch and one 29-float read-back; the 6x6 solve
+runs on the host in float64.
+
+Example::
+
+    ref, cur = Pyramid.build(rgb0, depth0, K), Pyramid.build(rgb1, depth1, K)
+    res = align(cur, ref, torch.eye(4))          # res.T: T_ref_cur (4, 4); res.degenerate
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from . import ops
+from .geometry import so3_exp
+
+
+@dataclass(frozen=True)
+class OdometryParams:
+    """Settings of :func:`align` (the tracker fills them from TrackingConfig)."""
+    iters: tuple = (10, 6, 4)          #: Gauss-Newton steps per level, coarsest first
+    weight_geo: float = 1.0            #: weight of the point-to-plane term
+    weight_photo: float = 0.03         #: weight of the photometric term (intensity in [0, 1])
+    huber_geo: float = 0.02            #: Huber threshold of the point-to-plane residual (m)
+    huber_photo: float = 0.05          #: Huber threshold of the intensity residual
+    max_dist: float = 0.07             #: association distance (m)
+    min_eig_ratio: float = 1e-4        #: smaller lambda_min / lambda_max of the finest H: degenerate
+    tol: float = 1e-6                  #: a step below this (rad and m) ends a level
+    backend: str = "auto"
+
+
+@dataclass
+class Level:
+    """One pyramid level of an RGB-D frame (H, W at this level)."""
+    depth: torch.Tensor          #: (H, W) metres, 0 where missing
+    normals: torch.Tensor        #: (H, W, 3) unit normals in camera coordinates, 0 where missing
+    intensity: torch.Tensor      #: (H, W) grey in [0, 1]
+    gradient: torch.Tensor       #: (H, W, 2) d intensity / d u, d v (per pixel)
+    K: torch.Tensor              #: (3, 3) intrinsics at this level
+    points: torch.Tensor         #: (N, 3) camera-frame points of the valid pixels
+    point_intensity: torch.Tensor  #: (N,) their intensity
+
+
+def grey(rgb: torch.Tensor) -> torch.Tensor:
+    """(H, W, 3) colour in [0, 1] -> (H, W) luminance."""
+    return rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
+
+
+def half_intrinsics(K: torch.Tensor) -> torch.Tensor:
+    """(3, 3) intrinsics of an image downsampled 2x (pixel centres kept)."""
+    out = K.clone()
+    out[0, 0], out[1, 1] = K[0, 0] / 2, K[1, 1] / 2
+    out[0, 2], out[1, 2] = (K[0, 2] + 0.5) / 2 - 0.5, (K[1, 2] + 0.5) / 2 - 0.5
+    return out
+
+
+def half_depth(depth: torch.Tensor, rel: float = 0.05) -> torch.Tensor:
+    """(H, W) -> (H/2, W/2): the mean of each 2x2 block's valid depths that lie within
+    ``rel`` (relative) of the block's nearest; 0 where none is valid."""
+    h, w = depth.shape[0] // 2 * 2, depth.shape[1] // 2 * 2
+    blocks = depth[:h, :w].reshape(h // 2, 2, w // 2, 2).permute(0, 2, 1, 3).reshape(h // 2, w // 2, 4)
+    valid = blocks > 0
+    near = torch.where(valid, blocks, torch.full_like(blocks, float("inf"))).min(-1, keepdim=True).values
+    keep = valid & (blocks <= near * (1 + rel))
+    n = keep.sum(-1)
+    return torch.where(n > 0, (blocks * keep).sum(-1) / n.clamp_min(1), torch.zeros_like(blocks[..., 0]))
+
+
+def half_image(img: torch.Tensor) -> torch.Tensor:
+    """(H, W) -> (H/2, W/2) 2x2 block means."""
+    return F.avg_pool2d(img[None, None], 2)[0, 0]
+
+
+def vertex_map(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """(H, W) depth -> (H, W, 3) camera-frame points (zero depth gives the origin)."""
+    h, w = depth.shape
+    v, u = torch.meshgrid(torch.arange(h, device=depth.device, dtype=depth.dtype),
+                          torch.arange(w, device=depth.device, dtype=depth.dtype), indexing="ij")
+    return torch.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], -1)
+
+
+def normals_from_depth(depth: torch.Tensor, K: torch.Tensor, max_jump: float = 0.05) -> torch.Tensor:
+    """(H, W, 3) unit normals (facing the camera) from central differences of the vertex map;
+    0 at the border, where a neighbour is missing or a neighbour's depth differs by more than
+    ``max_jump`` (relative)."""
+    V = vertex_map(depth, K)
+    out = torch.zeros_like(V)
+    c = depth[1:-1, 1:-1]
+    nb = [depth[1:-1, 2:], depth[1:-1, :-2], depth[2:, 1:-1], depth[:-2, 1:-1]]
+    ok = (c > 0)
+    for d in nb:
+        ok = ok & (d > 0) & ((d - c).abs() <= max_jump * c)
+    du = V[1:-1, 2:] - V[1:-1, :-2]
+    dv = V[2:, 1:-1] - V[:-2, 1:-1]
+    n = torch.cross(du, dv, dim=-1)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = torch.where((n * V[1:-1, 1:-1]).sum(-1, keepdim=True) > 0, -n, n)    # face the camera
+    out[1:-1, 1:-1] = n * ok[..., None]
+    return out
+
+
+def image_gradient(img: torch.Tensor) -> torch.Tensor:
+    """(H, W) -> (H, W, 2) Sobel derivatives along u and v (per pixel); 0 at the border."""
+    kx = img.new_tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
+    k = torch.stack([kx, kx.T])[:, None]
+    g = F.conv2d(img[None, None], k)[0]                      # (2, H-2, W-2)
+    return F.pad(g, (1, 1, 1, 1)).permute(1, 2, 0).contiguous()
+
+
+def make_level(intensity: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> Level:
+    """A :class:`Level` from (H, W) intensity and depth and (3, 3) intrinsics."""
+    normals = normals_from_depth(depth, K)
+    valid = (depth > 0).reshape(-1)
+    points = vertex_map(depth, K).reshape(-1, 3)[valid].contiguous()
+    return Level(depth.contiguous(), normals, intensity.contiguous(), image_gradient(intensity), K.contiguous(),
+                 points, intensity.reshape(-1)[valid].contiguous())
+
+
+class Pyramid:
+    """Levels of an RGB-D frame, finest first (each half the size of the one before)."""
+
+    def __init__(self, levels: list[Level]):
+        self.levels = levels
+
+    @classmethod
+    def build(cls, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, n_levels: int = 3,
+              max_depth: float | None = None) -> "Pyramid":
+        """rgb (H, W, 3) in [0, 1] (or (H, W) intensity), depth (H, W) metres, K (3, 3).
+        Depth beyond ``max_depth`` counts as missing."""
+        dtype = depth.dtype if depth.dtype in (torch.float32, torch.float64) else torch.float32
+        I = (grey(rgb) if rgb.dim() == 3 else rgb).to(dtype)
+        D = torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth)).to(dtype)
+        if max_depth is not None:
+            D = torch.where(D > max_depth, torch.zeros_like(D), D)
+        K = K.to(dtype=dtype, device=depth.device)
+        levels = [make_level(I, D, K)]
+        for _ in range(n_levels - 1):
+            I, D, K = half_image(I), half_depth(D), half_intrinsics(K)
+            levels.append(make_level(I, D, K))
+        return cls(levels)
+
+
+@dataclass
+class OdometryResult:
+    T: torch.Tensor              #: (4, 4) estimated T_ref_cur (float64, on the host)
+    cost: float                  #: cost at the finest level's last step, per inlier
+    inliers: int                 #: associated points at the finest level
+    inlier_fraction: float       #: of the finest level's points
+    eig_ratio: float             #: lambda_min / lambda_max of the finest level's H
+    degenerate: bool             #: eig_ratio below OdometryParams.min_eig_ratio (or too few inliers)
+    steps: int                   #: Gauss-Newton steps taken over all levels
+
+
+def solve_step(H: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(6,) Gauss-Newton step -H^{-1} b in float64 (a tiny damping keeps it finite)."""
+    H = H.double().cpu()
+    H = H + torch.eye(6, dtype=torch.float64) * (1e-9 * float(H.diagonal().abs().max()) + 1e-12)
+    return -torch.linalg.solve(H, b.double().cpu())
+
+
+def update(T: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+    """The left update exp(xi) T with xi = [omega, upsilon]: R' = exp(omega) R, t' = exp(omega) t + upsilon."""
+    Rw = so3_exp(xi[:3])
+    out = T.clone()
+    out[:3, :3] = Rw @ T[:3, :3]
+    out[:3, 3] = Rw @ T[:3, 3] + xi[3:]
+    return out
+
+
+def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams):
+    """H (6, 6), b (6,), cost, count of the op for ``cur`` against ``ref`` at T_ref_cur ``T``."""
+    Td = T.to(device=cur.points.device, dtype=cur.points.dtype)
+    return ops.odometry_normal_equations(cur.points, cur.point_intensity, Td, ref.K, ref.depth, ref.normals,
+                                         ref.intensity, ref.gradient, p.weight_geo, p.weight_photo,
+                                         p.huber_geo, p.huber_photo, p.max_dist, backend=p.backend)
+
+
+def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
+    """T_ref_cur by coarse-to-fine Gauss-Newton from the guess ``T0`` (4, 4).
+
+    Both pyramids need at least ``len(params.iters)`` levels. The result's eigenvalue ratio and
+    inlier counts come from the normal equations at the final pose of the finest level."""
+    T = T0.detach().double().cpu()
+    n = len(params.iters)
+    steps = 0
+    for lvl in reversed(range(n)):
+        c, r = cur.levels[lvl], ref.levels[lvl]
+        for _ in range(params.iters[n - 1 - lvl]):
+            H, b, _, count = normal_equations(c, r, T, params)
+            if float(count) < 6:
+                break
+            xi = solve_step(H, b)
+            T = update(T, xi)
+            steps += 1
+            if float(xi[:3].norm()) < params.tol and float(xi[3:].norm()) < params.tol:
+                break
+    H, b, cost, count = (x.double().cpu() for x in normal_equations(cur.levels[0], ref.levels[0], T, params))
+    inliers = int(count)
+    eig = torch.linalg.eigvalsh(H)
+    ratio = float(eig[0] / eig[-1]) if float(eig[-1]) > 0 else 0.0
+    frac = inliers / max(cur.levels[0].points.shape[0], 1)
+    return OdometryResult(T, float(cost) / max(inliers, 1), inliers, frac, ratio,
+                          ratio < params.min_eig_ratio or inliers < 6, steps)

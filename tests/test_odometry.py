@@ -1,0 +1,191 @@
+"""Dense RGB-D odometry: the op's reference against finite differences, the kernels against the
+reference, and coarse-to-fine alignment on synthetic frames."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from _common import DEVICES, backend_device_params, seeded
+
+from plgslam import ops
+from plgslam.datasets.synthetic import SyntheticScene
+from plgslam.geometry import rotation_angle
+from plgslam.kernels.reference import odometry as ref
+from plgslam.odometry import (OdometryParams, Pyramid, align, half_intrinsics, normals_from_depth, update,
+                              vertex_map)
+
+PARAMS = backend_device_params("odometry_normal_equations")
+H, W, FX = 24, 32, 30.0
+
+
+def make_inputs(n=600, dtype=torch.float64, seed=0, device="cpu", linear=False):
+    """Random reference images and points that mostly project into them near the depth.
+    ``linear``: the intensity a u + b v + c with its exact gradient (a, b) (else both random)."""
+    g = seeded(seed)
+    K = torch.tensor([[FX, 0, (W - 1) / 2], [0, FX, (H - 1) / 2], [0, 0, 1]], dtype=dtype)
+    depth = 1.5 + 0.3 * torch.rand(H, W, generator=g, dtype=dtype)
+    depth[torch.rand(H, W, generator=g) < 0.1] = 0
+    normals = torch.nn.functional.normalize(torch.randn(H, W, 3, generator=g, dtype=dtype), dim=-1)
+    normals[torch.rand(H, W, generator=g) < 0.05] = 0
+    intensity = torch.rand(H, W, generator=g, dtype=dtype)
+    gradient = torch.randn(H, W, 2, generator=g, dtype=dtype)
+    if linear:
+        gradient[:] = gradient.new_tensor([0.013, -0.021])
+        vv, uu = torch.meshgrid(torch.arange(H, dtype=dtype), torch.arange(W, dtype=dtype), indexing="ij")
+        intensity = 0.4 + 0.013 * uu - 0.021 * vv
+    u = torch.rand(n, generator=g, dtype=dtype) * (W + 4) - 2          # some project outside
+    v = torch.rand(n, generator=g, dtype=dtype) * (H + 4) - 2
+    z = 1.5 + 0.3 * torch.rand(n, generator=g, dtype=dtype)
+    points = torch.stack([(u - K[0, 2]) / FX * z, (v - K[1, 2]) / FX * z, z], -1)
+    T = update(torch.eye(4, dtype=torch.float64), 0.02 * torch.randn(6, generator=g, dtype=torch.float64)).to(dtype)
+    out = (points, torch.rand(n, generator=g, dtype=dtype), T, K, depth, normals, intensity, gradient)
+    return tuple(x.to(device) for x in out)
+
+
+KW = dict(weight_geo=1.0, weight_photo=0.3, huber_geo=0.05, huber_photo=0.2, max_dist=0.25)
+
+
+def _pixel(points, T, K):
+    """(N,) flat index of each point's nearest reference pixel (for detecting association switches)."""
+    q = points @ T[:3, :3].T + T[:3, 3]
+    u, v = (K[0, 0] * q[:, 0] / q[:, 2] + K[0, 2] + 0.5).floor(), (K[1, 1] * q[:, 1] / q[:, 2] + K[1, 2] + 0.5).floor()
+    return v * 10 * W + u
+
+
+def test_reference_jacobians_match_finite_differences():
+    args = make_inputs(n=200, linear=True)
+    points, T, K = args[0], args[2], args[3]
+    base = ref.terms(*args, max_dist=KW["max_dist"])
+    eps = 1e-6
+    for k in range(6):
+        xi = torch.zeros(6, dtype=torch.float64)
+        xi[k] = eps
+        Tp, Tm = update(T, xi), update(T, -xi)
+        plus = ref.terms(points, args[1], Tp, *args[3:], max_dist=KW["max_dist"])
+        minus = ref.terms(points, args[1], Tm, *args[3:], max_dist=KW["max_dist"])
+        same_pixel = (_pixel(points, Tp, K) == _pixel(points, T, K)) & (_pixel(points, Tm, K) == _pixel(points, T, K))
+        for r in (0, 3):                           # point-to-plane, photometric
+            keep = base[r + 2] & plus[r + 2] & minus[r + 2] & same_pixel
+            assert keep.sum() > 50
+            fd = (plus[r] - minus[r]) / (2 * eps)
+            torch.testing.assert_close(fd[keep], base[r + 1][keep, k], atol=1e-5, rtol=1e-5)
+
+
+def test_reference_normal_equations_are_the_weighted_sums():
+    args = make_inputs(n=300)
+    H, b, cost, count = ref.unpack(ref.odometry_normal_equations(*args, **KW))
+    r_g, J_g, v_g, r_p, J_p, v_p = ref.terms(*args, max_dist=KW["max_dist"])
+    w_g = ref.huber(r_g, KW["huber_geo"])[0] * v_g
+    w_p = ref.huber(r_p, KW["huber_photo"])[0] * v_p
+    H_loop = sum(KW["weight_geo"] * w_g[i] * torch.outer(J_g[i], J_g[i]) + KW["weight_photo"] * w_p[i]
+                 * torch.outer(J_p[i], J_p[i]) for i in range(len(r_g)))
+    torch.testing.assert_close(H, H_loop)
+    torch.testing.assert_close(H, H.T)
+    assert int(count) == int(v_g.sum()) and 0 < int(count) < 300 and float(cost) > 0
+    assert (b.abs() > 0).all()
+
+
+@pytest.mark.parametrize("backend, device", PARAMS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_kernel_equals_reference(backend, device, dtype, seed):
+    args = make_inputs(n=2000, dtype=dtype, seed=seed + 10, device=device)
+    want = ops.odometry_normal_equations(*args, **KW, backend="torch")
+    got = ops.odometry_normal_equations(*args, **KW, backend=backend)
+    # summation order differs (per-thread partial sums): fp32 worst case measured 3e-7 relative
+    tol = dict(rtol=2e-5, atol=2e-5 * float(want[0].abs().max())) if dtype == torch.float32 else {}
+    for g, w in zip(got, want):
+        assert g.device == w.device and g.dtype == dtype
+        torch.testing.assert_close(g, w, **tol)
+
+
+@pytest.mark.parametrize("backend, device", PARAMS)
+def test_kernel_with_no_association_gives_zeros(backend, device):
+    points, intensity, T, *rest = make_inputs(n=100, dtype=torch.float32, device=device)
+    behind = points * points.new_tensor([1.0, 1.0, -1.0])
+    H, b, cost, count = ops.odometry_normal_equations(behind, intensity, T, *rest, **KW, backend=backend)
+    assert float(count) == 0 and float(cost) == 0 and not H.any() and not b.any()
+
+
+@pytest.mark.parametrize("bad, exc, words", [
+    (dict(points=torch.rand(10, 2)), ValueError, "points"),
+    (dict(intensity=torch.rand(9)), ValueError, "intensity"),
+    (dict(T=torch.eye(3)), ValueError, "T"),
+    (dict(ref_normals=torch.rand(H, W)), ValueError, "ref_normals"),
+    (dict(ref_gradient=torch.rand(H, W, 3)), ValueError, "ref_gradient"),
+    (dict(ref_intensity=torch.rand(H, W).double()), TypeError, "ref_intensity"),
+    (dict(points=torch.full((10, 3), float("nan"))), ValueError, "points"),
+    (dict(huber_geo=0.0), ValueError, "huber_geo"),
+    (dict(max_dist=-1.0), ValueError, "max_dist"),
+])
+def test_bad_input(bad, exc, words):
+    args = dict(points=torch.rand(10, 3), intensity=torch.rand(10), T=torch.eye(4), K=torch.eye(3),
+                ref_depth=torch.rand(H, W), ref_normals=torch.rand(H, W, 3), ref_intensity=torch.rand(H, W),
+                ref_gradient=torch.rand(H, W, 2))
+    args.update(bad)
+    with pytest.raises(exc, match=words):
+        ops.odometry_normal_equations(**args)
+
+
+# ---- pyramids and alignment ------------------------------------------------------------------
+
+def test_half_intrinsics_keeps_a_point_on_its_block():
+    K = torch.tensor([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]], dtype=torch.float64)
+    p = torch.tensor([0.3, -0.2, 2.0], dtype=torch.float64)
+    uv = (K @ p)[:2] / p[2]
+    uv2 = (half_intrinsics(K) @ p)[:2] / p[2]
+    torch.testing.assert_close(uv2, (uv + 0.5) / 2 - 0.5)
+
+
+def test_normals_of_a_tilted_plane():
+    K = torch.tensor([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]], dtype=torch.float64)
+    n_true = torch.nn.functional.normalize(torch.tensor([0.3, -0.2, -1.0], dtype=torch.float64), dim=0)
+    depth = plane_depth(K, 48, 64, n_true, 2.0)
+    n = normals_from_depth(depth, K)
+    inner = n[1:-1, 1:-1].reshape(-1, 3)
+    torch.testing.assert_close(inner, n_true.expand_as(inner), atol=1e-9, rtol=0)
+    assert not n[0].any() and not n[:, -1].any()
+
+
+def plane_depth(K, h, w, n, dist):
+    """Depth of the plane n . x = -dist (n facing the camera) seen with intrinsics K."""
+    rays = vertex_map(torch.ones(h, w, dtype=K.dtype), K)
+    return -dist / (rays @ n)
+
+
+def _pyramids(scene, i, j, dtype=torch.float32, device="cpu"):
+    K = torch.tensor(scene.intrinsics.K, dtype=dtype, device=device)
+    fi, fj = scene[i], scene[j]
+    pyr = [Pyramid.build(torch.from_numpy(f.rgb).to(device, dtype) / 255, torch.from_numpy(f.depth).to(device, dtype), K)
+           for f in (fi, fj)]
+    return pyr[0], pyr[1], torch.from_numpy(np.linalg.inv(fi.pose) @ fj.pose)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return SyntheticScene(seed=0, width=160, height=120, n_frames=60, layout="single_room")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("weight_photo", [0.0, 0.03])
+def test_align_recovers_a_known_motion(room, device, weight_photo):
+    ref_pyr, cur_pyr, T_true = _pyramids(room, 0, 3, device=device)
+    angle = float(rotation_angle(T_true[:3, :3]))
+    assert float(T_true[:3, 3].norm()) > 0.05 and angle > math.radians(3)    # a real motion: 7.6 cm, 3.6 deg
+    res = align(cur_pyr, ref_pyr, torch.eye(4), OdometryParams(weight_photo=weight_photo))
+    E = torch.linalg.inv(T_true) @ res.T
+    assert not res.degenerate and res.inlier_fraction > 0.8
+    assert float(E[:3, 3].norm()) < 1e-3                                   # < 1 mm
+    assert math.degrees(float(rotation_angle(E[:3, :3]))) < 0.05
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_textureless_plane_is_degenerate(device):
+    K = torch.tensor([[60.0, 0, 39.5], [0, 60.0, 29.5], [0, 0, 1]], device=device)
+    n = torch.nn.functional.normalize(torch.tensor([0.2, 0.1, -1.0], device=device), dim=0)
+    depth = plane_depth(K, 60, 80, n, 1.5)
+    grey = torch.full((60, 80), 0.5, device=device)
+    pyr = Pyramid.build(grey, depth, K)
+    T0 = update(torch.eye(4, dtype=torch.float64), torch.tensor([0, 0, 0.01, 0.02, 0.0, 0.01], dtype=torch.float64))
+    res = align(pyr, pyr, T0)
+    assert res.degenerate and res.eig_ratio < 1e-6 and res.inliers > 1000

@@ -70,6 +70,17 @@ class TrackingConfig:
     const_velocity: bool = True
     cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
                                           #: (off: threaded teddy runs with it vary, see tracker.py)
+    odometry: bool = True                 #: dense RGB-D odometry (ICP + photometric) before the rendering refinement
+    odometry_reference: str = "keyframe"  #: what the odometry aligns to: "keyframe" (its own reference frames) or "previous"
+    odometry_iters: tuple = (10, 6, 4)    #: Gauss-Newton steps per pyramid level, coarsest first
+    odometry_weight_photo: float = 1.0    #: weight of the photometric term (point-to-plane has weight 1)
+    odometry_huber: float = 0.02          #: Huber threshold of the point-to-plane residual (m)
+    odometry_max_dist: float = 0.07       #: odometry association distance (m)
+    odometry_min_eig_ratio: float = 1e-4  #: smaller lambda_min / lambda_max of the normal equations: degenerate view
+    odometry_min_inliers: float = 0.3     #: a smaller share of the frame's points associated: odometry failure
+    odometry_keyframe_trans: float = 0.05 #: a new odometry reference frame when the camera moved this far from it (m)
+    odometry_keyframe_rot: float = 0.1    #: likewise for rotation (rad)
+    refine_iters: int = 10                #: rendering-loss iterations after a successful odometry (0: none)
 
     def __post_init__(self):
         if self.iters < 1 or self.max_iters < 0:
@@ -77,6 +88,11 @@ class TrackingConfig:
                               f"got {self.iters} and {self.max_iters}")
         if not 0 < self.lr_final <= 1:
             raise ConfigError(f"tracking.lr_final must be in (0, 1], got {self.lr_final}")
+        if self.odometry_reference not in ("keyframe", "previous"):
+            raise ConfigError(f"tracking.odometry_reference must be 'keyframe' or 'previous', got {self.odometry_reference!r}")
+        if self.refine_iters < 0 or not self.odometry_iters or any(int(n) < 0 for n in self.odometry_iters):
+            raise ConfigError(f"tracking.refine_iters and tracking.odometry_iters must be >= 0, "
+                              f"got {self.refine_iters} and {list(self.odometry_iters)}")
 
 
 @dataclass(frozen=True)

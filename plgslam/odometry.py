@@ -28,7 +28,7 @@ class OdometryParams:
     """Settings of :func:`align` (the tracker fills them from TrackingConfig)."""
     iters: tuple = (10, 6, 4)          #: Gauss-Newton steps per level, coarsest first
     weight_geo: float = 1.0            #: weight of the point-to-plane term
-    weight_photo: float = 0.03         #: weight of the photometric term (intensity in [0, 1])
+    weight_photo: float = 1.0          #: weight of the photometric term (intensity in [0, 1])
     huber_geo: float = 0.02            #: Huber threshold of the point-to-plane residual (m)
     huber_photo: float = 0.05          #: Huber threshold of the intensity residual
     max_dist: float = 0.07             #: association distance (m)

@@ -260,6 +260,7 @@ class SLAM:
         if len(self.submaps) == 0:
             frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
             self._start_map(frame.depth, frame.pose, i)
+            self.tracker.observe(frame.rgb, frame.depth, frame.pose)
         else:
             poses = self.trajectory_tensors(last=2)
             self._track_pose(frame, self._tracking_field(poses[-1]), poses)

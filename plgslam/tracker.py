@@ -1,6 +1,12 @@
-"""Per-frame camera tracking: the pose is optimised through the rendering losses of a frozen map.
+"""Per-frame camera tracking: dense RGB-D odometry, then the rendering losses of a frozen map.
 
-The pose is the constant-velocity prediction updated by a minimal 6-vector (rotation about
+With ``tracking.odometry`` (the default) a frame is first aligned to the tracker's reference frame
+(the last odometry keyframe, or the previous frame) by :func:`plgslam.odometry.align` from the
+constant-velocity prediction; ``refine_iters`` rendering-loss iterations then start from that pose.
+A degenerate or diverged alignment (see :meth:`Tracker._odometry`) is logged and the frame is
+tracked by the rendering losses alone from the prediction, as is a frame with no reference.
+
+The rendering-loss pose is the constant-velocity prediction updated by a minimal 6-vector (rotation about
 the camera centre, translation); outlier pixels (depth error > k x median) are masked out.
 With ``tracking.max_iters`` above ``iters``, further blocks of ``iters`` iterations follow, each
 from the best pose of the last, while a block still moves the pose (:meth:`Tracker._still_moving`).
@@ -17,7 +23,7 @@ import copy
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -25,6 +31,7 @@ from . import ops
 from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize, rotation_angle
 from .losses import rendering_loss
+from .odometry import OdometryParams, OdometryResult, Pyramid, align
 from .render import pixel_dirs, rays_world, render_samples, sample_depths
 
 log = logging.getLogger(__name__)
@@ -76,24 +83,107 @@ class Tracker:
         self.capture_s = 0.0                     #: seconds spent capturing them (warm-up included)
         self.graph_checked = False               #: a replay has matched eager execution
         self.blocks = 0                          #: blocks of ``iters`` iterations run so far (see max_iters)
+        self.frames = 0                          #: frames given to :meth:`track`
+        self.reference = None                    #: (Pyramid, T_wc (4, 4)): what the odometry aligns to
+        self.odometry_result: OdometryResult | None = None   #: the last frame's alignment (None: not run)
+        self.fallbacks: list[tuple[int, str]] = []   #: (frame count, why) of each odometry fallback
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
-        """Optimise the pose of one frame (rgb (H, W, 3) in [0, 1], depth (H, W) metres)."""
+        """Track one frame (rgb (H, W, 3) in [0, 1], depth (H, W) metres) from the prediction
+        ``T_init`` (4, 4): dense odometry against the reference frame (``tracking.odometry``), then
+        ``refine_iters`` rendering-loss iterations from its pose; where the odometry is off, has no
+        reference, is degenerate or diverges, rendering-only tracking from the prediction."""
         cfg = self.cfg
+        self.frames += 1
         h, w = depth.shape
         inner = depth[cfg.border:h - cfg.border, cfg.border:w - cfg.border]
         frac = float((inner > 0).float().mean()) if inner.numel() else 0.0
         if frac < cfg.min_valid_fraction:
             return TrackResult(T_init, float("nan"), True, f"only {frac:.1%} valid depth pixels")
+        pyr = Pyramid.build(rgb, depth, self.K, len(cfg.odometry_iters)) if cfg.odometry else None
+        T_odo = self._odometry(pyr, T_init) if pyr is not None else None
+        if T_odo is None:
+            res = self._render_track(field, rgb, depth, T_init, T_init, max_depth)
+        elif cfg.refine_iters == 0:
+            res = TrackResult(T_odo, self.odometry_result.cost)
+        else:
+            self.cfg = replace(cfg, iters=cfg.refine_iters, max_iters=0)
+            try:
+                res = self._render_track(field, rgb, depth, T_odo, T_init, max_depth)
+            finally:
+                self.cfg = cfg
+            if res.failed and "mapped" in res.reason:       # an unmapped view: the odometry's pose stands
+                res = TrackResult(T_odo, self.odometry_result.cost)
+        if pyr is not None and not res.failed:
+            self._update_reference(pyr, res.pose, T_odo is None)
+        return res
+
+    def observe(self, rgb: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor) -> None:
+        """Make a frame of known pose (e.g. the first) the odometry's reference."""
+        if self.cfg.odometry:
+            self.reference = (Pyramid.build(rgb, depth, self.K, len(self.cfg.odometry_iters)), T_wc.detach().clone())
+
+    def odometry_params(self) -> OdometryParams:
+        c = self.cfg
+        return OdometryParams(iters=tuple(int(n) for n in c.odometry_iters), weight_photo=c.odometry_weight_photo,
+                              huber_geo=c.odometry_huber, max_dist=c.odometry_max_dist,
+                              min_eig_ratio=c.odometry_min_eig_ratio)
+
+    def _odometry(self, pyr: Pyramid, T_pred: torch.Tensor) -> torch.Tensor | None:
+        """T_wc (4, 4) by dense odometry of ``pyr`` against the reference from the prediction, or
+        None (no reference yet, or a degenerate or diverged alignment: logged, and counted in
+        :attr:`fallbacks`)."""
+        self.odometry_result = None
+        if self.reference is None:
+            return None
+        cfg = self.cfg
+        ref_pyr, T_wr = self.reference
+        T_wr64 = T_wr.detach().double().cpu()
+        T0 = invert(T_wr64) @ T_pred.detach().double().cpu()
+        res = align(pyr, ref_pyr, T0, self.odometry_params())
+        self.odometry_result = res
+        T = orthonormalize(T_wr64 @ res.T)
+        step_t = float((T[:3, 3] - T_pred.detach().double().cpu()[:3, 3]).norm())
+        step_r = float(rotation_angle(T_pred.detach().double().cpu()[:3, :3].T @ T[:3, :3]))
+        reason = None
+        if res.degenerate:
+            reason = f"degenerate view (eigenvalue ratio {res.eig_ratio:.1e}, {res.inliers} inliers)"
+        elif res.inlier_fraction < cfg.odometry_min_inliers:
+            reason = f"only {res.inlier_fraction:.0%} of the points associated"
+        elif step_t > cfg.max_step_trans or step_r > cfg.max_step_rot:
+            reason = f"diverged: {step_t:.2f} m / {step_r:.2f} rad from the prediction"
+        if reason is not None:
+            self.fallbacks.append((self.frames, reason))
+            log.info("odometry falls back to rendering-only tracking: %s", reason)
+            return None
+        return T.to(T_pred)
+
+    def _update_reference(self, pyr: Pyramid, T_wc: torch.Tensor, odometry_failed: bool) -> None:
+        """The tracked frame becomes the odometry's reference: always with ``odometry_reference:
+        previous``; with ``keyframe`` when there is none, the odometry failed, or the camera moved
+        more than ``odometry_keyframe_trans`` / ``_rot`` from the reference."""
+        cfg = self.cfg
+        if self.reference is not None and cfg.odometry_reference == "keyframe" and not odometry_failed:
+            T_wr = self.reference[1]
+            moved_t = float((T_wc[:3, 3] - T_wr[:3, 3]).norm())
+            moved_r = float(rotation_angle(T_wr[:3, :3].T @ T_wc[:3, :3]))
+            if moved_t < cfg.odometry_keyframe_trans and moved_r < cfg.odometry_keyframe_rot:
+                return
+        self.reference = (pyr, T_wc.detach().clone())
+
+    def _render_track(self, field, rgb, depth, T_start, T_pred, max_depth) -> TrackResult:
+        """Rendering-loss tracking from ``T_start`` (blocks of ``iters``, see ``max_iters``); a
+        failure returns the prediction ``T_pred``, as does a result too far from it."""
+        cfg = self.cfg
         uv = sample_pixels(depth, 4 * cfg.pixels, cfg.border, self.gen)
         ys, xs = uv[:, 1].long(), uv[:, 0].long()
         dirs = pixel_dirs(uv, self.K)
-        o0, d0 = rays_world(T_init, dirs)
+        o0, d0 = rays_world(T_start, dirs)
         known = torch.nonzero(field.is_seen(o0 + depth[ys, xs][:, None] * d0))[:, 0]   # rays ending in mapped space
         n_known = known.numel()
         if n_known < cfg.min_known_fraction * max(len(uv), 1):
-            return TrackResult(T_init, float("nan"), True, f"only {n_known / max(len(uv), 1):.1%} of the view is mapped")
+            return TrackResult(T_pred, float("nan"), True, f"only {n_known / max(len(uv), 1):.1%} of the view is mapped")
         keep = known[torch.arange(cfg.pixels, device=known.device) % n_known]   # always cfg.pixels rays
         dirs, ys, xs = dirs[keep], ys[keep], xs[keep]
         obs_c, obs_d = rgb[ys, xs], depth[ys, xs]
@@ -103,22 +193,22 @@ class Tracker:
                 z = torch.stack([sample_depths(obs_d, self.render_cfg, seed=self.step + i, max_depth=max_depth,
                                                backend=field.backend) for i in range(cfg.iters)])   # (iters, R, K)
                 self.step += cfg.iters
-                T, loss_val = T_init, float("nan")
+                T, loss_val = T_start, float("nan")
                 for _ in range(max(1, -(-cfg.max_iters // cfg.iters))):   # blocks of cfg.iters
                     best_loss, best_delta = self._run(field, T, dirs, obs_c, obs_d, z)
                     self.blocks += 1
                     loss_val, *step = torch.cat([best_loss[None], best_delta]).tolist()   # one sync a block
                     if not math.isfinite(loss_val):
-                        return TrackResult(T_init, loss_val, True, "non-finite tracking loss")
+                        return TrackResult(T_pred, loss_val, True, "non-finite tracking loss")
                     T = apply_delta(T, best_delta)
                     if not self._still_moving(step):
                         break
         finally:
             field.requires_grad_(True)
-        step_r, step_t = torch.stack([rotation_angle(T_init[:3, :3].T @ T[:3, :3]),
-                                      (T[:3, 3] - T_init[:3, 3]).norm()]).tolist()
+        step_r, step_t = torch.stack([rotation_angle(T_pred[:3, :3].T @ T[:3, :3]),
+                                      (T[:3, 3] - T_pred[:3, 3]).norm()]).tolist()
         if step_t > cfg.max_step_trans or step_r > cfg.max_step_rot:
-            return TrackResult(T_init, loss_val, True,
+            return TrackResult(T_pred, loss_val, True,
                                f"pose jumped {step_t:.2f} m / {step_r:.2f} rad from the prediction")
         return TrackResult(T, loss_val)
 

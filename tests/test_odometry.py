@@ -167,7 +167,7 @@ def room():
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("weight_photo", [0.0, 0.03])
+@pytest.mark.parametrize("weight_photo", [0.0, 1.0])
 def test_align_recovers_a_known_motion(room, device, weight_photo):
     ref_pyr, cur_pyr, T_true = _pyramids(room, 0, 3, device=device)
     angle = float(rotation_angle(T_true[:3, :3]))

@@ -3,6 +3,8 @@ import copy
 import logging
 import math
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -184,7 +186,8 @@ def test_tracking_goes_on_while_the_pose_still_moves():
     scene = SyntheticScene(width=80, height=60, n_frames=4)
     slam = SLAM(None, scene.intrinsics, overrides=["device=cpu", "mode=sequential", "mapping.first_iters=60",
                                                    "tracking.iters=5", "tracking.lr_trans=4e-3",
-                                                   "tracking.use_sdf_losses=true"])   # as measured
+                                                   "tracking.use_sdf_losses=true",    # as measured
+                                                   "tracking.odometry=false"])        # rendering only
     slam.track(scene[0].rgb, scene[0].depth)                 # maps frame 0 (the world frame)
     gt = scene.gt_poses()
     want = (np.linalg.inv(gt[0]) @ gt[3])[:3, 3]
@@ -200,3 +203,57 @@ def test_tracking_goes_on_while_the_pose_still_moves():
     assert blocks[0] == 1 and 1 < blocks[60] < 12
     # measured: 6.1 cm after one block, 1.4 cm after five
     assert errors[60] < 0.4 * errors[0], errors
+
+
+def _slam_after_frame0(*overrides):
+    """A sequential SLAM that has mapped frame 0 of a small synthetic scene, and the scene."""
+    from plgslam import SLAM
+    from plgslam.datasets import SyntheticScene
+    scene = SyntheticScene(width=80, height=60, n_frames=4)
+    slam = SLAM(None, scene.intrinsics, overrides=["device=cpu", "mode=sequential", "mapping.first_iters=20",
+                                                   "tracking.iters=3", *overrides])
+    slam.track(scene[0].rgb, scene[0].depth)
+    return slam, scene
+
+
+def test_odometry_tracks_a_frame_from_the_first_one():
+    """Frame 3 is 7.7 cm from frame 0: the odometry (no refinement) gets within 2 mm at 80x60
+    (measured 1.05 mm)."""
+    import numpy as np
+    slam, scene = _slam_after_frame0("tracking.refine_iters=0")
+    gt = scene.gt_poses()
+    want = np.linalg.inv(gt[0]) @ gt[3]
+    rgb, depth = slam._check_frame(scene[3].rgb, scene[3].depth)
+    res = slam.tracker.track(slam.field, rgb.float() / 255, depth, torch.eye(4), slam.max_depth)
+    assert not res.failed and not slam.tracker.fallbacks
+    assert slam.tracker.odometry_result is not None and not slam.tracker.odometry_result.degenerate
+    assert float(np.linalg.norm(res.pose[:3, 3].numpy() - want[:3, 3])) < 2e-3
+    assert torch.equal(slam.tracker.reference[1], res.pose)   # 7.7 cm > odometry_keyframe_trans: frame 3 is the new reference
+    slam.tracker.cfg = replace(slam.tracker.cfg, refine_iters=2)
+    before = slam.tracker.blocks
+    res2 = slam.tracker.track(slam.field, rgb.float() / 255, depth, res.pose, slam.max_depth)
+    assert not res2.failed and slam.tracker.blocks == before + 1     # one refinement block ran
+
+
+def test_a_degenerate_odometry_falls_back_to_rendering(caplog):
+    """A textureless plane as reference and frame: the odometry is reported degenerate, logged,
+    and the frame is tracked by the rendering losses alone (from the prediction)."""
+    from plgslam.odometry import Pyramid, vertex_map
+    slam, scene = _slam_after_frame0()
+    tracker, K = slam.tracker, slam.K
+    n = torch.nn.functional.normalize(torch.tensor([0.1, 0.2, -1.0]), dim=0)
+    depth = -1.5 / (vertex_map(torch.ones(60, 80), K) @ n)
+    grey = torch.full((60, 80, 3), 0.5)
+    tracker.reference = (Pyramid.build(grey, depth, K), torch.eye(4))
+    with caplog.at_level(logging.INFO, logger="plgslam.tracker"):
+        tracker.track(slam.field, grey, depth, torch.eye(4), slam.max_depth)
+    assert tracker.odometry_result.degenerate and "degenerate" in tracker.fallbacks[-1][1]
+    assert "falls back to rendering-only" in caplog.text
+
+
+def test_odometry_config_is_validated():
+    from plgslam.config import ConfigError
+    with pytest.raises(ConfigError, match="odometry_reference"):
+        TrackingConfig(odometry_reference="model")
+    with pytest.raises(ConfigError, match="refine_iters"):
+        TrackingConfig(refine_iters=-1)

@@ -4,7 +4,7 @@ Each sequence is read once through plgslam's loader (same association, resize an
 tracked by every system, one after the other in this process (each Open3D peer in a child
 process under ``--peer-timeout``: its frame-to-model pipeline has been seen to hang):
 
-    plgslam        plgslam.SLAM with the given config (defaults unless --config/--set), per seed
+    plgslam        plgslam.SLAM as ``plgslam run`` configures it (the sensor preset unless --config), per seed
     o3d_f2f        Open3D RGB-D odometry (hybrid photometric + geometric term), frame to frame
     o3d_f2kf       the same against the last keyframe; a new keyframe after 0.1 m or 10 degrees
     o3d_f2m        Open3D's dense SLAM (t.pipelines.slam): frame to model, TSDF voxel blocks, raycast
@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", default="640x480", help="WxH the frames are resized to")
     p.add_argument("--frames", type=int, help="at most this many frames per sequence")
     p.add_argument("--seeds", nargs="*", type=int, default=[0], help="plgslam seeds (none: the peers alone)")
-    p.add_argument("--config", help="plgslam config file or preset (default: the defaults)")
+    p.add_argument("--config", help="plgslam config file or preset (default: the data's sensor preset)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="plgslam config overrides")
     p.add_argument("--peers", nargs="*", default=list(PEERS), choices=PEERS)
     p.add_argument("--peer-timeout", type=float, default=900.0, help="seconds each Open3D peer may take")
@@ -78,14 +78,15 @@ def ate_row(poses: np.ndarray, gt: np.ndarray, seconds: float) -> dict:
             "frames": int(len(poses)), "fps": len(poses) / seconds if seconds > 0 else None, "seconds": seconds}
 
 
-def run_plgslam(frames: dict, intrinsics, args, seed: int) -> dict:
-    """One plgslam run over the preloaded ``frames`` (see :func:`load_frames`): the frame loop
+def run_plgslam(frames: dict, dataset, args, seed: int) -> dict:
+    """One plgslam run over the preloaded ``frames`` (see :func:`load_frames`) of ``dataset``,
+    configured as ``plgslam run`` would (its sensor preset unless --config): the frame loop
     timed (every frame tracked and mapped), then its final global BA rounds (not timed, as in the
     paper's per-frame figure); no mesh."""
     from plgslam import SLAM
-    from plgslam.config import load_config
-    cfg = load_config(args.config, [f"device={args.device}", f"seed={seed}", *args.set])
-    slam = SLAM(cfg, intrinsics=intrinsics)
+    from plgslam.runner import choose_config
+    cfg, _ = choose_config(dataset, args.config, [f"device={args.device}", f"seed={seed}", *args.set])
+    slam = SLAM(cfg, intrinsics=dataset.intrinsics)
     n = len(frames["rgb"])
     t0 = time.perf_counter()
     for i in range(n):
@@ -197,7 +198,7 @@ def load_frames(dataset, frames: int | None) -> dict:
 def summary(rows: list[dict]) -> dict:
     """Mean and sample standard deviation over seeds of each measure."""
     out = {}
-    for key in ("ate_rmse_cm", "ate_mean_cm", "ate_max_cm", "fps"):
+    for key in ("ate_rmse_cm", "ate_mean_cm", "ate_max_cm", "fps", "track_s_per_frame"):
         v = np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
         if len(v):
             out[key] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": len(v)}
@@ -205,21 +206,22 @@ def summary(rows: list[dict]) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = ["| sequence | system | ATE RMSE [cm] | mean [cm] | max [cm] | FPS |", "|---|---|---|---|---|---|"]
+    lines = ["| sequence | system | ATE RMSE [cm] | mean [cm] | max [cm] | FPS | tracking [s/frame] |",
+             "|---|---|---|---|---|---|---|"]
     for seq, res in results.items():
         s = res["plgslam"]["summary"]
         cell = lambda k, d=2: (f"{s[k]['mean']:.{d}f} ± {s[k]['std']:.{d}f}" if k in s else "-")
         lines.append(f"| {seq} | plgslam ({s.get('ate_rmse_cm', {}).get('n', 0)} seeds) | {cell('ate_rmse_cm')} | "
-                     f"{cell('ate_mean_cm')} | {cell('ate_max_cm')} | {cell('fps', 1)} |")
+                     f"{cell('ate_mean_cm')} | {cell('ate_max_cm')} | {cell('fps', 1)} | {cell('track_s_per_frame', 3)} |")
         for peer in PEERS:
             r = res.get(peer)
             if r is None:
                 continue
             if "not_run" in r:
-                lines.append(f"| {seq} | {peer} | not run: {r['not_run']} | | | |")
+                lines.append(f"| {seq} | {peer} | not run: {r['not_run']} | | | | |")
             else:
                 lines.append(f"| {seq} | {peer} | {r['ate_rmse_cm']:.2f} | {r['ate_mean_cm']:.2f} | "
-                             f"{r['ate_max_cm']:.2f} | {r['fps']:.1f} |")
+                             f"{r['ate_max_cm']:.2f} | {r['fps']:.1f} | {1 / r['fps']:.3f} |")
     return "\n".join(lines)
 
 
@@ -243,7 +245,7 @@ def main(argv=None) -> int:
             continue
         dataset = open_dataset(folder, resize=size)
         frames = load_frames(dataset, args.frames)
-        rows = [run_plgslam(frames, dataset.intrinsics, args, s) for s in args.seeds]
+        rows = [run_plgslam(frames, dataset, args, s) for s in args.seeds]
         results[name] = {"folder": str(folder), "plgslam": {"rows": rows, "summary": summary(rows)}}
         with tempfile.TemporaryDirectory() as tmp:
             frames_file = str(pathlib.Path(tmp) / "frames.npz")

@@ -313,6 +313,16 @@ def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESETS.glob("*.yaml"))
 
 
+#: dataset formats (keys of ``plgslam.datasets.LOADERS``) recorded by real depth sensors, and the
+#: preset a run on them gets when no config is given
+SENSOR_PRESETS = {"tum": "real_depth", "scannet": "real_depth", "7scenes": "real_depth", "azure": "real_depth"}
+
+
+def sensor_preset(fmt: str | None) -> str | None:
+    """The preset for data of format ``fmt`` (None: the defaults)."""
+    return SENSOR_PRESETS.get(fmt)
+
+
 def config_path(path) -> pathlib.Path:
     """A YAML file's path, or the packaged preset of that name (see :data:`PRESETS`)."""
     p, preset = pathlib.Path(path), PRESETS / f"{path}.yaml"

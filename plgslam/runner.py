@@ -14,8 +14,8 @@ import numpy as np
 from tqdm import tqdm
 
 from . import eval as ev
-from .config import SLAMConfig, load_config, save_config
-from .datasets import open_dataset
+from .config import SLAMConfig, load_config, save_config, sensor_preset
+from .datasets import format_of, open_dataset
 from .slam import SLAM
 
 
@@ -93,6 +93,20 @@ def write_outputs(out: pathlib.Path, result, metrics: dict, ate: dict | None = N
 CHECKPOINT = "checkpoint.pt"
 
 
+def choose_config(dataset, config=None, overrides=None) -> tuple[SLAMConfig, str | None]:
+    """The run's config: ``config`` (a SLAMConfig, YAML path or preset name) with ``overrides``;
+    without one, the sensor preset of ``dataset``'s format (TUM, ScanNet, 7-Scenes, Azure: see
+    :data:`plgslam.config.SENSOR_PRESETS`) or the defaults. Also the line that says which preset
+    was chosen from the data (None when none was)."""
+    note = None
+    if config is None and sensor_preset(format_of(dataset)) is not None:
+        config = sensor_preset(format_of(dataset))
+        note = f"plgslam: {format_of(dataset)} data from a depth sensor: preset {config} (--config chooses another)"
+    if isinstance(config, SLAMConfig):
+        return (load_config(None, overrides, base=config) if overrides else config), note
+    return load_config(config, overrides), note
+
+
 def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=None, quiet: bool = False,
                   max_frames: int | None = None, dataset_options: dict | None = None,
                   checkpoint_every: int = 25, resume: bool = False) -> dict:
@@ -113,16 +127,16 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
         slam = SLAM.load(out / CHECKPOINT, overrides)
         cfg = slam.cfg
         log.info(f"resuming {out} at frame {len(slam.refs)}")
-    else:
-        cfg = config if isinstance(config, SLAMConfig) else load_config(config, overrides)
-        if isinstance(config, SLAMConfig) and overrides:
-            cfg = load_config(None, overrides, base=config)
+    dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
+    if not resume:
+        cfg, note = choose_config(dataset, config, overrides)
+        if note:
+            log.info(note)
         slam = SLAM(cfg)
         if isinstance(data, (str, pathlib.Path)):
             meta_path.write_text(json.dumps({"data": str(data), "dataset_options": dataset_options or {},
                                              "max_frames": max_frames}))
     save_config(cfg, out / "config.yaml")
-    dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     log.info(f"plgslam: {dataset!r}, {n} frames -> {out}")
     log.info(f"device {slam.device}, backend {cfg.backend}")

@@ -104,3 +104,24 @@ def test_run_to_folder_on_a_dataset_object(tmp_path):
     assert (tmp_path / "r" / "groundtruth.txt").is_file()
     _, gt = ev.load_trajectory_tum(tmp_path / "r" / "groundtruth.txt")
     np.testing.assert_allclose(gt, ds.gt_poses()[:4], atol=1e-6)
+
+
+def test_sensor_data_gets_the_real_depth_preset_unless_a_config_is_given(tmp_path):
+    from test_datasets import make_tum
+    from plgslam.config import load_config
+    from plgslam.datasets import DatasetError, Intrinsics, open_dataset
+    from plgslam.runner import choose_config
+    folder = make_tum(tmp_path / "rgbd_dataset_freiburg1_xyz", n=2)
+    tum = open_dataset(folder, intrinsics=Intrinsics(30, 30, 15.5, 11.5, 32, 24))
+    real = load_config("real_depth")
+    cfg, note = choose_config(tum, None, ["seed=3"])
+    assert cfg.tracking == real.tracking and cfg.seed == 3 and "preset real_depth" in note
+    for given in ("accurate", load_config(None, ["seed=4"])):     # an explicit config wins
+        cfg, note = choose_config(tum, given)
+        assert note is None and cfg.tracking == load_config(None).tracking
+    cfg, note = choose_config(SyntheticScene(width=40, height=30, n_frames=2), None)
+    assert note is None and cfg == load_config(None)
+    with pytest.raises(DatasetError, match="intrinsics are for 640x480"):   # its fr1 intrinsics: no frame is read
+        run_to_folder(folder, tmp_path / "r", overrides=FAST, quiet=True)
+    first = (tmp_path / "r" / "log.txt").read_text().splitlines()[0]
+    assert "tum data from a depth sensor: preset real_depth" in first

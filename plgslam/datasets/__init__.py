@@ -18,13 +18,18 @@ from .sevenscenes import SevenScenesDataset
 from .synthetic import SyntheticScene
 from .tum import TUMDataset
 
-__all__ = ["DatasetError", "Frame", "Intrinsics", "RGBDDataset", "open_dataset", "detect_format", "LOADERS",
+__all__ = ["DatasetError", "Frame", "Intrinsics", "RGBDDataset", "open_dataset", "detect_format", "format_of", "LOADERS",
            "TUMDataset", "ReplicaDataset", "ScanNetDataset", "SevenScenesDataset", "AzureDataset",
            "FolderDataset", "SyntheticScene"]
 
 LOADERS = {"tum": TUMDataset, "replica": ReplicaDataset, "scannet": ScanNetDataset,
            "7scenes": SevenScenesDataset, "azure": AzureDataset, "folder": FolderDataset,
            "synthetic": SyntheticScene}
+
+
+def format_of(dataset) -> str | None:
+    """The LOADERS key of ``dataset``'s loader class (None: another class)."""
+    return next((k for k, cls in LOADERS.items() if type(dataset) is cls), None)
 
 
 def detect_format(root) -> str | None:

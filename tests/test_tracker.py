@@ -254,6 +254,8 @@ def test_a_degenerate_odometry_falls_back_to_rendering(caplog):
 def test_odometry_config_is_validated():
     from plgslam.config import ConfigError
     with pytest.raises(ConfigError, match="odometry_reference"):
-        TrackingConfig(odometry_reference="model")
+        TrackingConfig(odometry_reference="previous")
+    with pytest.raises(ConfigError, match="odometry_model_level"):
+        TrackingConfig(odometry_model_level=3)
     with pytest.raises(ConfigError, match="refine_iters"):
         TrackingConfig(refine_iters=-1)

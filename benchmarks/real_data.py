@@ -5,6 +5,7 @@ tracked by every system, one after the other in this process (each Open3D peer i
 process under ``--peer-timeout``: its frame-to-model pipeline has been seen to hang):
 
     plgslam        plgslam.SLAM as ``plgslam run`` configures it (the sensor preset unless --config), per seed
+    plgslam_odometry  plgslam's tracking front end alone (dense odometry against its keyframes, no map)
     o3d_f2f        Open3D RGB-D odometry (hybrid photometric + geometric term), frame to frame
     o3d_f2kf       the same against the last keyframe; a new keyframe after 0.1 m or 10 degrees
     o3d_f2m        Open3D's dense SLAM (t.pipelines.slam): frame to model, TSDF voxel blocks, raycast
@@ -33,7 +34,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SEQUENCES = {"teddy": [ROOT.parent / "shared/data/tum_fr3_teddy", ROOT / "shared/data/tum_fr3_teddy"],
              "fr1_rpy": [ROOT / "data/tum_fr1_rpy"]}
-PEERS = ("o3d_f2f", "o3d_f2kf", "o3d_f2m")
+PEERS = ("plgslam_odometry", "o3d_f2f", "o3d_f2kf", "o3d_f2m")
 KEYFRAME_MOVE = (0.1, np.deg2rad(10.0))     #: o3d_f2kf: metres / radians from the keyframe that start a new one
 
 
@@ -159,10 +160,32 @@ def model_peer(o3d, rgb, depth, K, device: str) -> np.ndarray:
     return np.stack(poses)
 
 
+def odometry_front_end(rgb, depth, K, config, sets) -> np.ndarray:
+    """(N, 4, 4) T_wc by plgslam's odometry alone (Tracker.track_odometry), constant-velocity
+    predictions, configured as plgslam is in this benchmark."""
+    import torch
+    from plgslam.config import load_config
+    from plgslam.tracker import Tracker, predict_pose
+    cfg = load_config(config, sets)
+    Kt = torch.tensor(K, dtype=torch.float32)
+    tracker = Tracker(cfg.tracking, cfg.loss, cfg.render, cfg.field.truncation, Kt)
+    poses = []
+    for i in range(len(rgb)):
+        T_pred = predict_pose(poses[-2:], cfg.tracking.const_velocity) if poses else torch.eye(4)
+        poses.append(tracker.track_odometry(torch.from_numpy(rgb[i]).float() / 255, torch.from_numpy(depth[i]),
+                                            T_pred).pose)
+    return torch.stack(poses).double().numpy()
+
+
 def peer_main(args) -> int:
-    import open3d as o3d
     rgb, depth, K = _o3d_frames(args.frames_file)
     t0 = time.perf_counter()
+    if args.peer == "plgslam_odometry":
+        z = np.load(args.frames_file)
+        poses = odometry_front_end(rgb, depth, K, str(z["config"]) or None, list(z["sets"]))
+        np.savez(args.frames_file + f".{args.peer}.npz", poses=poses, seconds=time.perf_counter() - t0)
+        return 0
+    import open3d as o3d
     if args.peer == "o3d_f2m":
         poses = model_peer(o3d, rgb, depth, K, args.device)
     else:
@@ -230,14 +253,15 @@ def main(argv=None) -> int:
     if args.peer:
         return peer_main(args)
     from benchmarks.slam_runs import write_json
-    from plgslam.datasets import open_dataset
+    from plgslam.config import sensor_preset
+    from plgslam.datasets import format_of, open_dataset
     given = dict(item.split("=", 1) for item in args.data)
     size, results = size_of(args.size), {}
     try:
         import open3d  # noqa: F401
         peers = args.peers
     except ImportError:
-        peers = []
+        peers = [p for p in args.peers if not p.startswith("o3d_")]
     for name in args.sequences:
         folder = folder_of(name, given)
         if folder is None:
@@ -249,7 +273,9 @@ def main(argv=None) -> int:
         results[name] = {"folder": str(folder), "plgslam": {"rows": rows, "summary": summary(rows)}}
         with tempfile.TemporaryDirectory() as tmp:
             frames_file = str(pathlib.Path(tmp) / "frames.npz")
-            np.savez(frames_file, rgb=frames["rgb"], depth=frames["depth"], K=frames["K"])
+            cfg_name = args.config or sensor_preset(format_of(dataset)) or ""
+            np.savez(frames_file, rgb=frames["rgb"], depth=frames["depth"], K=frames["K"], config=cfg_name,
+                     sets=np.array(["device=cpu", *args.set], dtype=str))
             for peer in args.peers:
                 results[name][peer] = run_peer(peer, frames_file, frames["gt"], args) if peer in peers else \
                     {"not_run": "open3d is not installed"}

@@ -119,6 +119,21 @@ class Tracker:
             self._update_reference(pyr, res.pose, T_odo is None)
         return res
 
+    def track_odometry(self, rgb: torch.Tensor, depth: torch.Tensor, T_pred: torch.Tensor) -> TrackResult:
+        """Track one frame by the odometry alone against its keyframes, without a map (the
+        front end of :meth:`track`); a fallback keeps the prediction ``T_pred`` (4, 4) and fails.
+        The first frame (no keyframe yet) becomes the keyframe at ``T_pred``."""
+        pyr = Pyramid.build(rgb, depth, self.K, len(self.cfg.odometry_iters))
+        self.frames += 1
+        if self.reference is None:
+            self.reference = (pyr, T_pred.detach().clone())
+            return TrackResult(T_pred, float("nan"))
+        T = self._odometry(None, pyr, T_pred, float("inf"))
+        res = TrackResult(T_pred, float("nan"), True, self.fallbacks[-1][1]) if T is None else \
+            TrackResult(T, self.odometry_result.cost)
+        self._update_reference(pyr, res.pose, T is None)
+        return res
+
     def observe(self, rgb: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor) -> None:
         """Make a frame of known pose (e.g. the first) the odometry's reference."""
         if self.cfg.odometry:
@@ -139,7 +154,8 @@ class Tracker:
         self.odometry_result = None
         cfg = self.cfg
         params = self.odometry_params()
-        model = self._model_reference(field, pyr, T_pred, max_depth) if cfg.odometry_reference == "model" else None
+        model = self._model_reference(field, pyr, T_pred, max_depth) \
+            if cfg.odometry_reference == "model" and field is not None else None
         if model is not None:
             lvl = cfg.odometry_model_level
             cur, ref_pyr, T_wr = Pyramid(pyr.levels[lvl:]), model, T_pred.detach()

@@ -277,3 +277,30 @@ def test_the_model_reference_ray_casts_the_mapped_view():
     far = slam.tracker._model_reference(slam.field, pyr, torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -5.0],
                                                                         [0, 0, 0, 1]]), slam.max_depth)
     assert far is None                                   # 5 m back: the rays end outside the mapped space
+
+
+def test_the_odometry_front_end_tracks_without_a_map():
+    """Tracker.track_odometry: frame 0 becomes the keyframe, frame 3 (7.7 cm away) is found to
+    2 mm from the identity; a textureless plane falls back to the prediction, marked failed."""
+    import numpy as np
+    from plgslam.datasets import SyntheticScene
+    from plgslam.odometry import vertex_map
+    scene = SyntheticScene(width=80, height=60, n_frames=4)
+    K = torch.tensor(scene.intrinsics.K, dtype=torch.float32)
+    cfg = TrackingConfig()
+    tracker = T.Tracker(cfg, LossConfig(), RenderConfig(), 0.06, K)
+    frame = lambda i: (torch.from_numpy(scene[i].rgb).float() / 255, torch.from_numpy(scene[i].depth).float())  # noqa: E731
+    first = tracker.track_odometry(*frame(0), torch.eye(4))
+    assert not first.failed and torch.equal(first.pose, torch.eye(4))
+    gt = scene.gt_poses()
+    want = np.linalg.inv(gt[0]) @ gt[3]
+    res = tracker.track_odometry(*frame(3), torch.eye(4))
+    assert not res.failed and float(np.linalg.norm(res.pose[:3, 3].numpy() - want[:3, 3])) < 2e-3
+    n = torch.nn.functional.normalize(torch.tensor([0.1, 0.2, -1.0]), dim=0)
+    plane = -1.5 / (vertex_map(torch.ones(60, 80), K) @ n)
+    flat = T.Tracker(cfg, LossConfig(), RenderConfig(), 0.06, K)
+    flat.track_odometry(torch.full((60, 80, 3), 0.5), plane, torch.eye(4))
+    guess = torch.eye(4)
+    guess[0, 3] = 0.01
+    res = flat.track_odometry(torch.full((60, 80, 3), 0.5), plane, guess)
+    assert res.failed and "degenerate" in res.reason and torch.equal(res.pose, guess)

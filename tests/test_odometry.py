@@ -170,8 +170,9 @@ def room():
 @pytest.mark.parametrize("weight_photo", [0.0, 0.1])
 def test_align_recovers_a_known_motion(room, device, weight_photo):
     """From the identity, 7.6 cm / 3.6 deg away. A heavier photometric term narrows the basin on
-    this synthetic texture (measured: 0.3 and 1.0 converge elsewhere, 31 % inliers at 1.0); the tracker's default 1.0 is
-    for real frames from a constant-velocity prediction (teddy: 1.22 cm ATE against 2.09 at 0.1)."""
+    this synthetic texture (measured: 0.3 and 1.0 converge elsewhere, 31 % inliers at 1.0); the
+    tracker's default 1.0 is for real frames from a constant-velocity prediction (teddy: 1.22 cm
+    ATE against 2.09 at 0.1)."""
     ref_pyr, cur_pyr, T_true = _pyramids(room, 0, 3, device=device)
     angle = float(rotation_angle(T_true[:3, :3]))
     assert float(T_true[:3, 3].norm()) > 0.05 and angle > math.radians(3)    # a real motion: 7.6 cm, 3.6 deg

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .features import match_pair, sift_features
+from .features import SiftFeatures, match_pair, sift_features
 from .geometry import invert, transform
 from .render import pixel_dirs
 
@@ -55,6 +55,20 @@ class KeyframeDatabase:
     @property
     def nbytes(self) -> int:
         return sum(k.nbytes for k in self.frames)
+
+    def state_dict(self) -> dict:
+        """``{"frames": [(frame, rgb (H, W, 3) uint8, depth_mm (H, W), submap)], "poses": (N, 4, 4),
+        "sift": {kf: (uv, desc, depth)}, "matches": {(a, b): tensors or None}}``, tensors on the CPU."""
+        return {"frames": [(k.frame, k.rgb.cpu(), k.depth_mm.cpu(), k.submap) for k in self.frames],
+                "poses": self.poses.detach().cpu(),
+                "sift": {k: tuple(torch.from_numpy(a) for a in (f.uv, f.desc, f.depth)) for k, f in self.sift.items()},
+                "matches": dict(self.matches)}
+
+    def load_state_dict(self, st: dict) -> None:
+        self.frames = [Keyframe(fr, rgb.to(self.device), d.to(self.device), sub) for fr, rgb, d, sub in st["frames"]]
+        self.poses = st["poses"].to(self.device)
+        self.sift = {k: SiftFeatures(*(a.numpy() for a in v)) for k, v in st["sift"].items()}
+        self.matches = dict(st["matches"])
 
     def add(self, frame: int, rgb_u8: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor, submap: int = 0,
             features: int = 0) -> int:

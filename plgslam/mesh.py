@@ -136,12 +136,21 @@ def visible(fused, p: torch.Tensor, keyframes, truncation: float, surface_share:
     return ok
 
 
-def mesh_submaps(submaps, keyframes, cfg, ids: list[int], voxel: float) -> trimesh.Trimesh:
+def mesh_submaps(submaps, keyframes, cfg, ids: list[int], voxel: float, progress=None) -> trimesh.Trimesh:
     """Mesh of submaps ``ids`` of the manager ``submaps`` fused by IDW, limited (with
     ``cfg.mesh.visibility``) to space seen by a keyframe and observed by a submap. One submap is
     meshed on the device in chunks; several are blended on the CPU one at a time
-    (:class:`~plgslam.submaps.StreamedBlend`), so meshing holds one of them in memory, not all."""
+    (:class:`~plgslam.submaps.StreamedBlend`), so meshing holds one of them in memory, not all.
+    ``progress(done, total)``: at the start, after each submap of each pass over them, at the end."""
     device = submaps.device
+    total = 1 if len(ids) == 1 else (3 if cfg.mesh.visibility else 2) * len(ids)
+    done = [0]
+
+    def step(n: int = 1):
+        done[0] = min(done[0] + n, total)
+        if progress is not None:
+            progress(done[0], total)
+    step(0)
     lo = torch.stack([submaps.submaps[i].lo for i in ids]).min(0).values
     hi = torch.stack([submaps.submaps[i].hi for i in ids]).max(0).values
     with torch.no_grad():
@@ -149,7 +158,7 @@ def mesh_submaps(submaps, keyframes, cfg, ids: list[int], voxel: float) -> trime
             f, chunk, lo, hi = submaps.fused(ids), 65536, lo.to(device), hi.to(device)
             rgb = lambda p: f(p)[1]        # noqa: E731
         else:
-            f, chunk = StreamedBlend(submaps, ids), None
+            f, chunk = StreamedBlend(submaps, ids, on_submap=step), None
             rgb = f.rgb
         tr, mask_fn, within = cfg.field.truncation, None, None
         if cfg.mesh.visibility:           # the lattice only where a keyframe saw
@@ -157,4 +166,5 @@ def mesh_submaps(submaps, keyframes, cfg, ids: list[int], voxel: float) -> trime
             within = seen_bounds(keyframes, tr, 2 * voxel)
         mesh = extract_mesh(f.sdf, rgb, lo, hi, voxel, mask_fn, chunk, within)
     submaps.release()
+    step(total)                           # also where a pass was not needed
     return mesh

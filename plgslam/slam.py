@@ -13,11 +13,9 @@ frames queued behind it, tracking against a frozen copy of the active field
 from __future__ import annotations
 
 import contextlib
-import io
 import pathlib
 import time
 import warnings
-import zipfile
 from dataclasses import dataclass, field as dc_field, replace
 
 import numpy as np
@@ -29,7 +27,7 @@ from .field import TriplaneField
 from .geometry import invert, orthonormalize
 from .mapping import MappingStage
 from .mesh import mesh_submaps
-from .submaps import Submap, SubmapManager
+from .submaps import SubmapManager
 from .threads import TrackingView
 from .tracker import Tracker, predict_pose
 
@@ -75,15 +73,6 @@ class _Frame:
         return f"frame {self.index}"
 
 
-def _restore_device_generator(gen: torch.Generator, state: torch.Tensor) -> None:
-    """Set ``gen`` to a saved state; a state saved from another kind of device (a CUDA run loaded
-    on the CPU, or back) cannot continue its stream, so ``gen`` is seeded from it instead."""
-    if state.numel() == gen.get_state().numel():
-        gen.set_state(state)
-    else:
-        gen.manual_seed(int.from_bytes(bytes(state[:8].tolist()), "little") & (2**63 - 1))
-
-
 def _intrinsics_tuple(intr):
     """(fx, fy, cx, cy, width, height) from an Intrinsics or a 6-sequence."""
     if isinstance(intr, Intrinsics):
@@ -94,26 +83,8 @@ def _intrinsics_tuple(intr):
     return (*map(float, vals[:4]), int(vals[4]), int(vals[5]))
 
 
-_STATE = "state.pt"                   #: the run's state in a checkpoint; the fields are submap-NNNN.pt
-
-
-def _submap_member(i: int) -> str:
-    return f"submap-{i:04d}.pt"
-
-
-def _read_checkpoint(path: pathlib.Path):
-    """(state, field_of): the run's state of a checkpoint, and i -> submap i's {"cells", "state"},
-    read when asked for. Also reads the older single-file checkpoints."""
-    with zipfile.ZipFile(path) as z:
-        names = set(z.namelist())
-    if _STATE not in names:                                   # torch.save of the whole state
-        st = torch.load(path, map_location="cpu", weights_only=False)
-        return st, lambda i: st["submaps"][i]
-
-    def member(name):                  # one member's bytes at a time: 3-4x faster than reading through the zip
-        with zipfile.ZipFile(path) as z:
-            return torch.load(io.BytesIO(z.read(name)), map_location="cpu", weights_only=False)
-    return member(_STATE), lambda i: member(_submap_member(i))
+DEPTH_OUTLIER = 10.0                  #: a frame whose median depth is this many times off the running median
+                                      #: of the frames before (or 1 / this) has its depth ignored, with a warning
 
 
 class SLAM:
@@ -150,6 +121,10 @@ class SLAM:
         self._finished_at: int | None = None           # frame count at the last finish()
         self.mode = "threaded" if _resolve_threaded(config.mode, self.device) else "sequential"
         self.view = TrackingView()                      # threaded: what the caller's thread tracks against
+        self.depth_outliers: list[int] = []            # frames whose depth was ignored (DEPTH_OUTLIER)
+        self._depth_medians: list[float] = []           # median depth (m) of each frame with depth used
+        self._depth_unit = 1.0                          # 1000 when the first frame's depth was millimetres
+        self._in_frame = False                          # inside track(): a raise there leaves a half frame
         self.intrinsics = None
         if intrinsics is not None:
             self._setup(intrinsics)
@@ -183,7 +158,15 @@ class SLAM:
         return self.submaps.field if len(self.submaps) else None
 
     def frame_tensors(self, rgb, depth):
-        """(rgb (H, W, 3) uint8, depth (H, W) metres) of one frame, checked, on the device."""
+        """(rgb (H, W, 3) uint8, depth (H, W) metres) of one frame, checked, on the device; depth
+        in the run's unit (or, before its first frame, millimetres if the median is above 20)."""
+        rgb, depth = self._checked(rgb, depth)
+        valid = depth[depth > 0]
+        unit = self._depth_unit if self._depth_medians else (1000.0 if valid.size and np.median(valid) > 20 else 1.0)
+        return self._tensors(rgb, depth / np.float32(unit) if unit != 1.0 else depth)
+
+    def _checked(self, rgb, depth) -> tuple[np.ndarray, np.ndarray]:
+        """(rgb, depth float32, 0 where missing or not finite) as arrays; ValueError naming what is wrong."""
         rgb, depth = np.asarray(rgb), np.asarray(depth)
         if rgb.shape != (self.height, self.width, 3) or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be uint8 of shape {(self.height, self.width, 3)}, got {rgb.dtype} {rgb.shape}")
@@ -192,20 +175,55 @@ class SLAM:
         if not np.issubdtype(depth.dtype, np.floating):
             raise ValueError(f"depth must be floating-point metres, got {depth.dtype} (divide raw sensor "
                              "values by the depth scale, e.g. 1000 or 5000)")
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-        valid = depth[depth > 0]
-        if valid.size and float(np.median(valid)) > 20.0:
-            warnings.warn(f"frame {self._frames_in()}: median depth {float(np.median(valid)):.0f} looks like "
-                          "millimetres, not metres; dividing by 1000", stacklevel=3)
-            depth = depth / 1000.0
+        return rgb, np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+
+    def _tensors(self, rgb: np.ndarray, depth: np.ndarray):
         return (torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device),
-                torch.from_numpy(depth).to(self.device))
+                torch.from_numpy(np.ascontiguousarray(depth)).to(self.device))
+
+    def _depth_in_metres(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) depth of the next frame in metres. The first frame with depth decides the unit:
+        a median above 20 means millimetres (a warning; every frame is then divided by 1000). A
+        later frame whose median is more than DEPTH_OUTLIER times off the running median of the
+        frames before is never rescaled: a warning names it, it joins :attr:`depth_outliers`, and
+        its depth is not used (the frame becomes a tracking failure: the pose is predicted)."""
+        valid = depth[depth > 0]
+        if not valid.size:
+            return depth
+        i, med = self._frames_in(), float(np.median(valid))
+        if not self._depth_medians and self._depth_unit == 1.0 and med > 20.0:
+            warnings.warn(f"frame {i}: median depth {med:.0f} looks like millimetres, not metres; dividing "
+                          "this and every later frame by 1000", stacklevel=5)
+            self._depth_unit = 1000.0
+        med /= self._depth_unit
+        if self._depth_medians:
+            ref = float(np.median(self._depth_medians[-30:]))
+            if not 1 / DEPTH_OUTLIER <= med / ref <= DEPTH_OUTLIER:
+                self.depth_outliers.append(i)
+                warnings.warn(f"frame {i}: median depth {med:.3g} m is {med / ref:.3g} times the running median "
+                              f"{ref:.3g} m (a depth unit or scale error?); its depth is ignored", stacklevel=5)
+                return np.zeros_like(depth)
+        self._depth_medians.append(med)
+        return depth / np.float32(self._depth_unit) if self._depth_unit != 1.0 else depth
+
+    @property
+    def resumable(self) -> bool:
+        """Whether the run stands between two frames (no :meth:`track` call broke off inside a frame),
+        so that a checkpoint of it continues exactly."""
+        return not self._in_frame
 
     # ---- the per-frame loop ------------------------------------------------------------
     def track(self, rgb, depth, timestamp: float | None = None) -> np.ndarray:
         """Process one frame: rgb (H, W, 3) uint8, depth (H, W) metres (0 = missing).
         Returns the estimated pose T_wc (4, 4): after local BA in sequential mode, as tracked
-        in threaded mode (mapping refines it later; see :meth:`trajectory`)."""
+        in threaded mode (mapping refines it later; see :meth:`trajectory`). If it raises,
+        the run is no longer :attr:`resumable` (but for a KeyboardInterrupt in threaded mode)."""
+        self._in_frame = True
+        T = self._track(rgb, depth, timestamp)
+        self._in_frame = False
+        return T
+
+    def _track(self, rgb, depth, timestamp) -> np.ndarray:
         if self.stage is None:
             raise RuntimeError("SLAM.track needs intrinsics: SLAM(config, intrinsics)")
         if self.view.worker is not None:
@@ -214,7 +232,8 @@ class SLAM:
             try:
                 return self._track_threaded(self._new_frame(rgb, depth, timestamp))
             except KeyboardInterrupt:
-                self.view.stop()
+                self.view.stop()                  # the frames not mapped are dropped: the run stands
+                self._in_frame = False            # after its last mapped frame, and may be saved
                 raise
         frame = self._new_frame(rgb, depth, timestamp)
         t0 = time.perf_counter()
@@ -229,7 +248,8 @@ class SLAM:
 
     def _new_frame(self, rgb, depth, timestamp) -> _Frame:
         """The next frame on the device (checked); updates the running maximum depth."""
-        rgb_u8, depth_t = self.frame_tensors(rgb, depth)
+        rgb, depth = self._checked(rgb, depth)
+        rgb_u8, depth_t = self._tensors(rgb, self._depth_in_metres(depth))
         i = self._frames_in()
         valid = depth_t[depth_t > 0]
         if valid.numel():
@@ -338,8 +358,10 @@ class SLAM:
         return torch.stack(poses).cpu().numpy().astype(np.float64)
 
     # ---- whole sequences -----------------------------------------------------------------
-    def run(self, dataset, max_frames: int | None = None, progress=None) -> SLAMResult:
-        """Run on every frame of ``dataset`` (an RGBDDataset); returns a :class:`SLAMResult`."""
+    def run(self, dataset, max_frames: int | None = None, progress=None, phases=None) -> SLAMResult:
+        """Run on every frame of ``dataset`` (an RGBDDataset); returns a :class:`SLAMResult`.
+        ``progress(i, n, slam)`` after each frame; ``phases(name, unit)`` gives the ``progress``
+        callback of :meth:`finish` and :meth:`mesh` (or None)."""
         if self.stage is None:
             self._setup(dataset.intrinsics)
         n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
@@ -348,21 +370,23 @@ class SLAM:
             self.track(frame.rgb, frame.depth, frame.timestamp)
             if progress is not None:
                 progress(i, n, self)
-        self.finish()
+        phase = phases or (lambda name, unit: None)
+        self.finish(phase("final global BA", "round"))
         gt = dataset.gt_poses() if dataset.has_gt else None
-        return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(), {},
+        return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(progress=phase("meshing", "pass")), {},
                           list(self.failures), None if gt is None else np.asarray(gt)[:n])
 
     def global_ba(self, max_depth: float | None = None) -> None:
         """One global BA call over the keyframe database (:meth:`MappingStage.global_ba`)."""
         self.stage.global_ba(self.max_depth if max_depth is None else max_depth)
 
-    def finish(self) -> None:
+    def finish(self, progress=None) -> None:
         """After the last frame (:meth:`run` calls it; a stream's caller may): every frame
         mapped, then ``mapping.final_iters`` iterations of the youngest submap and
         ``global_ba.final_rounds`` global BA calls over the whole keyframe database, which train
         the maps further and refine the keyframe poses (their time: ``timings["final_ba"]``).
-        Once per frame count: called again without new frames, it does nothing."""
+        Once per frame count: called again without new frames, it does nothing.
+        ``progress(done, total)`` at the start and after each step (the final mapping, then each round)."""
         g = self.cfg.global_ba
         self.flush()
         n = self._frames_in()
@@ -371,9 +395,16 @@ class SLAM:
             return
         t0 = time.perf_counter()
         with torch.cuda.device(self.device) if self.device.type == "cuda" else contextlib.nullcontext():
+            steps = g.final_rounds + (self.cfg.mapping.final_iters > 0)
+            if progress is not None:
+                progress(0, steps)
             self.stage.final_mapping(self.max_depth)
-            for _ in range(g.final_rounds):
+            if steps > g.final_rounds and progress is not None:
+                progress(1, steps)
+            for r in range(g.final_rounds):
                 self.global_ba()
+                if progress is not None:
+                    progress(steps - g.final_rounds + r + 1, steps)
             if self.view.worker is not None:          # threaded: tracking goes on from the refined map
                 self.view.refresh(self.field)
                 with self.view.lock:
@@ -381,110 +412,77 @@ class SLAM:
         self._finished_at = n
         self.timings["final_ba"] = self.timings.get("final_ba", 0.0) + time.perf_counter() - t0
 
-    def mesh(self, voxel: float | None = None, submap: int | None = None):
+    def mesh(self, voxel: float | None = None, submap: int | None = None, progress=None):
         """Mesh (trimesh) of all submaps fused by IDW (or of one ``submap``), limited to space seen
-        by a keyframe and observed by a submap (an untrained field's zero level set is no surface)."""
+        by a keyframe and observed by a submap (an untrained field's zero level set is no surface).
+        ``progress(done, total)`` as :func:`plgslam.mesh.mesh_submaps` says."""
         import trimesh
         self.flush()
         if self.field is None:
             return trimesh.Trimesh()
         ids = list(range(len(self.submaps))) if submap is None else [submap]
-        return mesh_submaps(self.submaps, self.keyframes, self.cfg, ids, voxel or self.cfg.mesh.voxel)
+        return mesh_submaps(self.submaps, self.keyframes, self.cfg, ids, voxel or self.cfg.mesh.voxel, progress)
 
     # ---- checkpoints -----------------------------------------------------------------------
     def state_dict(self, fields: bool = True) -> dict:
-        """Everything needed to continue the run exactly (CPU tensors, numpy, plain Python);
+        """Everything needed to continue the run exactly, as CPU tensors, numbers, strings and
+        lists/tuples/dicts of them (what ``torch.load(weights_only=True)`` reads back): this
+        object's own state and that of its submap manager, keyframe database, tracker and mapper;
         ``fields=False``: without the submaps' fields (:meth:`save` writes them one by one).
         In threaded mode it first waits for the mapping thread to map the queued frames."""
         from .config import to_dict
         self.view.wait_idle()
-        cpu = lambda t: t.detach().cpu()  # noqa: E731
-        active = self.field
-        optim = []
-        if active is not None:
-            optim = [(k[2], opt.state_dict()) for k, (opt, _) in self.mapper.optimizers.items()
-                     if k[:2] == (id(active), id(active.features))]    # not those of planes since grown
+        ready = self.stage is not None
         return {
-            "version": 1, "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
-            "submaps": [{**(s.saved_state() if fields else {}), "centre": s.centre, "half": s.half}
-                        for s in self.submaps.submaps],
-            "active": self.submaps.active,
-            "keyframes": [(k.frame, cpu(k.rgb), cpu(k.depth_mm), k.submap) for k in self.keyframes.frames]
-            if self.keyframes is not None else [],
-            "kf_poses": cpu(self.keyframes.poses) if self.keyframes is not None else None,
-            "refs": [(k, cpu(rel)) for k, rel in self.refs], "timestamps": list(self.timestamps),
+            "config": to_dict(self.cfg), "intrinsics": self.intrinsics,
+            "submaps": self.submaps.state_dict(fields),
+            "keyframes": self.keyframes.state_dict() if ready else None,
+            "tracker": self.tracker.state_dict() if ready else None,
+            "mapper": self.mapper.state_dict(self.field) if ready and self.field is not None else None,
+            "refs": [(k, rel.detach().cpu()) for k, rel in self.refs], "timestamps": list(self.timestamps),
             "failures": list(self.failures), "max_depth": self.max_depth, "timings": dict(self.timings),
-            "events": list(self.events), "sift": self.keyframes.sift if self.keyframes is not None else {},
-            "matches": self.keyframes.matches if self.keyframes is not None else {},
-            "kf_since_gba": self.stage.kf_since_gba if self.keyframes is not None else 0,
-            "finished_at": self._finished_at,
-            "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state(),
-                    "tracker": self.tracker.gen.get_state() if self.keyframes is not None else None,
-                    "mapper": self.mapper.gen.get_state() if self.keyframes is not None else None,
-                    "mapper_rays": self.mapper.dgen.get_state() if self.keyframes is not None else None},
-            "steps": (self.tracker.step, self.mapper.step) if self.keyframes is not None else (0, 0),
-            "optim": optim,
+            "events": list(self.events),
+            "kf_since_gba": self.stage.kf_since_gba if ready else 0, "finished_at": self._finished_at,
+            "depth": {"medians": list(self._depth_medians), "unit": self._depth_unit,
+                      "outliers": list(self.depth_outliers)},
+            "rng": {"slam": self.gen.get_state(), "torch": torch.get_rng_state()},
         }
 
+    def load_state_dict(self, st: dict, field_of=None) -> None:
+        """Restore :meth:`state_dict` into this fresh SLAM (made with the config it was saved
+        with, or one of the same field sizes); ``field_of``: i -> submap i's ``{"cells", "state"}``
+        when ``st`` was saved without the fields."""
+        if st["intrinsics"] is None:
+            return
+        self._setup(st["intrinsics"])
+        self.submaps.load_state_dict(st["submaps"], field_of)
+        self.keyframes.load_state_dict(st["keyframes"])
+        self.refs = [(k, rel.to(self.device)) for k, rel in st["refs"]]
+        self.timestamps, self.failures = list(st["timestamps"]), list(st["failures"])
+        self.max_depth = st["max_depth"]
+        self.timings.update(st["timings"])       # in place: the mapping stage shares them
+        self.events[:] = st["events"]
+        self.stage.kf_since_gba, self._finished_at = st["kf_since_gba"], st["finished_at"]
+        d = st["depth"]
+        self._depth_medians, self._depth_unit, self.depth_outliers = list(d["medians"]), d["unit"], list(d["outliers"])
+        self.gen.set_state(st["rng"]["slam"])
+        torch.set_rng_state(st["rng"]["torch"])
+        self.tracker.load_state_dict(st["tracker"])
+        if st["mapper"] is not None:
+            self.mapper.load_state_dict(st["mapper"], self.field)
+
     def save(self, path) -> None:
-        """Write a checkpoint atomically (a crash while saving keeps the previous one): a zip of the
-        run's state and of each submap's field, written one after the other (a spilled one copied
-        from its file), so that saving holds no more in memory than the run itself."""
-        path = pathlib.Path(path)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
-            with z.open(_STATE, "w", force_zip64=True) as f:
-                torch.save(self.state_dict(fields=False), f)
-            for i, s in enumerate(self.submaps.submaps):
-                if s.in_memory:
-                    with z.open(_submap_member(i), "w", force_zip64=True) as f:
-                        torch.save(s.saved_state(), f)
-                else:
-                    z.write(s.path, _submap_member(i))
-        tmp.replace(path)
+        """Write a checkpoint (:mod:`plgslam.checkpoint`): atomically (a crash or a full disk while
+        saving keeps the previous one), a spilled submap copied from its file, so that saving holds
+        no more in memory than the run itself."""
+        from . import checkpoint
+        checkpoint.save(self, path)
 
     @classmethod
-    def load(cls, path, overrides=None) -> "SLAM":
-        """A SLAM restored from :meth:`save`; ``overrides`` may change e.g. the device."""
-        from .config import SLAMConfig, merge
-        path = pathlib.Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint {path} does not exist")
-        try:
-            st, field_of = _read_checkpoint(path)
-        except Exception as e:  # noqa: BLE001 - a truncated or foreign file
-            raise ValueError(f"checkpoint {path} cannot be read: {e}") from None
-        cfg = load_config(None, overrides, base=merge(SLAMConfig(), st["config"]))
-        slam = cls(cfg)
-        if st["intrinsics"] is None:
-            return slam
-        slam._setup(st["intrinsics"])
-        slam.submaps.active = st["active"]
-        for i, sm in enumerate(st["submaps"]):
-            saved = field_of(i)
-            f = TriplaneField.from_state(saved["cells"], saved["state"], cfg.field, cfg.backend)
-            slam.submaps.submaps.append(Submap(f, sm["centre"], sm["half"]))
-            if i != st["active"]:
-                slam.submaps.put_away(i)          # one at a time to host memory, or with submaps.spill to its file
-        slam.submaps.field.to(slam.device)
-        kfs = slam.keyframes
-        from .keyframes import Keyframe
-        kfs.frames = [Keyframe(fr, rgb.to(slam.device), d.to(slam.device), sub) for fr, rgb, d, sub in st["keyframes"]]
-        kfs.poses = st["kf_poses"].to(slam.device)
-        slam.refs = [(k, rel.to(slam.device)) for k, rel in st["refs"]]
-        slam.timestamps, slam.failures = st["timestamps"], st["failures"]
-        slam.max_depth = st["max_depth"]
-        slam.timings.update(st["timings"])       # in place: the mapping stage shares them
-        slam.events[:] = st["events"]
-        kfs.sift, kfs.matches, slam.stage.kf_since_gba = st["sift"], st["matches"], st["kf_since_gba"]
-        slam._finished_at = st.get("finished_at")
-        slam.gen.set_state(st["rng"]["slam"])
-        torch.set_rng_state(st["rng"]["torch"])
-        slam.tracker.gen.set_state(st["rng"]["tracker"])
-        slam.mapper.gen.set_state(st["rng"]["mapper"])
-        if st["rng"].get("mapper_rays") is not None:
-            _restore_device_generator(slam.mapper.dgen, st["rng"]["mapper_rays"])
-        slam.tracker.step, slam.mapper.step = st["steps"]
-        for scale, sd in st["optim"]:
-            slam.mapper.optimizer_for(slam.field, scale).load_state_dict(sd)
-        return slam
+    def load(cls, path, overrides=None, config_file=None, spill_dir=None) -> "SLAM":
+        """A SLAM restored from :meth:`save`; ``config_file`` (YAML or preset) and ``overrides``
+        change settings on top of the saved config, e.g. the device (not the field sizes);
+        ``spill_dir``: the folder for the spill files of its frozen submaps. Loading runs no code
+        from the file (:mod:`plgslam.checkpoint`); CheckpointError for a foreign or old file."""
+        from . import checkpoint
+        return checkpoint.load(cls, path, overrides, config_file, spill_dir)

@@ -15,7 +15,7 @@ gradient and Adam step) is captured once as a CUDA graph and replayed for each f
 (:class:`TrackingGraph`): one launch instead of ~450 torch ops per iteration. The first replay
 is checked against eager execution; a failed capture or a mismatch turns graphs off with a
 warning. Off by default: its tests pass on an H100, but its accuracy on teddy is not yet settled
-(benchmarks/README.md).
+(docs/benchmarks.md).
 """
 from __future__ import annotations
 
@@ -87,6 +87,14 @@ class Tracker:
         self.reference = None                    #: (Pyramid, T_wc (4, 4)): what the odometry aligns to
         self.odometry_result: OdometryResult | None = None   #: the last frame's alignment (None: not run)
         self.fallbacks: list[tuple[int, str]] = []   #: (frame count, why) of each odometry fallback
+
+    def state_dict(self) -> dict:
+        """What continues its random stream exactly: the pixel generator and the step counter."""
+        return {"gen": self.gen.get_state(), "step": self.step}
+
+    def load_state_dict(self, st: dict) -> None:
+        self.gen.set_state(st["gen"])
+        self.step = st["step"]
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:

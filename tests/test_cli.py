@@ -1,5 +1,7 @@
 """The runner and the ``plgslam`` command: run (demo and a dataset object), eval, errors."""
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -20,7 +22,9 @@ FAST = ["device=cpu", "backend=torch", "tracking.pixels=200", "tracking.iters=5"
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "demo"
-    rc = main(["run", "demo", "--out", str(out), "--demo-frames", "6", "--quiet", "--set", *FAST])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("plgslam.scoring.MESH_POINTS", 20000)      # the default 1M is for real scores
+        rc = main(["run", "demo", "--out", str(out), "--demo-frames", "6", "--quiet", "--set", *FAST])
     return rc, out
 
 
@@ -52,18 +56,26 @@ def test_run_log_mentions_the_run(demo_run):
     assert "6 frames" in log and "metrics" in log and "backend torch" in log
 
 
-def test_eval_prints_metrics(demo_run, capsys):
+def test_run_scores_rpe_depth_l1_and_writes_the_alignment(demo_run):
     _, out = demo_run
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["rpe"]["pairs"] == 5 and 0 <= m["rpe"]["trans_rmse_cm"] < 10
+    # measured 25.9 cm over the 2 keyframes of this tiny, young map (2.4 cm on `make demo`'s)
+    assert m["depth_l1"]["keyframes"] == 2 and 0 < m["depth_l1"]["mean_cm"] < 60
+    A = np.loadtxt(out / "alignment.txt")
+    assert A.shape == (4, 4) and np.allclose(A[:3, :3] @ A[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+def test_eval_recomputes_the_metrics(demo_run, capsys):
+    _, out = demo_run
+    before = json.loads((out / "metrics.json").read_text())
     capsys.readouterr()
-    assert main(["eval", str(out)]) == 0
+    assert main(["eval", str(out), "--points", "20000", "--quiet"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed == json.loads((out / "metrics.json").read_text())
-    assert "ate" in printed
-
-
-def test_eval_missing_run_folder(tmp_path, capsys):
-    assert main(["eval", str(tmp_path / "nothing")]) == 2
-    assert "metrics.json not found" in capsys.readouterr().err
+    assert printed["ate"] == pytest.approx(before["ate"], abs=1e-5)           # the TUM file's 7 digits
+    assert printed["depth_l1"]["mean_cm"] == pytest.approx(before["depth_l1"]["mean_cm"], rel=1e-4)
+    assert printed["keyframes"] == before["keyframes"]                        # the run's other entries stay
 
 
 @pytest.mark.parametrize("setting, message", [
@@ -86,8 +98,9 @@ def test_missing_dataset_folder_returns_2(tmp_path, capsys):
 
 def test_parser_usage():
     p = build_parser()
-    args = p.parse_args(["run", "demo", "--out", "x", "--frames", "3", "--set", "a=1", "b=2"])
-    assert args.set == ["a=1", "b=2"] and args.frames == 3 and args.demo_frames == 100
+    args = p.parse_args(["run", "demo", "--out", "x", "--frames", "3", "--set", "a=1", "b=2", "--set", "c=3"])
+    assert args.set == ["a=1", "b=2", "c=3"] and args.frames == 3     # --set repeatable
+    assert args.demo_frames is None                 # 100 for a new run, the run's own for --resume
     with pytest.raises(SystemExit) as e:
         p.parse_args(["run", "demo"])               # --out is required
     assert e.value.code == 2
@@ -125,3 +138,90 @@ def test_sensor_data_gets_the_real_depth_preset_unless_a_config_is_given(tmp_pat
         run_to_folder(folder, tmp_path / "r", overrides=FAST, quiet=True)
     first = (tmp_path / "r" / "log.txt").read_text().splitlines()[0]
     assert "tum data from a depth sensor: preset real_depth" in first
+
+
+@pytest.mark.parametrize("args, message", [
+    ("--resize 0", "argument --resize: must be > 0 and finite, got 0"),
+    ("--resize inf", "argument --resize: must be > 0 and finite, got inf"),
+    ("--resize -1", "argument --resize: must be > 0"), ("--stride 0", "argument --stride: must be > 0, got 0"),
+    ("--frames 0", "argument --frames: must be > 0"), ("--frames 2.5", "argument --frames: expected an integer"),
+    ("--demo-frames -3", "argument --demo-frames: must be > 0"),
+    ("--checkpoint-every -1", "argument --checkpoint-every: must be >= 0"),
+    ("--resume --overwrite", "argument --overwrite: not allowed with argument --resume"),
+])
+def test_bad_arguments_are_refused_when_parsed(capsys, args, message):
+    with pytest.raises(SystemExit) as e:
+        main(["run", "demo", "--out", "x", *args.split()])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1
+    assert err.startswith(f"plgslam run: error: {message}") and "--help" in err
+
+
+def test_version_and_python_m(capsys):
+    from plgslam import __version__
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"plgslam {__version__}"
+    done = subprocess.run([sys.executable, "-m", "plgslam", "--version"], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == f"plgslam {__version__}"
+
+
+def test_bench_is_not_a_command(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["bench"])
+    assert e.value.code == 2 and "invalid choice: 'bench'" in capsys.readouterr().err
+
+
+def test_errors_are_one_line_and_debug_shows_the_traceback(tmp_path, capsys):
+    (tmp_path / "foreign.pt").write_bytes(b"not a checkpoint")
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.json").write_text(json.dumps({"data": "demo", "dataset_options": {}, "max_frames": None}))
+    (out / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    argv = ["run", "demo", "--out", str(out), "--resume", "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err == f"plgslam run: error: {out / 'checkpoint.pt'} is not a plgslam checkpoint (not a zip archive)\n"
+    from plgslam.checkpoint import CheckpointError
+    with pytest.raises(CheckpointError):
+        main(argv + ["--debug"])
+
+
+def test_verbose_shows_the_progress_lines(tmp_path, capsys):
+    from plgslam.runner import _loggers
+    for verbose, shown in ((False, False), (True, True)):
+        _, progress = _loggers(tmp_path, quiet=False, verbose=verbose)
+        progress.info("frame 3/9")
+        assert ("frame 3/9" in capsys.readouterr().err) == shown
+    assert (tmp_path / "log.txt").read_text().count("frame 3/9") == 2      # always in the log
+
+
+def test_ctrl_c_returns_130_with_the_resume_command(monkeypatch, capsys):
+    import plgslam.runner
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(plgslam.runner, "run_to_folder", interrupted)
+    assert main(["run", "data/seq", "--out", "runs/x", "--quiet"]) == 130
+    assert capsys.readouterr().err == ("plgslam run: interrupted; continue with: "
+                                       "plgslam run data/seq --out runs/x --resume\n")
+
+
+def test_a_log_file_that_cannot_be_written_is_said_once(tmp_path, capsys):
+    import errno
+    from plgslam.runner import _loggers
+
+    class FullDisk:
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def flush(self):
+            pass
+    log, progress = _loggers(tmp_path, quiet=True)
+    log.handlers[0].stream.close()
+    log.handlers[0].stream = FullDisk()
+    for _ in range(3):
+        log.info("a message")
+        progress.info("frame 1/2")
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "log.txt (No space left on device); its messages are dropped" in err

@@ -12,8 +12,6 @@ from plgslam.mesh import visible
 from plgslam.slam import SLAM
 from plgslam.submaps import StreamedBlend
 
-from benchmarks.mesh_memory import mesh_at_once
-
 from _common import DEVICES, FAST_SLAM
 
 W, H = 40, 30
@@ -22,6 +20,18 @@ FAST = FAST_SLAM                          #: the small, fast configuration of _c
 
 def _cfg(*extra):
     return load_config(None, FAST + list(extra))
+
+
+def mesh_at_once(slam):
+    """Reference for SLAM.mesh: every submap fused at once (not one at a time)."""
+    from plgslam.mesh import extract_mesh
+    with torch.no_grad():
+        f = slam.submaps.fused()
+        lo = torch.stack([m.lo for m in f.fields]).min(0).values
+        hi = torch.stack([m.hi for m in f.fields]).max(0).values
+        tr = slam.cfg.field.truncation
+        return extract_mesh(f.sdf, lambda p: f(p)[1], lo, hi, slam.cfg.mesh.voxel,
+                            lambda p: visible(f, p, slam.keyframes, tr, slam.cfg.mesh.surface_share, slam.device))
 
 
 @pytest.fixture(scope="module")
@@ -400,7 +410,7 @@ def test_spilling_frozen_submaps_changes_where_they_live_not_the_run(scene, tmp_
     assert np.array_equal(ra.poses, rb.poses) and a.events == b.events
     assert torch.equal(a.keyframes.poses, b.keyframes.poses)
     assert np.array_equal(ra.mesh.vertices, rb.mesh.vertices)
-    sa, sb = a.state_dict()["submaps"], b.state_dict()["submaps"]
+    sa, sb = a.submaps.state_dict()["submaps"], b.submaps.state_dict()["submaps"]
     assert [s["cells"] for s in sa] == [s["cells"] for s in sb]
     assert all(torch.equal(x["state"][k], y["state"][k]) for x, y in zip(sa, sb) for k in x["state"])
     b.save(tmp_path / "ckpt.pt")              # the spilled submaps are copied in from their files, not read back

@@ -112,20 +112,7 @@ def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monk
     row = L.run_setting("full", args)
     assert calls == {"evaluate": 1, "tracked": 0} and row["frames"] == 6 and row["resumed_at"] == [6]
     assert not (tmp_path / "full" / "checkpoint.pt").exists()
-    assert len(SLAM.load(tmp_path / "full" / "final.pt").refs) == 6      # kept for benchmarks.submap_drift
-
-
-def test_budget_sweep_summary_over_seeds():
-    from benchmarks.budget_sweep import BUDGETS, summary, table as sweep_table
-    run = lambda rmse, med, mx: {"ate": {"rmse_cm": rmse, "median_cm": med, "max_cm": mx},
-                                 "wall_s_per_frame": 2.0, "tracking_failures": 1}
-    s = summary({"default": {1: run(6.0, 3.0, 18.0), 0: run(4.0, 3.5, 12.0), 2: {"error": "exit code 1"}}})
-    d = s["default"]
-    assert list(d["rmse_cm"]) == [0, 1] and d["mean_rmse_cm"] == 5.0 and abs(d["sd_rmse_cm"] - 2 ** 0.5) < 1e-12
-    assert (d["median_cm"], d["max_cm"], d["tracking_failures"]) == (3.5, 18.0, 2)
-    assert d["errors"] == {2: "exit code 1"} and d["overrides"] == BUDGETS["default"]
-    assert "| default | 4.00 / 6.00 | 5.00 (1.41) | 3.50 | 18.00 | 2.00 |" in sweep_table(s)
-    assert summary({"map2": {0: {"error": "boom"}}})["map2"]["mean_rmse_cm"] is None
+    assert len(SLAM.load(tmp_path / "full" / "final.pt").refs) == 6
 
 
 def test_long_sequence_segments_carry_the_spill_counts_so_far(tmp_path, monkeypatch):
@@ -176,63 +163,6 @@ def test_long_sequence_resume_keeps_a_row_finished_after_its_parent_stopped(tmp_
     results = record["results"]
     assert started == ["full"] and (record["seed"], record["slam_seed"]) == (0, 3)     # the scene's, the SLAM's
     assert results["no_submaps"]["ate"]["rmse_cm"] == 0.8 and results["full"]["ate"]["rmse_cm"] == 1.2
-
-
-def test_submap_drift_separates_drift_between_submaps_from_error_within_one():
-    import numpy as np
-
-    from benchmarks.submap_drift import analyse, stretches
-    events = [(0, "allocated", 0), (5, "allocated", 1), (9, "tracking failed: x", 1), (12, "reactivated", 0)]
-    assert stretches(events, 15) == [(0, 5, 0), (5, 12, 1), (12, 15, 0)]
-    gt = np.tile(np.eye(4), (15, 1, 1))
-    gt[:, 0, 3] = np.arange(15) * 0.1
-    gt[:, 1, 3] = np.sin(np.arange(15))
-    est = gt.copy()
-    est[5:12, 2, 3] += 0.05                       # submap 1's stretch shifted 5 cm as a whole
-    r = analyse(est, gt, events)
-    s = r["stretches"]
-    assert s[1]["rmse_own_alignment_cm"] < 1e-6 < 1.0 < s[1]["rmse_whole_alignment_cm"]
-    assert {m["frame"] for m in r["worst_motions"][:2]} == {5, 12}     # the jumps into and out of it
-    assert next(m for m in r["worst_motions"] if m["frame"] == 12)["frames_after_event"] == 0
-
-
-def test_submap_drift_names_each_state_even_where_two_files_share_a_name():
-    from benchmarks.submap_drift import run_names
-    assert run_names(["runs/a/final.pt", "runs/b/final.pt", "x/one.pt"]) == ["a/final", "b/final", "one"]
-
-
-def test_tracked_scores_the_drift_from_frame0_without_an_alignment():
-    import numpy as np
-    from scipy.spatial.transform import Rotation
-
-    from benchmarks.tracked import scores
-    rng = np.random.default_rng(0)
-    gt = np.tile(np.eye(4), (200, 1, 1))
-    gt[:, :3, 3] = np.cumsum(rng.normal(0, 0.02, (200, 3)), 0)
-    P = gt.copy()
-    P[100:, 0, 3] += 0.05                                       # a 5 cm jump from frame 100 on
-    world = np.eye(4)                                           # another world frame: drift ignores it
-    world[:3, :3], world[:3, 3] = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix(), (1.0, -2.0, 0.5)
-    s = scores(world @ P, gt)
-    assert s["frames"] == 200 and set(s["ate_rmse_cm_first"]) == {150, 200}
-    drift = s["drift_from_frame0_cm_every_25"]
-    assert list(drift) == list(range(0, 200, 25))
-    assert max(drift[i] for i in (0, 25, 50, 75)) < 1e-6 and min(drift[i] for i in (100, 125, 175)) > 4.99
-    assert 0 < s["ate_rmse_cm_first"][200] < 5
-
-
-def test_submap_drift_gives_each_stretch_its_local_drift():
-    import numpy as np
-
-    from benchmarks.submap_drift import analyse
-    gt = np.tile(np.eye(4), (120, 1, 1))
-    gt[:, 0, 3] = np.linspace(0, 3, 120)
-    P = gt.copy()
-    P[60:, 1, 3] += 0.04 * np.arange(60) / 59                   # drifts by up to 4 cm after the switch
-    out = analyse(P, gt, [[0, "allocated", 0], [60, "allocated", 1]], step=10)["stretches"]
-    assert [s["frames"] for s in out] == [[0, 60], [60, 120]] and [s["submap"] for s in out] == [0, 1]
-    assert out[0]["motion_error_over_10_cm"] < 0.2 < out[1]["motion_error_over_10_cm"]
-    assert out[1]["rmse_whole_alignment_cm"] > out[0]["rmse_whole_alignment_cm"] > 0
 
 
 def test_seed_ranking_pairs_the_systems_by_machine_and_seeds_and_counts_the_wins(tmp_path):

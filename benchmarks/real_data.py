@@ -4,7 +4,8 @@ Each sequence is read once through plgslam's loader (same association, resize an
 tracked by every system, one after the other in this process (each Open3D peer in a child
 process under ``--peer-timeout``: its frame-to-model pipeline has been seen to hang):
 
-    plgslam        plgslam.SLAM with the given config (defaults unless --config/--set), per seed
+    plgslam        plgslam.SLAM as ``plgslam run`` configures it (the sensor preset unless --config), per seed
+    plgslam_odometry  plgslam's tracking front end alone (dense odometry against its keyframes, no map)
     o3d_f2f        Open3D RGB-D odometry (hybrid photometric + geometric term), frame to frame
     o3d_f2kf       the same against the last keyframe; a new keyframe after 0.1 m or 10 degrees
     o3d_f2m        Open3D's dense SLAM (t.pipelines.slam): frame to model, TSDF voxel blocks, raycast
@@ -33,7 +34,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SEQUENCES = {"teddy": [ROOT.parent / "shared/data/tum_fr3_teddy", ROOT / "shared/data/tum_fr3_teddy"],
              "fr1_rpy": [ROOT / "data/tum_fr1_rpy"]}
-PEERS = ("o3d_f2f", "o3d_f2kf", "o3d_f2m")
+PEERS = ("plgslam_odometry", "o3d_f2f", "o3d_f2kf", "o3d_f2m")
 KEYFRAME_MOVE = (0.1, np.deg2rad(10.0))     #: o3d_f2kf: metres / radians from the keyframe that start a new one
 
 
@@ -45,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", default="640x480", help="WxH the frames are resized to")
     p.add_argument("--frames", type=int, help="at most this many frames per sequence")
     p.add_argument("--seeds", nargs="*", type=int, default=[0], help="plgslam seeds (none: the peers alone)")
-    p.add_argument("--config", help="plgslam config file or preset (default: the defaults)")
+    p.add_argument("--config", help="plgslam config file or preset (default: the data's sensor preset)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="plgslam config overrides")
     p.add_argument("--peers", nargs="*", default=list(PEERS), choices=PEERS)
     p.add_argument("--peer-timeout", type=float, default=900.0, help="seconds each Open3D peer may take")
@@ -78,14 +79,15 @@ def ate_row(poses: np.ndarray, gt: np.ndarray, seconds: float) -> dict:
             "frames": int(len(poses)), "fps": len(poses) / seconds if seconds > 0 else None, "seconds": seconds}
 
 
-def run_plgslam(frames: dict, intrinsics, args, seed: int) -> dict:
-    """One plgslam run over the preloaded ``frames`` (see :func:`load_frames`): the frame loop
+def run_plgslam(frames: dict, dataset, args, seed: int) -> dict:
+    """One plgslam run over the preloaded ``frames`` (see :func:`load_frames`) of ``dataset``,
+    configured as ``plgslam run`` would (its sensor preset unless --config): the frame loop
     timed (every frame tracked and mapped), then its final global BA rounds (not timed, as in the
     paper's per-frame figure); no mesh."""
     from plgslam import SLAM
-    from plgslam.config import load_config
-    cfg = load_config(args.config, [f"device={args.device}", f"seed={seed}", *args.set])
-    slam = SLAM(cfg, intrinsics=intrinsics)
+    from plgslam.runner import choose_config
+    cfg, _ = choose_config(dataset, args.config, [f"device={args.device}", f"seed={seed}", *args.set])
+    slam = SLAM(cfg, intrinsics=dataset.intrinsics)
     n = len(frames["rgb"])
     t0 = time.perf_counter()
     for i in range(n):
@@ -158,10 +160,32 @@ def model_peer(o3d, rgb, depth, K, device: str) -> np.ndarray:
     return np.stack(poses)
 
 
+def odometry_front_end(rgb, depth, K, config, sets) -> np.ndarray:
+    """(N, 4, 4) T_wc by plgslam's odometry alone (Tracker.track_odometry), constant-velocity
+    predictions, configured as plgslam is in this benchmark."""
+    import torch
+    from plgslam.config import load_config
+    from plgslam.tracker import Tracker, predict_pose
+    cfg = load_config(config, sets)
+    Kt = torch.tensor(K, dtype=torch.float32)
+    tracker = Tracker(cfg.tracking, cfg.loss, cfg.render, cfg.field.truncation, Kt)
+    poses = []
+    for i in range(len(rgb)):
+        T_pred = predict_pose(poses[-2:], cfg.tracking.const_velocity) if poses else torch.eye(4)
+        poses.append(tracker.track_odometry(torch.from_numpy(rgb[i]).float() / 255, torch.from_numpy(depth[i]),
+                                            T_pred).pose)
+    return torch.stack(poses).double().numpy()
+
+
 def peer_main(args) -> int:
-    import open3d as o3d
     rgb, depth, K = _o3d_frames(args.frames_file)
     t0 = time.perf_counter()
+    if args.peer == "plgslam_odometry":
+        z = np.load(args.frames_file)
+        poses = odometry_front_end(rgb, depth, K, str(z["config"]) or None, list(z["sets"]))
+        np.savez(args.frames_file + f".{args.peer}.npz", poses=poses, seconds=time.perf_counter() - t0)
+        return 0
+    import open3d as o3d
     if args.peer == "o3d_f2m":
         poses = model_peer(o3d, rgb, depth, K, args.device)
     else:
@@ -197,7 +221,7 @@ def load_frames(dataset, frames: int | None) -> dict:
 def summary(rows: list[dict]) -> dict:
     """Mean and sample standard deviation over seeds of each measure."""
     out = {}
-    for key in ("ate_rmse_cm", "ate_mean_cm", "ate_max_cm", "fps"):
+    for key in ("ate_rmse_cm", "ate_mean_cm", "ate_max_cm", "fps", "track_s_per_frame"):
         v = np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
         if len(v):
             out[key] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": len(v)}
@@ -205,21 +229,22 @@ def summary(rows: list[dict]) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = ["| sequence | system | ATE RMSE [cm] | mean [cm] | max [cm] | FPS |", "|---|---|---|---|---|---|"]
+    lines = ["| sequence | system | ATE RMSE [cm] | mean [cm] | max [cm] | FPS | tracking [s/frame] |",
+             "|---|---|---|---|---|---|---|"]
     for seq, res in results.items():
         s = res["plgslam"]["summary"]
         cell = lambda k, d=2: (f"{s[k]['mean']:.{d}f} ± {s[k]['std']:.{d}f}" if k in s else "-")
         lines.append(f"| {seq} | plgslam ({s.get('ate_rmse_cm', {}).get('n', 0)} seeds) | {cell('ate_rmse_cm')} | "
-                     f"{cell('ate_mean_cm')} | {cell('ate_max_cm')} | {cell('fps', 1)} |")
+                     f"{cell('ate_mean_cm')} | {cell('ate_max_cm')} | {cell('fps', 1)} | {cell('track_s_per_frame', 3)} |")
         for peer in PEERS:
             r = res.get(peer)
             if r is None:
                 continue
             if "not_run" in r:
-                lines.append(f"| {seq} | {peer} | not run: {r['not_run']} | | | |")
+                lines.append(f"| {seq} | {peer} | not run: {r['not_run']} | | | | |")
             else:
                 lines.append(f"| {seq} | {peer} | {r['ate_rmse_cm']:.2f} | {r['ate_mean_cm']:.2f} | "
-                             f"{r['ate_max_cm']:.2f} | {r['fps']:.1f} |")
+                             f"{r['ate_max_cm']:.2f} | {r['fps']:.1f} | {1 / r['fps']:.3f} |")
     return "\n".join(lines)
 
 
@@ -228,14 +253,15 @@ def main(argv=None) -> int:
     if args.peer:
         return peer_main(args)
     from benchmarks.slam_runs import write_json
-    from plgslam.datasets import open_dataset
+    from plgslam.config import sensor_preset
+    from plgslam.datasets import format_of, open_dataset
     given = dict(item.split("=", 1) for item in args.data)
     size, results = size_of(args.size), {}
     try:
         import open3d  # noqa: F401
         peers = args.peers
     except ImportError:
-        peers = []
+        peers = [p for p in args.peers if not p.startswith("o3d_")]
     for name in args.sequences:
         folder = folder_of(name, given)
         if folder is None:
@@ -243,11 +269,13 @@ def main(argv=None) -> int:
             continue
         dataset = open_dataset(folder, resize=size)
         frames = load_frames(dataset, args.frames)
-        rows = [run_plgslam(frames, dataset.intrinsics, args, s) for s in args.seeds]
+        rows = [run_plgslam(frames, dataset, args, s) for s in args.seeds]
         results[name] = {"folder": str(folder), "plgslam": {"rows": rows, "summary": summary(rows)}}
         with tempfile.TemporaryDirectory() as tmp:
             frames_file = str(pathlib.Path(tmp) / "frames.npz")
-            np.savez(frames_file, rgb=frames["rgb"], depth=frames["depth"], K=frames["K"])
+            cfg_name = args.config or sensor_preset(format_of(dataset)) or ""
+            np.savez(frames_file, rgb=frames["rgb"], depth=frames["depth"], K=frames["K"], config=cfg_name,
+                     sets=np.array(["device=cpu", *args.set], dtype=str))
             for peer in args.peers:
                 results[name][peer] = run_peer(peer, frames_file, frames["gt"], args) if peer in peers else \
                     {"not_run": "open3d is not installed"}

@@ -67,6 +67,19 @@ class TrackingConfig:
     max_step_rot: float = 0.3             #: likewise for rotation (rad)
     const_velocity: bool = True           #: predict each pose by the last motion (else the last pose)
     cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
+    odometry: bool = True                 #: dense RGB-D odometry (ICP + photometric) before the rendering refinement
+    odometry_reference: str = "keyframe"  #: what the odometry aligns to: "keyframe" (its last reference frame) or
+                                          #: "model" (depth and colour rendered from the map at the prediction)
+    odometry_model_level: int = 1         #: "model": the pyramid level rendered (0: full size; each level halves it)
+    odometry_iters: tuple = (10, 6, 4)    #: Gauss-Newton steps per pyramid level, coarsest first
+    odometry_weight_photo: float = 1.0    #: weight of the photometric term (point-to-plane has weight 1)
+    odometry_huber: float = 0.02          #: Huber threshold of the point-to-plane residual (m)
+    odometry_max_dist: float = 0.07       #: odometry association distance (m)
+    odometry_min_eig_ratio: float = 1e-4  #: smaller lambda_min / lambda_max of the normal equations: degenerate view
+    odometry_min_inliers: float = 0.3     #: a smaller share of the frame's points associated: odometry failure
+    odometry_keyframe_trans: float = 0.05 #: a new odometry reference frame when the camera moved this far from it (m)
+    odometry_keyframe_rot: float = 0.1    #: likewise for rotation (rad)
+    refine_iters: int = 10                #: rendering-loss iterations after a successful odometry (0: none)
 
     def __post_init__(self):
         if self.iters < 1 or self.max_iters < 0:
@@ -74,6 +87,14 @@ class TrackingConfig:
                               f"got {self.iters} and {self.max_iters}")
         if not 0 < self.lr_final <= 1:
             raise ConfigError(f"tracking.lr_final must be in (0, 1], got {self.lr_final}")
+        if self.odometry_reference not in ("keyframe", "model"):
+            raise ConfigError(f"tracking.odometry_reference must be 'keyframe' or 'model', got {self.odometry_reference!r}")
+        if not 0 <= self.odometry_model_level < len(self.odometry_iters):
+            raise ConfigError(f"tracking.odometry_model_level must be in [0, {len(self.odometry_iters)}), "
+                              f"got {self.odometry_model_level}")
+        if self.refine_iters < 0 or not self.odometry_iters or any(int(n) < 0 for n in self.odometry_iters):
+            raise ConfigError(f"tracking.refine_iters and tracking.odometry_iters must be >= 0, "
+                              f"got {self.refine_iters} and {list(self.odometry_iters)}")
 
 
 @dataclass(frozen=True)
@@ -325,6 +346,16 @@ PRESETS = pathlib.Path(__file__).parent / "configs"
 
 def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESETS.glob("*.yaml"))
+
+
+#: dataset formats (keys of ``plgslam.datasets.LOADERS``) recorded by real depth sensors, and the
+#: preset a run on them gets when no config is given
+SENSOR_PRESETS = {"tum": "real_depth", "scannet": "real_depth", "7scenes": "real_depth", "azure": "real_depth"}
+
+
+def sensor_preset(fmt: str | None) -> str | None:
+    """The preset for data of format ``fmt`` (None: the defaults)."""
+    return SENSOR_PRESETS.get(fmt)
 
 
 def config_path(path) -> pathlib.Path:

@@ -26,8 +26,8 @@ from . import checkpoint as ckpt
 from . import eval as ev
 from . import run_folder
 from . import scoring
-from .config import SLAMConfig, load_config, to_dict
-from .datasets import open_dataset
+from .config import SLAMConfig, load_config, sensor_preset, to_dict
+from .datasets import format_of, open_dataset
 from .progress import Phases
 from .slam import SLAM
 
@@ -163,6 +163,20 @@ def _write_config(cfg: SLAMConfig, path: pathlib.Path) -> None:
     ckpt.atomic_write(path, lambda f: f.write(yaml.safe_dump(to_dict(cfg), sort_keys=False).encode()))
 
 
+def choose_config(dataset, config=None, overrides=None) -> tuple[SLAMConfig, str | None]:
+    """The run's config: ``config`` (a SLAMConfig, YAML path or preset name) with ``overrides``;
+    without one, the sensor preset of ``dataset``'s format (TUM, ScanNet, 7-Scenes, Azure: see
+    :data:`plgslam.config.SENSOR_PRESETS`) or the defaults. Also the line that says which preset
+    was chosen from the data (None when none was)."""
+    note = None
+    if config is None and sensor_preset(format_of(dataset)) is not None:
+        config = sensor_preset(format_of(dataset))
+        note = f"plgslam: {format_of(dataset)} data from a depth sensor: preset {config} (--config chooses another)"
+    if isinstance(config, SLAMConfig):
+        return (load_config(None, overrides, base=config) if overrides else config), note
+    return load_config(config, overrides), note
+
+
 def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=None, quiet: bool = False,
                   max_frames: int | None = None, dataset_options: dict | None = None,
                   checkpoint_every: int = 25, resume: bool = False, overwrite: bool = False,
@@ -181,14 +195,14 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
     if resume:
         run_folder.check_resumable(out)    # again under the lock; not making a folder to refuse it
     else:                                  # bad settings and data stop before the folder is touched
-        cfg = config if isinstance(config, SLAMConfig) else load_config(config, overrides)
-        if isinstance(config, SLAMConfig) and overrides:
-            cfg = load_config(None, overrides, base=config)
         dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
+        cfg, note = choose_config(dataset, config, overrides)
     lock = run_folder.lock(out)
     try:
         removed = run_folder.prepare(out, resume, overwrite)
         log, file_log = _loggers(out, quiet, verbose)
+        if not resume and note:
+            log.info(note)
         if removed:
             log.info(f"removed the files of the earlier run in {out}: {', '.join(removed)}")
         if resume:

@@ -134,6 +134,7 @@ class SLAM:
         if len(self.submaps) == 0:
             frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
             self.stage.start(frame.index, frame.depth, frame.pose)
+            self.tracker.observe(frame.rgb, frame.depth, frame.pose)
         else:
             self._track_pose(frame, self.field, self.trajectory_tensors(last=2))
         self.timings["track"] += time.perf_counter() - t0

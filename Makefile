@@ -1,5 +1,5 @@
 # Two commands on a fresh machine: `make demo` (a short run on the built-in synthetic scene, a few
-# minutes on a laptop CPU) and `make test` (the test suite). Both create .venv and install plgslam
+# minutes on a laptop CPU) and `make test` (the test suite but the slow end-to-end runs; `make test-all` runs them too). Both create .venv and install plgslam
 # into it first. `make demo-full` runs the 100-frame demo at the default settings.
 PYTHON ?= python3
 VENV   ?= .venv
@@ -10,7 +10,7 @@ OUT    ?= runs/demo
 # torch's worker threads wait without spinning: several times faster where other jobs share the cores
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: demo demo-full test bench clean
+.PHONY: demo demo-full test test-all bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,9 @@ demo-full: $(STAMP)
 	$(BIN)/plgslam run demo --out runs/demo-full --overwrite
 
 test: $(TESTED)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-all: $(TESTED)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

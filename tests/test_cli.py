@@ -108,6 +108,7 @@ def test_parser_usage():
         p.parse_args([])                            # a command is required
 
 
+@pytest.mark.slow
 def test_run_to_folder_on_a_dataset_object(tmp_path):
     ds = SyntheticScene(width=40, height=30, n_frames=5)
     m = run_to_folder(ds, tmp_path / "r", overrides=FAST, quiet=True, max_frames=4)

@@ -70,18 +70,19 @@ def test_blind_dataset_hides_ground_truth():
     assert not hasattr(blind, "_poses")
 
 
+@pytest.mark.slow
 def test_sift_matches_and_trajectory_use_no_ground_truth(one_thread):
     scene = SyntheticScene(width=80, height=60, n_frames=FRAMES)
     slam_gt, res_gt = _run(scene)
     slam_blind, res_blind = _run(BlindDataset(scene))
     assert res_gt.gt_poses is not None and res_blind.gt_poses is None
     # not vacuous: matches were found, and local and global BA ran with them
-    found = [k for k, m in slam_gt.matches.items() if m is not None]
-    assert len(slam_gt.keyframes) == 5 and len(found) >= 3, slam_gt.matches
+    found = [k for k, m in slam_gt.keyframes.matches.items() if m is not None]
+    assert len(slam_gt.keyframes) == 5 and len(found) >= 3, slam_gt.keyframes.matches
     assert slam_gt.timings["global_ba"] > 0
-    assert slam_gt.matches.keys() == slam_blind.matches.keys()
-    for key, m in slam_gt.matches.items():
-        other = slam_blind.matches[key]
+    assert slam_gt.keyframes.matches.keys() == slam_blind.keyframes.matches.keys()
+    for key, m in slam_gt.keyframes.matches.items():
+        other = slam_blind.keyframes.matches[key]
         assert (m is None) == (other is None), key
         if m is not None:
             torch.testing.assert_close(m[0], other[0], rtol=0, atol=0)

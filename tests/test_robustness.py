@@ -36,6 +36,7 @@ def write_folder(root, scene, n):
     return sorted((root / "depth").iterdir())
 
 
+@pytest.mark.slow
 def test_depth_in_millimetres_is_detected_and_converted(scene):
     a = SLAM(load_config(None, FAST), scene.intrinsics)
     b = SLAM(load_config(None, FAST), scene.intrinsics)
@@ -89,7 +90,8 @@ def test_resume_continues_a_stopped_run(tmp_path, scene):
     assert len(rows) == 5
 
 
-@pytest.mark.parametrize("extra", [[], ["submaps.size=0.04", "submaps.hysteresis=0.0"]], ids=["one-submap", "switching"])
+@pytest.mark.parametrize("extra", [[], pytest.param(["submaps.size=0.04", "submaps.hysteresis=0.0"], marks=pytest.mark.slow)],
+                         ids=["one-submap", "switching"])
 def test_resumed_run_equals_an_uninterrupted_run(tmp_path, scene, extra):
     """On CPU with a seed, save at frame 3 + load + continue gives the uninterrupted trajectory
     bit for bit (RNG states, optimiser state, keyframes, submaps and global BA counters)."""
@@ -108,6 +110,7 @@ def test_resumed_run_equals_an_uninterrupted_run(tmp_path, scene, extra):
     np.testing.assert_array_equal(second.trajectory(), whole.trajectory())
 
 
+@pytest.mark.slow
 def test_a_checkpoint_saved_on_another_device_loads_and_runs_on(tmp_path, scene):
     """A CUDA run's ray generator state (16 bytes, not the CPU's 5056) used to stop SLAM.load
     with a RuntimeError from torch; it now seeds the CPU generator, and the run continues."""

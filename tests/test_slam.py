@@ -47,6 +47,7 @@ def run12(scene):
     return slam, slam.run(scene)
 
 
+@pytest.mark.slow
 def test_run_returns_finite_rigid_poses(run12, scene):
     slam, res = run12
     assert res.poses.shape == (12, 4, 4) and res.poses.dtype == np.float64
@@ -63,6 +64,7 @@ def test_run_returns_finite_rigid_poses(run12, scene):
     np.testing.assert_array_equal(slam.trajectory(), res.poses)
 
 
+@pytest.mark.slow
 def test_run_ate_bound(run12):
     _, res = run12
     a = ev.ate(res.poses, res.gt_poses)
@@ -74,6 +76,7 @@ def test_run_ate_bound(run12):
     assert a["max_cm"] < 8.0
 
 
+@pytest.mark.slow
 def test_mapping_phases_are_timed(run12):
     slam, _ = run12
     calls = {k: c for k, (_, c) in slam.phases.items()}
@@ -82,6 +85,7 @@ def test_mapping_phases_are_timed(run12):
     assert sum(t for t, _ in slam.phases.values()) <= slam.timings["map"]
 
 
+@pytest.mark.slow
 def test_run_mesh_not_empty(run12):
     slam, res = run12
     mesh = res.mesh
@@ -93,6 +97,7 @@ def test_run_mesh_not_empty(run12):
     assert (mesh.vertices >= lo - 1e-4).all() and (mesh.vertices <= hi + 1e-4).all()
 
 
+@pytest.mark.slow
 def test_mesh_space_is_where_a_surface_was_seen_not_free_space_rays_crossed(run12):
     slam, _ = run12
     kf, tr = slam.keyframes, slam.cfg.field.truncation
@@ -165,6 +170,7 @@ def test_track_rejects_integer_depth(scene):
         slam.track(f.rgb, (f.depth * 1000).astype(np.uint16))
 
 
+@pytest.mark.slow
 def test_first_frame_without_depth_raises_single_map(scene):
     slam = SLAM(_cfg("submaps.enabled=false"), scene.intrinsics)
     f = scene[0]
@@ -185,6 +191,7 @@ def test_first_frame_without_depth_raises_default(scene):
         slam.track(f.rgb, np.zeros_like(f.depth))
 
 
+@pytest.mark.slow
 def test_single_growing_map_path(scene):
     slam = SLAM(_cfg("submaps.enabled=false"))
     res = slam.run(scene, max_frames=6)
@@ -204,6 +211,7 @@ def test_single_growing_map_path(scene):
     assert ev.ate(res.poses, res.gt_poses)["rmse_cm"] < 6.0    # measured 3.6 cm at 12 frames, first_iters=30
 
 
+@pytest.mark.slow
 def test_submap_switching_runs_global_ba(scene):
     # a 4 cm core with 1 cm hysteresis: the camera (2.5 cm/frame, up to 1.5 cm along one
     # axis) leaves it at frames 3 and 5 (switching is per axis: 3 cm from the core's centre)
@@ -219,6 +227,7 @@ def test_submap_switching_runs_global_ba(scene):
     assert len(res.mesh.vertices) == 0 or np.isfinite(res.mesh.vertices).all()
 
 
+@pytest.mark.slow
 def test_shared_window_draws_overlap_keyframes_of_other_submaps_and_keeps_their_poses(scene, monkeypatch):
     slam = SLAM(_cfg("submaps.size=0.04", "submaps.hysteresis=0.01", "submaps.margin=2.0",
                      "submaps.shared_window=true"), scene.intrinsics)
@@ -316,6 +325,7 @@ def _surface_sdf(slam) -> float:
         return float(slam.field.sdf(pts).abs().mean())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sequential", "threaded"])
 def test_finish_runs_final_global_ba_once(scene, mode):
     slam = SLAM(_cfg("submaps.enabled=false", "mapping.keyframe_every=2", f"mode={mode}",
@@ -342,6 +352,7 @@ def test_finish_runs_final_global_ba_once(scene, mode):
     slam.close()
 
 
+@pytest.mark.slow
 def test_finish_does_nothing_without_global_ba(scene):
     slam = SLAM(_cfg("submaps.enabled=false", "global_ba.enabled=false", "global_ba.final_rounds=4"), scene.intrinsics)
     for i in range(6):
@@ -352,6 +363,7 @@ def test_finish_does_nothing_without_global_ba(scene):
     assert "final_ba" not in slam.timings
 
 
+@pytest.mark.slow
 def test_final_mapping_trains_the_active_map_with_the_poses_fixed(scene):
     slam = SLAM(_cfg("submaps.enabled=false", "mapping.keyframe_every=2", "global_ba.final_rounds=1",
                      "global_ba.iters=0", "mapping.final_iters=60"), scene.intrinsics)
@@ -373,6 +385,7 @@ def test_final_rounds_must_not_be_negative():
         load_config(None, ["global_ba.final_rounds=-1"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("device", DEVICES)
 def test_meshing_several_submaps_one_at_a_time_gives_the_fused_mesh(scene, tmp_path, monkeypatch, device):
     # the switching run of the test below, with spill: meshing reads each frozen submap back once
@@ -396,6 +409,7 @@ def test_meshing_several_submaps_one_at_a_time_gives_the_fused_mesh(scene, tmp_p
     np.testing.assert_allclose(mesh.vertices, ref.vertices, atol=1e-5)   # rounding (see test_submaps)
 
 
+@pytest.mark.slow
 def test_spilling_frozen_submaps_changes_where_they_live_not_the_run(scene, tmp_path):
     # the switching run of test_submap_switching_runs_global_ba (submaps re-activated, global BA
     # training frozen ones), once with the frozen submaps in host memory and once in files

@@ -115,6 +115,7 @@ def test_long_sequence_resume_after_the_last_frame_only_evaluates(tmp_path, monk
     assert len(SLAM.load(tmp_path / "full" / "final.pt").refs) == 6
 
 
+@pytest.mark.slow
 def test_long_sequence_segments_carry_the_spill_counts_so_far(tmp_path, monkeypatch):
     """With spill (the default), each memory segment holds the spill files written and read so far,
     so a run whose evaluation never finishes still reports the spill's cost; without, no such entry."""

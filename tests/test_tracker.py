@@ -174,6 +174,7 @@ def test_a_replay_that_disagrees_with_eager_turns_graphs_off(monkeypatch):
     assert torch.allclose(loss, want, rtol=1e-4)               # the eager result was returned
 
 
+@pytest.mark.slow
 def test_tracking_goes_on_while_the_pose_still_moves():
     """A frame 7.7 cm from its prediction: one block of 5 steps of at most ~4 mm cannot get there
     (max_iters 0, the default); with max_iters the tracker runs blocks until the pose settles,

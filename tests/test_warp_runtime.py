@@ -17,6 +17,7 @@ def _run(code: str, env=None) -> subprocess.CompletedProcess:
                           env={**os.environ, **(env or {})})
 
 
+@pytest.mark.slow
 def test_import_does_not_initialise_warp_and_first_call_is_quiet(tmp_path):
     code = ("import torch, warp; from warp._src import context; "
             "from plgslam.bindings.warp import triplane, composite, raysample, smoothness; "

@@ -68,9 +68,6 @@ class TrackingConfig:
     const_velocity: bool = True           #: predict each pose by the last motion (else the last pose)
     cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
     odometry: bool = True                 #: dense RGB-D odometry (ICP + photometric) before the rendering refinement
-    odometry_reference: str = "keyframe"  #: what the odometry aligns to: "keyframe" (its last reference frame) or
-                                          #: "model" (depth and colour rendered from the map at the prediction)
-    odometry_model_level: int = 1         #: "model": the pyramid level rendered (0: full size; each level halves it)
     odometry_iters: tuple = (10, 6, 4)    #: Gauss-Newton steps per pyramid level, coarsest first
     odometry_weight_photo: float = 1.0    #: weight of the photometric term (point-to-plane has weight 1)
     odometry_huber: float = 0.02          #: Huber threshold of the point-to-plane residual (m)
@@ -87,11 +84,6 @@ class TrackingConfig:
                               f"got {self.iters} and {self.max_iters}")
         if not 0 < self.lr_final <= 1:
             raise ConfigError(f"tracking.lr_final must be in (0, 1], got {self.lr_final}")
-        if self.odometry_reference not in ("keyframe", "model"):
-            raise ConfigError(f"tracking.odometry_reference must be 'keyframe' or 'model', got {self.odometry_reference!r}")
-        if not 0 <= self.odometry_model_level < len(self.odometry_iters):
-            raise ConfigError(f"tracking.odometry_model_level must be in [0, {len(self.odometry_iters)}), "
-                              f"got {self.odometry_model_level}")
         if self.refine_iters < 0 or not self.odometry_iters or any(int(n) < 0 for n in self.odometry_iters):
             raise ConfigError(f"tracking.refine_iters and tracking.odometry_iters must be >= 0, "
                               f"got {self.refine_iters} and {list(self.odometry_iters)}")
@@ -243,6 +235,7 @@ REMOVED = frozenset({
     "submaps.track_neighbours", "submaps.anchor", "submaps.anchor_points", "submaps.fused_mapping",
     "submaps.relocalise_iters", "submaps.loop_min", "submaps.loop_seen", "global_ba.fused",
     "global_ba.covisible", "global_ba.covisible_gap", "global_ba.covisible_overlap", "tracking_stream",
+    "tracking.odometry_reference", "tracking.odometry_model_level",
 })
 
 

@@ -1,8 +1,8 @@
 """Per-frame camera tracking: dense RGB-D odometry, then the rendering losses of a frozen map.
 
 With ``tracking.odometry`` (the default) a frame is first aligned by :func:`plgslam.odometry.align`
-from the constant-velocity prediction to a reference: the last odometry keyframe, or with
-``odometry_reference: model`` depth and colour rendered from the map at the prediction; ``refine_iters`` rendering-loss iterations then start from that pose.
+from the constant-velocity prediction to the last odometry keyframe; ``refine_iters`` rendering-loss
+iterations then start from that pose.
 A degenerate or diverged alignment (see :meth:`Tracker._odometry`) is logged and the frame is
 tracked by the rendering losses alone from the prediction, as is a frame with no reference.
 
@@ -23,7 +23,7 @@ import copy
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import torch
 
@@ -31,7 +31,7 @@ from . import ops
 from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize, rotation_angle
 from .losses import rendering_loss
-from .odometry import OdometryParams, OdometryResult, Pyramid, align
+from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align
 from .render import pixel_dirs, rays_world, render_samples, sample_depths
 
 log = logging.getLogger(__name__)
@@ -89,12 +89,23 @@ class Tracker:
         self.fallbacks: list[tuple[int, str]] = []   #: (frame count, why) of each odometry fallback
 
     def state_dict(self) -> dict:
-        """What continues its random stream exactly: the pixel generator and the step counter."""
-        return {"gen": self.gen.get_state(), "step": self.step}
+        """What continues it exactly: the pixel generator, the counters, the fallbacks and the
+        odometry's reference (its pyramid levels' tensors and pose), on the CPU."""
+        ref = None
+        if self.reference is not None:
+            pyr, T = self.reference
+            ref = ([[getattr(lv, f.name).cpu() for f in fields(Level)] for lv in pyr.levels], T.cpu())
+        return {"gen": self.gen.get_state(), "step": self.step, "frames": self.frames,
+                "fallbacks": list(self.fallbacks), "reference": ref}
 
     def load_state_dict(self, st: dict) -> None:
         self.gen.set_state(st["gen"])
-        self.step = st["step"]
+        self.step, self.frames, self.fallbacks = st["step"], st["frames"], list(st["fallbacks"])
+        self.reference = None
+        if st["reference"] is not None:
+            levels, T = st["reference"]
+            dev = self.K.device
+            self.reference = (Pyramid([Level(*[t.to(dev) for t in lv]) for lv in levels]), T.to(dev))
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
@@ -154,27 +165,17 @@ class Tracker:
                               min_eig_ratio=c.odometry_min_eig_ratio)
 
     def _odometry(self, field, pyr: Pyramid, T_pred: torch.Tensor, max_depth: float) -> torch.Tensor | None:
-        """T_wc (4, 4) by dense odometry of ``pyr`` from the prediction against the reference:
-        with ``odometry_reference: model`` the map rendered at the prediction
-        (:meth:`_model_reference`; the last keyframe where that view is not mapped), else the last
-        keyframe. None where there is no reference yet, or the alignment is degenerate or diverged
-        (logged, and counted in :attr:`fallbacks`)."""
+        """T_wc (4, 4) by dense odometry of ``pyr`` from the prediction against the last keyframe.
+        None where there is no reference yet, or the alignment is degenerate or diverged (logged,
+        and counted in :attr:`fallbacks`)."""
         self.odometry_result = None
         cfg = self.cfg
-        params = self.odometry_params()
-        model = self._model_reference(field, pyr, T_pred, max_depth) \
-            if cfg.odometry_reference == "model" and field is not None else None
-        if model is not None:
-            lvl = cfg.odometry_model_level
-            cur, ref_pyr, T_wr = Pyramid(pyr.levels[lvl:]), model, T_pred.detach()
-            params = replace(params, iters=params.iters[:len(params.iters) - lvl])
-        elif self.reference is not None:
-            cur, (ref_pyr, T_wr) = pyr, self.reference
-        else:
+        if self.reference is None:
             return None
+        ref_pyr, T_wr = self.reference
         T_pred64 = T_pred.detach().double().cpu()
         T_wr64 = T_wr.double().cpu()
-        res = align(cur, ref_pyr, invert(T_wr64) @ T_pred64, params)
+        res = align(pyr, ref_pyr, invert(T_wr64) @ T_pred64, self.odometry_params())
         self.odometry_result = res
         T = orthonormalize(T_wr64 @ res.T)
         step_t = float((T[:3, 3] - T_pred64[:3, 3]).norm())
@@ -191,43 +192,6 @@ class Tracker:
             log.info("odometry falls back to rendering-only tracking: %s", reason)
             return None
         return T.to(T_pred)
-
-    @torch.no_grad()
-    def _model_reference(self, field, pyr: Pyramid, T_wc: torch.Tensor, max_depth: float,
-                         n: int = 16) -> Pyramid | None:
-        """The map seen from ``T_wc`` (4, 4) at level ``odometry_model_level`` of ``pyr``, ray-cast
-        as KinectFusion does its TSDF: each pixel with an observed depth D queries ``n`` points in
-        D +- 2 truncations and keeps the first zero crossing of the SDF (linear between the two
-        samples, their colours likewise) in mapped space. A :class:`Pyramid` of the remaining
-        levels, or None where fewer than ``odometry_min_inliers`` of the pixels have a crossing."""
-        lvl = pyr.levels[self.cfg.odometry_model_level]
-        h, w = lvl.depth.shape
-        flat = lvl.depth.reshape(-1)
-        idx = torch.nonzero(flat > 0)[:, 0]
-        if idx.numel() == 0:
-            return None
-        uv = torch.stack([idx % w, idx // w], -1).to(lvl.K.dtype)
-        o, d = (x.float() for x in rays_world(T_wc.to(lvl.K), pixel_dirs(uv, lvl.K)))
-        span = 2 * self.truncation
-        z = (flat[idx, None].float() + torch.linspace(-span, span, n, device=flat.device)).clamp_min(1e-3)
-        sdf, rgb = field((o[:, None] + z[..., None] * d[:, None]).reshape(-1, 3))
-        sdf, rgb = sdf.view(-1, n), rgb.view(-1, n, 3)
-        cross = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
-        i = torch.argmax(cross.to(torch.uint8), 1)                          # first crossing
-        a, b = sdf.gather(1, i[:, None])[:, 0], sdf.gather(1, i[:, None] + 1)[:, 0]
-        t = (a / (a - b).clamp_min(1e-12))[:, None]
-        za, zb = z.gather(1, i[:, None]), z.gather(1, i[:, None] + 1)
-        z_hit = (za + t * (zb - za))[:, 0]
-        c_hit = rgb[torch.arange(len(i)), i] * (1 - t) + rgb[torch.arange(len(i)), i + 1] * t
-        ok = cross.any(1) & (z_hit < max_depth) & field.is_seen(o + z_hit[:, None] * d)
-        if float(ok.float().mean()) < self.cfg.odometry_min_inliers:
-            return None
-        depth = torch.zeros_like(flat)
-        depth[idx[ok]] = z_hit[ok].to(depth.dtype)
-        colour = torch.zeros(h * w, 3, dtype=depth.dtype, device=depth.device)
-        colour[idx[ok]] = c_hit[ok].to(depth.dtype)
-        levels = len(pyr.levels) - self.cfg.odometry_model_level
-        return Pyramid.build(colour.view(h, w, 3), depth.view(h, w), lvl.K, levels)
 
     def _update_reference(self, pyr: Pyramid, T_wc: torch.Tensor, odometry_failed: bool) -> None:
         """The tracked frame becomes the odometry's keyframe when there is none, the odometry

@@ -149,7 +149,7 @@ def test_normals_of_a_tilted_plane():
 
 def plane_depth(K, h, w, n, dist):
     """Depth of the plane n . x = -dist (n facing the camera) seen with intrinsics K."""
-    rays = vertex_map(torch.ones(h, w, dtype=K.dtype), K)
+    rays = vertex_map(torch.ones(h, w, dtype=K.dtype, device=K.device), K)
     return -dist / (rays @ n)
 
 

@@ -224,7 +224,7 @@ def test_odometry_tracks_a_frame_from_the_first_one():
     slam, scene = _slam_after_frame0("tracking.refine_iters=0")
     gt = scene.gt_poses()
     want = np.linalg.inv(gt[0]) @ gt[3]
-    rgb, depth = slam._check_frame(scene[3].rgb, scene[3].depth)
+    rgb, depth = slam.frames.preview(scene[3].rgb, scene[3].depth)
     res = slam.tracker.track(slam.field, rgb.float() / 255, depth, torch.eye(4), slam.max_depth)
     assert not res.failed and not slam.tracker.fallbacks
     assert slam.tracker.odometry_result is not None and not slam.tracker.odometry_result.degenerate
@@ -254,30 +254,10 @@ def test_a_degenerate_odometry_falls_back_to_rendering(caplog):
 
 def test_odometry_config_is_validated():
     from plgslam.config import ConfigError
-    with pytest.raises(ConfigError, match="odometry_reference"):
-        TrackingConfig(odometry_reference="previous")
-    with pytest.raises(ConfigError, match="odometry_model_level"):
-        TrackingConfig(odometry_model_level=3)
+    with pytest.raises(ConfigError, match="odometry_iters"):
+        TrackingConfig(odometry_iters=())
     with pytest.raises(ConfigError, match="refine_iters"):
         TrackingConfig(refine_iters=-1)
-
-
-def test_the_model_reference_ray_casts_the_mapped_view():
-    """Seen from frame 0's own pose, the map's ray-cast (level 1, 40x30) lies on the observed
-    depth (measured: 70 % of the pixels, median 1.0 cm off, after 60 mapping iterations)."""
-    from plgslam.odometry import Pyramid
-    slam, scene = _slam_after_frame0("tracking.odometry_reference=model", "mapping.first_iters=60")
-    rgb, depth = slam._check_frame(scene[0].rgb, scene[0].depth)
-    pyr = Pyramid.build(rgb.float() / 255, depth, slam.K, 3)
-    ref = slam.tracker._model_reference(slam.field, pyr, torch.eye(4), slam.max_depth)
-    assert ref is not None and len(ref.levels) == 2
-    obs, cast = pyr.levels[1].depth, ref.levels[0].depth
-    both = (obs > 0) & (cast > 0)
-    assert float(both.float().mean()) > 0.5
-    assert float((obs[both] - cast[both]).abs().median()) < 0.02
-    far = slam.tracker._model_reference(slam.field, pyr, torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -5.0],
-                                                                        [0, 0, 0, 1]]), slam.max_depth)
-    assert far is None                                   # 5 m back: the rays end outside the mapped space
 
 
 def test_the_odometry_front_end_tracks_without_a_map():

@@ -195,7 +195,7 @@ def run_to_folder(data, out, config: SLAMConfig | str | None = None, overrides=N
     if resume:
         run_folder.check_resumable(out)    # again under the lock; not making a folder to refuse it
     else:                                  # bad settings and data stop before the folder is touched
-        dataset = data if hasattr(data, "intrinsics") else open_dataset(data, **(dataset_options or {}))
+        dataset = open_dataset(data, **(dataset_options or {})) if isinstance(data, (str, pathlib.Path)) else data
         cfg, note = choose_config(dataset, config, overrides)
     lock = run_folder.lock(out)
     try:

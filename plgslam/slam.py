@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import pathlib
 import time
-from dataclasses import dataclass, field as dc_field, replace
+from dataclasses import dataclass, field as dc_field
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from .mapping import MappingStage
 from .mesh import mesh_submaps
 from .submaps import SubmapManager
 from .threads import TrackingView
-from .tracker import Tracker, predict_pose
+from .tracker import Tracker
 
 
 @dataclass
@@ -136,13 +136,13 @@ class SLAM:
             self.stage.start(frame.index, frame.depth, frame.pose)
             self.tracker.observe(frame.rgb, frame.depth, frame.pose)
         else:
-            self._track_pose(frame, self.field, self.trajectory_tensors(last=2))
+            self.tracker.track_frame(frame, self.field, self.trajectory_tensors(last=2))
         self.timings["track"] += time.perf_counter() - t0
         return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
 
     def _new_frame(self, rgb, depth, timestamp) -> Frame:
         """The next frame on the device (checked); updates the running maximum depth."""
-        i = self._frames_in()
+        i = self.frames_in()
         rgb, depth = self.frames.checked(rgb, depth)
         rgb_u8, depth_t = self.frames.tensors(rgb, self.frames.in_metres(depth, i))
         valid = depth_t[depth_t > 0]
@@ -150,21 +150,6 @@ class SLAM:
             self.max_depth = max(self.max_depth, float(valid.max()) * 1.1)
         return Frame(i, rgb_u8, rgb_u8.float() / 255.0, depth_t, float(i if timestamp is None else timestamp),
                       self.max_depth)
-
-    def _track_pose(self, frame: Frame, field, poses: list[torch.Tensor]) -> None:
-        """Set ``frame.pose`` by tracking against ``field`` from the prediction of ``poses``
-        (the newest last); a failure keeps the prediction and records why."""
-        cfg = self.cfg.tracking
-        T_init = predict_pose(poses, cfg.const_velocity)
-        if frame.index < cfg.warmup_frames:       # young map: converge further, without the SDF terms' bias
-            self.tracker.cfg = replace(cfg, iters=cfg.warmup_iters, use_sdf_losses=False)
-        try:
-            res = self.tracker.track(field, frame.rgb, frame.depth, T_init, frame.max_depth)
-        finally:
-            self.tracker.cfg = cfg
-        frame.pose = res.pose
-        if res.failed:
-            frame.failure = res.reason
 
     def _map_frame(self, frame: Frame) -> torch.Tensor:
         """The mapping side of one tracked frame, then its trajectory entry; its final T_wc (4, 4)."""
@@ -184,7 +169,7 @@ class SLAM:
                 self.view.publish(self.keyframes.poses, self.refs, frame.index)
         return T
 
-    def _frames_in(self) -> int:
+    def frames_in(self) -> int:
         """Frames given to :meth:`track` so far (mapped or queued)."""
         with self.view.lock:
             return len(self.refs) + len(self.view.pending)
@@ -196,7 +181,7 @@ class SLAM:
             self.view.start(self, self._map_queued, self.cfg.mapping_queue, self.field, self.keyframes.poses, self.refs)
         t0 = time.perf_counter()
         field, poses = self.view.snapshot(frame.index)
-        self._track_pose(frame, field, poses)
+        self.tracker.track_frame(frame, field, poses)
         self.timings["track"] += time.perf_counter() - t0
         T = orthonormalize(frame.pose)
         self.view.queue(frame.index, frame, T)
@@ -242,7 +227,7 @@ class SLAM:
         if self.stage is None:
             self.set_intrinsics(dataset.intrinsics)
         n = len(dataset) if max_frames is None else min(max_frames, len(dataset))
-        for i in range(self._frames_in(), n):
+        for i in range(self.frames_in(), n):
             frame = dataset[i]
             self.track(frame.rgb, frame.depth, frame.timestamp)
             if progress is not None:
@@ -253,10 +238,6 @@ class SLAM:
         return SLAMResult(np.array(self.timestamps), self.trajectory(), self.mesh(progress=phase("meshing", "pass")), {},
                           list(self.failures), None if gt is None else np.asarray(gt)[:n])
 
-    def global_ba(self, max_depth: float | None = None) -> None:
-        """One global BA call over the keyframe database (:meth:`MappingStage.global_ba`)."""
-        self.stage.global_ba(self.max_depth if max_depth is None else max_depth)
-
     def finish(self, progress=None) -> None:
         """After the last frame (:meth:`run` calls it; a stream's caller may): every frame
         mapped, then ``mapping.final_iters`` iterations of the youngest submap and
@@ -266,7 +247,7 @@ class SLAM:
         ``progress(done, total)`` at the start and after each step (the final mapping, then each round)."""
         g = self.cfg.global_ba
         self.flush()
-        n = self._frames_in()
+        n = self.frames_in()
         if not g.enabled or g.final_rounds == 0 or self.keyframes is None or len(self.keyframes) <= 2 \
                 or self.finished_at == n:
             return

@@ -138,6 +138,22 @@ class Tracker:
             self._update_reference(pyr, res.pose, T_odo is None)
         return res
 
+    def track_frame(self, frame, field, poses: list[torch.Tensor]) -> None:
+        """Set ``frame.pose`` (a :class:`~plgslam.frames.Frame`) by :meth:`track` against ``field`` from
+        the prediction of ``poses`` (the newest last); the first ``warmup_frames`` frames (a young map)
+        run ``warmup_iters`` without the SDF terms' bias. A failure keeps the prediction and says why."""
+        cfg = self.cfg
+        T_init = predict_pose(poses, cfg.const_velocity)
+        if frame.index < cfg.warmup_frames:
+            self.cfg = replace(cfg, iters=cfg.warmup_iters, use_sdf_losses=False)
+        try:
+            res = self.track(field, frame.rgb, frame.depth, T_init, frame.max_depth)
+        finally:
+            self.cfg = cfg
+        frame.pose = res.pose
+        if res.failed:
+            frame.failure = res.reason
+
     def track_odometry(self, rgb: torch.Tensor, depth: torch.Tensor, T_pred: torch.Tensor) -> TrackResult:
         """Track one frame by the odometry alone against its keyframes, without a map (the
         front end of :meth:`track`); a fallback keeps the prediction ``T_pred`` (4, 4) and fails.
@@ -228,7 +244,7 @@ class Tracker:
                 self.step += cfg.iters
                 T, loss_val = T_start, float("nan")
                 for _ in range(max(1, -(-cfg.max_iters // cfg.iters))):   # blocks of cfg.iters
-                    best_loss, best_delta = self._run(field, T, dirs, obs_c, obs_d, z)
+                    best_loss, best_delta = self.run_iterations(field, T, dirs, obs_c, obs_d, z)
                     self.blocks += 1
                     loss_val, *step = torch.cat([best_loss[None], best_delta]).tolist()   # one sync a block
                     if not math.isfinite(loss_val):
@@ -254,7 +270,7 @@ class Tracker:
         reach = [cfg.lr_rot * steps] * 3 + [cfg.lr_trans * steps] * 3
         return any(abs(v) >= 0.5 * r for v, r in zip(step, reach))
 
-    def _run(self, field, *inputs):
+    def run_iterations(self, field, *inputs):
         """:meth:`optimise`, replayed from a CUDA graph where possible."""
         if not (self.cfg.cuda_graph and inputs[0].is_cuda and self.graph_error is None):
             return self.optimise(field, *inputs)

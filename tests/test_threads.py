@@ -212,7 +212,7 @@ def test_ctrl_c_while_tracking_stops_the_mapping_thread(scene, monkeypatch, tmp_
     with pytest.raises(KeyboardInterrupt):
         slam.track(scene[7].rgb, scene[7].depth)
     assert not worker.is_alive() and slam.view.worker is None
-    assert len(slam.refs) == 5 and slam._frames_in() == 5      # queued frames 5 and 6 dropped
+    assert len(slam.refs) == 5 and slam.frames_in() == 5      # queued frames 5 and 6 dropped
     slam.save(tmp_path / "c.pt")
     monkeypatch.setattr(slam.tracker, "track", track)
     back = SLAM.load(tmp_path / "c.pt")

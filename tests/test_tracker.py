@@ -141,14 +141,14 @@ def test_graph_does_not_fit_a_grown_field():
 def test_tracker_uses_the_graph_and_falls_back_when_capture_fails(monkeypatch, caplog):
     tracker, field, inputs = _problem("cuda", 5)
     field.requires_grad_(False)
-    tracker._run(field, *inputs)
+    tracker.run_iterations(field, *inputs)
     assert len(tracker.graphs) == 1 and tracker.graph_error is None
     T_init, dirs, obs_c, obs_d, z = inputs                  # fewer rays: a second graph, same static field
-    tracker._run(field, T_init, dirs[:100], obs_c[:100], obs_d[:100], z[:, :100])
+    tracker.run_iterations(field, T_init, dirs[:100], obs_c[:100], obs_d[:100], z[:, :100])
     first, second = tracker.graphs.values()
     assert len(tracker.graphs) == 2 and first.field is second.field
     field.grow([-1.5, -1.0, 0.0], [1.0, 1.0, 2.0])            # a grown field: graphs captured afresh
-    tracker._run(field, *inputs)
+    tracker.run_iterations(field, *inputs)
     assert len(tracker.graphs) == 1 and next(iter(tracker.graphs.values())).fits(field)
 
     def broken(*args, **kwargs):
@@ -157,7 +157,7 @@ def test_tracker_uses_the_graph_and_falls_back_when_capture_fails(monkeypatch, c
     tracker2, _, _ = _problem("cuda", 5)
     monkeypatch.setattr(T, "TrackingGraph", broken)
     with caplog.at_level(logging.WARNING, logger="plgslam.tracker"):
-        out = tracker2._run(field, *inputs)
+        out = tracker2.run_iterations(field, *inputs)
     assert "capture not permitted" in tracker2.graph_error and "without CUDA graphs" in caplog.text
     assert math.isfinite(float(out[0]))
 
@@ -168,7 +168,7 @@ def test_a_replay_that_disagrees_with_eager_turns_graphs_off(monkeypatch):
     field.requires_grad_(False)
     replay = T.TrackingGraph.__call__
     monkeypatch.setattr(T.TrackingGraph, "__call__", lambda self, *a: (replay(self, *a)[0] + 1.0, replay(self, *a)[1]))
-    loss, _ = tracker._run(field, *inputs)
+    loss, _ = tracker.run_iterations(field, *inputs)
     assert "disagrees with eager" in tracker.graph_error and not tracker.graphs
     want, _ = tracker.optimise(field, *inputs)
     assert torch.allclose(loss, want, rtol=1e-4)               # the eager result was returned

@@ -395,13 +395,13 @@ def test_meshing_several_submaps_one_at_a_time_gives_the_fused_mesh(scene, tmp_p
     slam.run(scene, max_frames=7)
     sm = slam.submaps
     assert len(sm) >= 3
-    held, walk = [], StreamedBlend._submaps
+    held, walk = [], StreamedBlend.each_submap
 
     def counting(self):
         for out in walk(self):
             held.append(sum(s.in_memory and i != sm.active for i, s in enumerate(sm.submaps)))
             yield out
-    monkeypatch.setattr(StreamedBlend, "_submaps", counting)
+    monkeypatch.setattr(StreamedBlend, "each_submap", counting)
     mesh = slam.mesh()
     assert len(mesh.faces) > 0 and held and max(held) == 1
     ref = mesh_at_once(slam)                                 # the fusion of every submap at once

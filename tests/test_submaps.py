@@ -466,7 +466,7 @@ def test_the_blend_one_submap_at_a_time_equals_the_fused_field(tmp_path):
 def test_the_blend_holds_one_frozen_submap_at_a_time(tmp_path):
     m = _three_trained_submaps(spill=True, spill_dir=str(tmp_path))
     held = []
-    for _ in StreamedBlend(m, [0, 1, 2])._submaps():
+    for _ in StreamedBlend(m, [0, 1, 2]).each_submap():
         held.append([i for i, s in enumerate(m.submaps) if s.in_memory and i != m.active])
     assert held == [[0], [1], []]                           # the active one (2) stays; each frozen one goes back
     assert not m.submaps[0].in_memory and not m.submaps[1].in_memory and m.submaps[2].in_memory

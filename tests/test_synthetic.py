@@ -65,10 +65,10 @@ def test_gt_mesh_is_visible_surface_with_outward_normals(scene):
     assert mesh.visual.vertex_colors.shape == (len(mesh.vertices), 4)
     c = mesh.triangles_center + 0.01 * mesh.face_normals  # just off the surface, on its free side
     lo, hi = scene.scene_bounds()
-    inside_box = ((c[:, None] > scene._lo[None]) & (c[:, None] < scene._hi[None])).all(2).any(1)
+    inside_box = ((c[:, None] > scene.box_lo[None]) & (c[:, None] < scene.box_hi[None])).all(2).any(1)
     assert ((c > lo) & (c < hi)).all(1).all() and not inside_box.any()
     c = mesh.triangles_center - 0.01 * mesh.face_normals  # behind: solid or outside
-    behind = ((c[:, None] > scene._lo[None]) & (c[:, None] < scene._hi[None])).all(2).any(1)
+    behind = ((c[:, None] > scene.box_lo[None]) & (c[:, None] < scene.box_hi[None])).all(2).any(1)
     assert (behind | ~((c > lo) & (c < hi)).all(1)).all()
 
 
@@ -81,7 +81,7 @@ def test_motion_is_smooth_and_realistic(scene):
     assert ang.max() < 2.0
     acc = np.linalg.norm(np.diff(P[:, :3, 3], 2, axis=0), axis=1)
     assert acc.max() < 0.003  # no jumps
-    x0 = scene._wx[0]
+    x0 = scene.room_x[0]
     assert P[0, 0, 3] < x0 - 0.5 < x0 + 0.5 < P[-1, 0, 3]  # room A -> through the door -> room B
 
 
@@ -89,13 +89,13 @@ def test_full_tour_visits_all_rooms_and_returns():
     s = SyntheticScene(n_frames=440)
     P = s.gt_poses()
     assert 350 < s.frames_per_tour < 600
-    rooms = set(s._room_of(P[:, :3, 3]).tolist())
+    rooms = set(s.room_of(P[:, :3, 3]).tolist())
     assert rooms == {0, 1, 2, 3}
     k = int(round(s.frames_per_tour))
     assert np.linalg.norm(P[k, :3, 3] - P[0, :3, 3]) < 0.05
     # camera keeps >= 0.3 m from every solid box
     c = P[:, :3, 3]
-    gap = np.maximum(np.maximum(s._lo[None] - c[:, None], c[:, None] - s._hi[None]), 0)
+    gap = np.maximum(np.maximum(s.box_lo[None] - c[:, None], c[:, None] - s.box_hi[None]), 0)
     assert np.linalg.norm(gap, axis=2).min() > 0.3
     fit = SyntheticScene(n_frames=50, speed=None)
     assert np.isclose(fit.speed * 50, fit.tour_length)
@@ -157,14 +157,14 @@ def test_single_room_is_one_closed_room(room):
     lo, hi = room.scene_bounds()
     assert room.layout == "single_room" and len(room) == 100 and room.has_gt
     assert 4.2 <= hi[0] <= 4.8 and 4.2 <= hi[1] <= 4.8 and hi[2] == 2.5
-    assert len(room._lo) == 7 and (room._kind == 3).all()                 # 7 furniture boxes, no inner walls
+    assert len(room.box_lo) == 7 and (room.box_kind == 3).all()                 # 7 furniture boxes, no inner walls
     for i in (0, 50, 99):
         assert (room[i].depth > 0.1).all() and room[i].depth.max() < np.linalg.norm(hi - lo)   # closed
     # the furniture boxes stand inside the room and apart from each other
-    assert ((room._lo >= lo - 1e-9) & (room._hi <= hi + 1e-9)).all()
-    for a in range(len(room._lo)):
-        for b in range(a + 1, len(room._lo)):
-            overlap = np.minimum(room._hi[a], room._hi[b]) - np.maximum(room._lo[a], room._lo[b])
+    assert ((room.box_lo >= lo - 1e-9) & (room.box_hi <= hi + 1e-9)).all()
+    for a in range(len(room.box_lo)):
+        for b in range(a + 1, len(room.box_lo)):
+            overlap = np.minimum(room.box_hi[a], room.box_hi[b]) - np.maximum(room.box_lo[a], room.box_lo[b])
             on_top = overlap[2] == 0 and (overlap[:2] > 0).all()           # the box on the table
             assert (overlap <= 0).any() or on_top, (a, b)
     assert not np.array_equal(room[0].rgb, SyntheticScene(n_frames=1)[0].rgb)
@@ -177,7 +177,7 @@ def test_single_room_path_stays_in_the_room_and_looks_around(room):
     c = P[:, :3, 3]
     lo, hi = room.scene_bounds()
     assert (c[:, :2] > lo[:2] + 1.2).all() and (c[:, :2] < hi[:2] - 1.2).all()   # >= 1.2 m from every wall
-    gap = np.maximum(np.maximum(room._lo[None] - c[:, None], c[:, None] - room._hi[None]), 0)
+    gap = np.maximum(np.maximum(room.box_lo[None] - c[:, None], c[:, None] - room.box_hi[None]), 0)
     assert np.linalg.norm(gap, axis=2).min() > 0.4                              # and from the furniture
     step = np.linalg.norm(np.diff(c, axis=0), axis=1)
     assert 0.02 < step.min() and step.max() < 0.03
@@ -212,7 +212,7 @@ def test_single_room_depth_matches_ray_cast_of_gt_mesh(room):
 def test_single_room_gt_mesh_faces_free_space(room):
     mesh = room.gt_mesh()
     lo, hi = room.scene_bounds()
-    solid = lambda c: ((c[:, None] > room._lo[None]) & (c[:, None] < room._hi[None])).all(2).any(1)
+    solid = lambda c: ((c[:, None] > room.box_lo[None]) & (c[:, None] < room.box_hi[None])).all(2).any(1)
     front = mesh.triangles_center + 0.01 * mesh.face_normals
     assert ((front > lo) & (front < hi)).all(1).all() and not solid(front).any()
     back = mesh.triangles_center - 0.01 * mesh.face_normals
@@ -222,7 +222,7 @@ def test_single_room_gt_mesh_faces_free_space(room):
 def test_long_tour_leaves_and_reenters_every_room():
     """issue #8's long sequence: the default tour at 1500 frames goes round about three times."""
     s = SyntheticScene(n_frames=1500)
-    rooms = s._room_of(s.gt_poses()[:, :3, 3])
+    rooms = s.room_of(s.gt_poses()[:, :3, 3])
     entered = rooms[1:][rooms[1:] != rooms[:-1]]                 # the room of each frame after a door
     counts = np.bincount(entered, minlength=4)
     assert set(rooms.tolist()) == {0, 1, 2, 3}
@@ -241,15 +241,15 @@ def test_wider_layouts_tour_every_room_with_clear_furniture(layout, columns):
     c = P[:, :3, 3]
     k = int(round(s.frames_per_tour))
     assert 230 * columns < k < 260 * columns                          # measured: seeds 0-2, 694-990
-    assert set(s._room_of(c[:k]).tolist()) == set(range(2 * columns))
+    assert set(s.room_of(c[:k]).tolist()) == set(range(2 * columns))
     loop = SyntheticScene(layout=layout, n_frames=k + 1).gt_poses()
     assert np.linalg.norm(loop[k, :3, 3] - loop[0, :3, 3]) < 0.05
-    gap = np.maximum(np.maximum(s._lo[None] - c[:, None], c[:, None] - s._hi[None]), 0)
+    gap = np.maximum(np.maximum(s.box_lo[None] - c[:, None], c[:, None] - s.box_hi[None]), 0)
     assert np.linalg.norm(gap, axis=2).min() > 0.3
     step = np.linalg.norm(np.diff(c, axis=0), axis=1)
     assert 0.01 < step.min() and step.max() < 0.03
-    furniture = np.flatnonzero(s._kind == 3)
-    overlap = ((s._lo[furniture, None] < s._hi[None] - 1e-9) & (s._lo[None] < s._hi[furniture, None] - 1e-9)).all(2)
+    furniture = np.flatnonzero(s.box_kind == 3)
+    overlap = ((s.box_lo[furniture, None] < s.box_hi[None] - 1e-9) & (s.box_lo[None] < s.box_hi[furniture, None] - 1e-9)).all(2)
     overlap[np.arange(len(furniture)), furniture] = False              # a box with itself
     assert not overlap.any()
 

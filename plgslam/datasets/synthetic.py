@@ -96,7 +96,7 @@ class SyntheticScene(RGBDDataset):
         n = self._columns
         wx, wy = rng.uniform(3.0, 3.6, n), rng.uniform(3.0, 3.6, 2)
         X, Y, t = wx.sum(), wy.sum(), WALL / 2
-        self._wx, self._wy = wx, wy
+        self.room_x, self.room_y = wx, wy
         self._shell = (np.zeros(3), np.array([X, Y, HEIGHT]))
         xs = np.cumsum(wx)
         self._x_walls = xs[:-1]    # x of the walls between columns
@@ -124,20 +124,20 @@ class SyntheticScene(RGBDDataset):
             for j in range(2):
                 for lo, hi in self._furniture(rng, i, j):
                     add(lo, hi, FURNITURE)
-        self._lo = np.stack([b[0] for b in boxes])
-        self._hi = np.stack([b[1] for b in boxes])
-        self._kind = np.array(kinds)
+        self.box_lo = np.stack([b[0] for b in boxes])
+        self.box_hi = np.stack([b[1] for b in boxes])
+        self.box_kind = np.array(kinds)
 
     def _build_single_room(self, rng):
         """One closed room [0, X] x [0, Y]: the shell's walls plus furniture boxes."""
         X, Y = rng.uniform(4.2, 4.8, 2)
-        self._wx, self._wy = np.array([X]), np.array([Y])
+        self.room_x, self.room_y = np.array([X]), np.array([Y])
         self._shell = (np.zeros(3), np.array([X, Y, HEIGHT]))
         self._col_c, self._row_c = np.array([X / 2]), np.array([Y / 2])
         boxes = self._room_furniture(rng, X, Y)
-        self._lo = np.stack([b[0] for b in boxes])
-        self._hi = np.stack([b[1] for b in boxes])
-        self._kind = np.full(len(boxes), FURNITURE)
+        self.box_lo = np.stack([b[0] for b in boxes])
+        self.box_hi = np.stack([b[1] for b in boxes])
+        self.box_kind = np.full(len(boxes), FURNITURE)
 
     @staticmethod
     def _room_furniture(rng, X, Y):
@@ -218,7 +218,7 @@ class SyntheticScene(RGBDDataset):
         return out
 
     def _room_rect(self, i, j):
-        xs, ys = [0.0, *self._x_walls, self._wx.sum()], [0, self._wy[0], self._wy.sum()]
+        xs, ys = [0.0, *self._x_walls, self.room_x.sum()], [0, self.room_y[0], self.room_y.sum()]
         return (xs[i], xs[i + 1]), (ys[j], ys[j + 1])
 
     # ------------------------------------------------------------------ appearance
@@ -233,26 +233,26 @@ class SyntheticScene(RGBDDataset):
         hue = rng.uniform(0, 1, max(4, 2 * self._columns))
         self._room_wall = np.stack([_hsv(h, 0.25, 0.9) for h in hue])
         self._room_floor = np.stack([_hsv(h, 0.45, 0.65) for h in (hue + 0.5) % 1])
-        nf = int((self._kind == FURNITURE).sum())
-        self._box_color = np.ones((len(self._kind), 3))
-        self._box_color[self._kind == FURNITURE] = np.stack(
+        nf = int((self.box_kind == FURNITURE).sum())
+        self._box_color = np.ones((len(self.box_kind), 3))
+        self._box_color[self.box_kind == FURNITURE] = np.stack(
             [_hsv(h, rng.uniform(0.4, 0.8), rng.uniform(0.55, 0.95)) for h in rng.uniform(0, 1, nf)])
 
     def _noise(self, p):
         """Smooth band-limited noise in about [-1, 1] at points p (M, 3)."""
         return np.sin(p @ self._waves.T.astype(np.float32) + self._phase.astype(np.float32)) @ self._amp.astype(np.float32)
 
-    def _room_of(self, p):
+    def room_of(self, p):
         if self.layout == "single_room":
             return np.zeros(len(p), int)
         column = np.searchsorted(self._x_walls, p[:, 0])
-        return column + self._columns * (p[:, 1] > self._wy[0]).astype(int)
+        return column + self._columns * (p[:, 1] > self.room_y[0]).astype(int)
 
     def shade(self, p, axis, sign, box):
         """Colour in [0, 1] (M, 3) of surface points p (M, 3) with normal ``sign * e_axis``;
         ``box`` is the solid's index or -1 for the shell (floor, ceiling, outer walls)."""
         p = np.asarray(p, np.float32)
-        kind = np.where(box >= 0, self._kind[np.maximum(box, 0)], WALLS)
+        kind = np.where(box >= 0, self.box_kind[np.maximum(box, 0)], WALLS)
         kind[(box < 0) & (axis == 2)] = np.where(sign[(box < 0) & (axis == 2)] > 0, FLOOR, CEILING)
         out = np.empty((len(p), 3), np.float32)
         for k, fn in ((FLOOR, self._floor), (CEILING, self._ceiling), (WALLS, self._wall), (FURNITURE, self._furn)):
@@ -264,7 +264,7 @@ class SyntheticScene(RGBDDataset):
     def _room_facing(self, p, axis, sign):
         q = p.copy()
         q[np.arange(len(p)), axis] += 0.05 * sign
-        return self._room_of(q)
+        return self.room_of(q)
 
     def _wall(self, p, axis, sign, box):
         u = np.where(axis == 0, p[:, 1], p[:, 0])  # horizontal coordinate along the wall
@@ -289,7 +289,7 @@ class SyntheticScene(RGBDDataset):
     # ------------------------------------------------------------------ camera path
     def _build_path(self, rng, step=0.01, sigma=0.75):
         cx, cy = self._col_c, self._row_c
-        xs, y0 = self._x_walls, self._wy[0]
+        xs, y0 = self._x_walls, self.room_y[0]
         row = [cx[0]]                                   # x of the room centres and the doors between them
         for x, c in zip(xs, cx[1:]):
             row += [x, c]
@@ -305,7 +305,7 @@ class SyntheticScene(RGBDDataset):
     def _build_room_path(self, rng, step=0.01, clearance=1.25, outwards=0.5):
         """Anticlockwise ellipse about the room's centre, ``clearance`` m inside the walls;
         the view turns ``outwards`` rad from the direction of travel towards the walls."""
-        X, Y = self._wx[0], self._wy[0]
+        X, Y = self.room_x[0], self.room_y[0]
         a = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
         ellipse = np.stack([X / 2 + (X / 2 - clearance) * np.cos(a), Y / 2 + (Y / 2 - clearance) * np.sin(a)], 1)
         self._set_loop(ellipse, step)
@@ -368,7 +368,7 @@ class SyntheticScene(RGBDDataset):
         for b in self._boxes_ahead(origin, d):
             near, far = [], []
             for k in range(3):
-                p, q = (self._lo[b, k] - o[k]) * inv[k], (self._hi[b, k] - o[k]) * inv[k]
+                p, q = (self.box_lo[b, k] - o[k]) * inv[k], (self.box_hi[b, k] - o[k]) * inv[k]
                 near.append(np.minimum(p, q))
                 far.append(np.maximum(p, q))
             tn = np.maximum(np.maximum(near[0], near[1]), near[2])
@@ -386,9 +386,9 @@ class SyntheticScene(RGBDDataset):
         mean = dirs.mean(0)
         cos_half = np.min(dirs @ mean / np.linalg.norm(dirs, axis=1)) / np.linalg.norm(mean)
         corners = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3)
-        pts = np.where(corners[None], self._hi[:, None], self._lo[:, None]) - origin  # (B, 8, 3)
+        pts = np.where(corners[None], self.box_hi[:, None], self.box_lo[:, None]) - origin  # (B, 8, 3)
         ahead = pts @ (mean / np.linalg.norm(mean)) > -1e-6
-        return np.flatnonzero(ahead.any(1)) if cos_half > 0 else np.arange(len(self._lo))
+        return np.flatnonzero(ahead.any(1)) if cos_half > 0 else np.arange(len(self.box_lo))
 
     def render(self, T_wc, intrinsics: Intrinsics | None = None):
         """Render (rgb (H, W, 3) uint8, depth (H, W) float32 z-depth in m) at any pose."""
@@ -427,7 +427,7 @@ class SyntheticScene(RGBDDataset):
         quads, axes, signs, boxes = [], [], [], []
         slo, shi = self._shell
         faces = [(a, slo[a], 1.0, slo, shi, -1) for a in range(3)] + [(a, shi[a], -1.0, slo, shi, -1) for a in range(3)]
-        for b, (lo, hi) in enumerate(zip(self._lo, self._hi)):
+        for b, (lo, hi) in enumerate(zip(self.box_lo, self.box_hi)):
             faces += [(a, lo[a], -1.0, lo, hi, b) for a in range(3)] + [(a, hi[a], 1.0, lo, hi, b) for a in range(3)]
         for a, c, s, lo, hi, b in faces:
             q = self._visible_cells(a, c, s, lo, hi)
@@ -448,17 +448,17 @@ class SyntheticScene(RGBDDataset):
         """Quads (Q, 4, 3) of the face {x_a = c} of box [lo, hi] that are not covered."""
         u, v = (a + 1) % 3, (a + 2) % 3
         eps = 1e-6
-        touch = (self._lo[:, a] - eps <= c) & (c <= self._hi[:, a] + eps)
+        touch = (self.box_lo[:, a] - eps <= c) & (c <= self.box_hi[:, a] + eps)
         cuts = []
         for ax in (u, v):
-            k = np.concatenate([[lo[ax], hi[ax]], self._lo[touch, ax], self._hi[touch, ax]])
+            k = np.concatenate([[lo[ax], hi[ax]], self.box_lo[touch, ax], self.box_hi[touch, ax]])
             cuts.append(np.unique(k[(k >= lo[ax]) & (k <= hi[ax])]))
         gu, gv = np.meshgrid(0.5 * (cuts[0][1:] + cuts[0][:-1]), 0.5 * (cuts[1][1:] + cuts[1][:-1]), indexing="ij")
         iu, iv = np.meshgrid(np.arange(len(cuts[0]) - 1), np.arange(len(cuts[1]) - 1), indexing="ij")
         q = np.zeros((gu.size, 3))
         q[:, a], q[:, u], q[:, v] = c + s * 1e-4, gu.ravel(), gv.ravel()
         slo, shi = self._shell
-        inside = ((q[:, None] > self._lo[None]) & (q[:, None] < self._hi[None])).all(2).any(1)
+        inside = ((q[:, None] > self.box_lo[None]) & (q[:, None] < self.box_hi[None])).all(2).any(1)
         keep = ((q > slo) & (q < shi)).all(1) & ~inside
         iu, iv = iu.ravel()[keep], iv.ravel()[keep]
         u0, u1, v0, v1 = cuts[0][iu], cuts[0][iu + 1], cuts[1][iv], cuts[1][iv + 1]

@@ -119,7 +119,7 @@ class StreamedBlend:
         self.m, self.ids, self.chunk, self.taper = manager, list(ids), chunk, taper
         self.on_submap = on_submap      #: called with no argument after each submap of each pass
 
-    def _submaps(self):
+    def each_submap(self):
         """(field on the device, centre) of each submap in turn, put away after use (not the
         active one)."""
         m = self.m
@@ -143,7 +143,7 @@ class StreamedBlend:
     def _blend(self, x: torch.Tensor, value, fill: float, *dims: int) -> torch.Tensor:
         """(M, *dims): sum_i w_i(x) value(f_i, x) / sum_i w_i(x), ``fill`` where no weight reaches x."""
         num, total = torch.zeros(len(x), *dims), torch.zeros(len(x))
-        for f, centre in self._submaps():
+        for f, centre in self.each_submap():
             for part in self._in_box(f, x):
                 xc = x[part].to(self.m.device)
                 w = self._weight(f, centre, xc)
@@ -173,7 +173,7 @@ class StreamedBlend:
     def is_observed(self, x: torch.Tensor) -> torch.Tensor:
         """(M,) bool: :meth:`FusedField.is_observed`."""
         out = torch.zeros(len(x), dtype=torch.bool)
-        for f, _ in self._submaps():
+        for f, _ in self.each_submap():
             for part in self._in_box(f, x):
                 out[part] |= f.is_observed(x[part].to(self.m.device)).cpu()
         return out

@@ -87,7 +87,7 @@ def test_sift_matches_and_trajectory_use_no_ground_truth(one_thread):
         if m is not None:
             torch.testing.assert_close(m[0], other[0], rtol=0, atol=0)
             torch.testing.assert_close(m[1], other[1], rtol=0, atol=0)
-    for k, f in slam_gt.sift.items():
-        np.testing.assert_array_equal(f.uv, slam_blind.sift[k].uv)
+    for k, f in slam_gt.keyframes.sift.items():
+        np.testing.assert_array_equal(f.uv, slam_blind.keyframes.sift[k].uv)
     np.testing.assert_array_equal(res_gt.poses, res_blind.poses)
     assert np.abs(res_gt.poses[-1, :3, 3]).sum() > 0.05      # the camera moved: the comparison bites

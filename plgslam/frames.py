@@ -64,8 +64,15 @@ class FrameCheck:
         frame: millimetres if the median is above 20)."""
         rgb, depth = self.checked(rgb, depth)
         valid = depth[depth > 0]
-        unit = self.unit if self.medians else (1000.0 if valid.size and np.median(valid) > 20 else 1.0)
+        unit = self.unit_for(float(np.median(valid)) if valid.size else 0.0)
         return self.tensors(rgb, depth / np.float32(unit) if unit != 1.0 else depth)
+
+    def unit_for(self, median: float) -> float:
+        """The depth unit of a frame whose median depth is ``median``: the run's, decided by its
+        first frame with depth (a median above 20 means millimetres)."""
+        if self.medians or self.unit != 1.0:
+            return self.unit
+        return 1000.0 if median > 20.0 else 1.0
 
     def in_metres(self, depth: np.ndarray, i: int) -> np.ndarray:
         """(H, W) depth of frame ``i`` in metres, zeros if it is an outlier (see the class)."""
@@ -73,7 +80,7 @@ class FrameCheck:
         if not valid.size:
             return depth
         med = float(np.median(valid))
-        if not self.medians and self.unit == 1.0 and med > 20.0:
+        if self.unit_for(med) != self.unit:
             warnings.warn(f"frame {i}: median depth {med:.0f} looks like millimetres, not metres; dividing "
                           "this and every later frame by 1000", stacklevel=5)
             self.unit = 1000.0

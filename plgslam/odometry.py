@@ -4,8 +4,10 @@ A frame becomes a :class:`Pyramid` (per level: depth, normals from depth, intens
 gradients, intrinsics, and the valid pixels as camera-frame points); :func:`align` estimates
 T_ref_cur, the current camera in the reference camera, from a guess by Gauss-Newton steps on
 :func:`plgslam.ops.odometry_normal_equations` (projective point-to-plane ICP plus a photometric
-term), coarsest level first. Each step is one op launch and one 29-float read-back; the 6x6 solve
-runs on the host in float64.
+term), coarsest level first. The steps run on the frames' device without a host synchronisation
+(a fixed number per level, each two launches: :func:`plgslam.ops.odometry_normal_equations` and
+:func:`plgslam.ops.odometry_pose_update`); one read-back at the end gives the pose and the
+finest level's statistics.
 
 Example::
 
@@ -21,6 +23,7 @@ import torch.nn.functional as F
 
 from . import ops
 from .geometry import so3_exp
+from .ops import unpack_normal_equations
 
 
 @dataclass(frozen=True)
@@ -33,7 +36,6 @@ class OdometryParams:
     huber_photo: float = 0.05          #: Huber threshold of the intensity residual
     max_dist: float = 0.07             #: association distance (m)
     min_eig_ratio: float = 1e-4        #: smaller lambda_min / lambda_max of the finest H: degenerate
-    tol: float = 1e-6                  #: a step below this (rad and m) ends a level
     backend: str = "auto"
 
 
@@ -45,8 +47,8 @@ class Level:
     intensity: torch.Tensor      #: (H, W) grey in [0, 1]
     gradient: torch.Tensor       #: (H, W, 2) d intensity / d u, d v (per pixel)
     K: torch.Tensor              #: (3, 3) intrinsics at this level
-    points: torch.Tensor         #: (N, 3) camera-frame points of the valid pixels
-    point_intensity: torch.Tensor  #: (N,) their intensity
+    points: torch.Tensor         #: (H*W, 3) camera-frame points of the pixels (the origin where depth is missing)
+    point_intensity: torch.Tensor  #: (H*W,) their intensity
 
 
 def grey(rgb: torch.Tensor) -> torch.Tensor:
@@ -118,10 +120,9 @@ def image_gradient(img: torch.Tensor) -> torch.Tensor:
 def make_level(intensity: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> Level:
     """A :class:`Level` from (H, W) intensity and depth and (3, 3) intrinsics."""
     normals = normals_from_depth(depth, K)
-    valid = (depth > 0).reshape(-1)
-    points = vertex_map(depth, K).reshape(-1, 3)[valid].contiguous()
+    points = vertex_map(depth, K).reshape(-1, 3).contiguous()       # the op skips the missing ones (z = 0)
     return Level(depth.contiguous(), normals, intensity.contiguous(), image_gradient(intensity), K.contiguous(),
-                 points, intensity.reshape(-1)[valid].contiguous())
+                 points, intensity.reshape(-1).contiguous())
 
 
 class Pyramid:
@@ -153,17 +154,9 @@ class OdometryResult:
     T: torch.Tensor              #: (4, 4) estimated T_ref_cur (float64, on the host)
     cost: float                  #: cost at the finest level's last step, per inlier
     inliers: int                 #: associated points at the finest level
-    inlier_fraction: float       #: of the finest level's points
+    inlier_fraction: float       #: of the finest level's points with depth
     eig_ratio: float             #: lambda_min / lambda_max of the finest level's H
-    degenerate: bool             #: eig_ratio below OdometryParams.min_eig_ratio (or too few inliers)
-    steps: int                   #: Gauss-Newton steps taken over all levels
-
-
-def solve_step(H: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(6,) Gauss-Newton step -H^{-1} b in float64 (a tiny damping keeps it finite)."""
-    H = H.double().cpu()
-    H = H + torch.eye(6, dtype=torch.float64) * (1e-9 * float(H.diagonal().abs().max()) + 1e-12)
-    return -torch.linalg.solve(H, b.double().cpu())
+    degenerate: bool             #: eig_ratio below OdometryParams.min_eig_ratio, too few inliers, or not finite
 
 
 def update(T: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
@@ -175,12 +168,12 @@ def update(T: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams):
-    """H (6, 6), b (6,), cost, count of the op for ``cur`` against ``ref`` at T_ref_cur ``T``."""
+def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams) -> torch.Tensor:
+    """(29,) packed sums of the op for ``cur`` against ``ref`` at T_ref_cur ``T``."""
     Td = T.to(device=cur.points.device, dtype=cur.points.dtype)
     return ops.odometry_normal_equations(cur.points, cur.point_intensity, Td, ref.K, ref.depth, ref.normals,
                                          ref.intensity, ref.gradient, p.weight_geo, p.weight_photo,
-                                         p.huber_geo, p.huber_photo, p.max_dist, backend=p.backend)
+                                         p.huber_geo, p.huber_photo, p.max_dist, backend=p.backend, packed=True)
 
 
 def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
@@ -188,24 +181,21 @@ def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams =
 
     Both pyramids need at least ``len(params.iters)`` levels. The result's eigenvalue ratio and
     inlier counts come from the normal equations at the final pose of the finest level."""
-    T = T0.detach().double().cpu()
+    fine = cur.levels[0]
+    T = T0.detach().to(device=fine.points.device, dtype=torch.float64)
     n = len(params.iters)
-    steps = 0
-    for lvl in reversed(range(n)):
-        c, r = cur.levels[lvl], ref.levels[lvl]
-        for _ in range(params.iters[n - 1 - lvl]):
-            H, b, _, count = normal_equations(c, r, T, params)
-            if float(count) < 6:
-                break
-            xi = solve_step(H, b)
-            T = update(T, xi)
-            steps += 1
-            if float(xi[:3].norm()) < params.tol and float(xi[3:].norm()) < params.tol:
-                break
-    H, b, cost, count = (x.double().cpu() for x in normal_equations(cur.levels[0], ref.levels[0], T, params))
-    inliers = int(count)
-    eig = torch.linalg.eigvalsh(H)
+    with ops.trusted_inputs():                   # the pyramids are finite by construction; T is checked below
+        for lvl in reversed(range(n)):
+            c, r = cur.levels[lvl], ref.levels[lvl]
+            for _ in range(params.iters[n - 1 - lvl]):
+                T = ops.odometry_pose_update(normal_equations(c, r, T, params), T, backend=params.backend)
+        sums = normal_equations(fine, ref.levels[0], T, params)
+    with_depth = (fine.depth > 0).sum()
+    host = torch.cat([T.reshape(-1), sums.double(), with_depth.double()[None]]).cpu()    # the one read-back
+    finite = bool(torch.isfinite(host).all())
+    T, (H, _, cost, inliers), with_depth = host[:16].reshape(4, 4), unpack_normal_equations(host[16:45]), host[45]
+    cost, inliers, with_depth = float(cost), int(inliers), float(with_depth)
+    eig = torch.linalg.eigvalsh(H) if finite else torch.zeros(6, dtype=torch.float64)
     ratio = float(eig[0] / eig[-1]) if float(eig[-1]) > 0 else 0.0
-    frac = inliers / max(cur.levels[0].points.shape[0], 1)
-    return OdometryResult(T, float(cost) / max(inliers, 1), inliers, frac, ratio,
-                          ratio < params.min_eig_ratio or inliers < 6, steps)
+    return OdometryResult(T, cost / max(inliers, 1), inliers, inliers / max(with_depth, 1), ratio,
+                          not finite or ratio < params.min_eig_ratio or inliers < 6)

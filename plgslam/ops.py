@@ -30,6 +30,7 @@ __all__ = [
     "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
     "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
     "trusted_inputs", "upload", "odometry_normal_equations", "unpack_normal_equations",
+    "odometry_pose_update",
 ]
 _FLOATS = (torch.float32, torch.float64)
 _local = threading.local()
@@ -228,12 +229,13 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
                               ref_depth: torch.Tensor, ref_normals: torch.Tensor, ref_intensity: torch.Tensor,
                               ref_gradient: torch.Tensor, weight_geo: float = 1.0, weight_photo: float = 0.1,
                               huber_geo: float = 0.01, huber_photo: float = 0.05, max_dist: float = 0.1,
-                              backend: str = "auto"):
+                              backend: str = "auto", packed: bool = False):
     """The Gauss-Newton normal equations of dense RGB-D odometry (projective ICP + photometric),
     reduced over all points in one launch. Not differentiable (a solver step, not a loss).
 
     Args:
-        points: (N, 3) current-frame points in its camera coordinates; intensity: (N,) theirs.
+        points: (N, 3) current-frame points in its camera coordinates (those at z <= 0, e.g. pixels
+            without depth, are skipped); intensity: (N,) theirs.
         T: (4, 4) guess of T_ref_cur (current camera -> reference camera).
         K: (3, 3) intrinsics of the reference images.
         ref_depth: (H, W) metres, 0 where missing; ref_normals: (H, W, 3) unit normals in the
@@ -241,6 +243,8 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
             d intensity / d u (column) and / d v (row) per pixel.
         weight_geo, weight_photo: weights of the point-to-plane and photometric terms.
         huber_geo (m), huber_photo: Huber thresholds; max_dist (m): association distance.
+        packed: return the (29,) sums as they are (H's upper triangle, b, cost, count; see
+            :func:`unpack_normal_equations`), the input of :func:`odometry_pose_update`.
     Returns:
         H (6, 6), b (6,), cost (), count () on the device, for the left update
         T <- exp(xi) T with xi = [rotation, translation]: the step is xi = -H^{-1} b.
@@ -266,7 +270,29 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
             raise ValueError(f"{name} must be a finite number >= 0 (> 0 for a Huber threshold), got {v!r}")
     fn = get_op("odometry_normal_equations", backend, points.device)
     with torch.no_grad():
-        packed = fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
-                    ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), float(weight_geo),
-                    float(weight_photo), float(huber_geo), float(huber_photo), float(max_dist))
-    return unpack_normal_equations(packed)
+        sums = fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
+                  ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), float(weight_geo),
+                  float(weight_photo), float(huber_geo), float(huber_photo), float(max_dist))
+    return sums if packed else unpack_normal_equations(sums)
+
+
+def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """One Gauss-Newton update of T_ref_cur from the sums of :func:`odometry_normal_equations`,
+    on their device without a host synchronisation. Not differentiable.
+
+    Args:
+        packed: (29,) the normal equations' sums (float32 or float64); T: (4, 4) float64 pose.
+    Returns:
+        (4, 4) float64 exp(xi) T, xi = -(H + eps I)^{-1} b (eps: a 1e-9 relative damping); T
+        unchanged where fewer than 6 points are associated or the step is not finite.
+    """
+    _check_tensor("packed", packed, ndim=1)
+    if packed.shape[0] != 29:
+        raise ValueError(f"packed must have shape (29,), got {tuple(packed.shape)}")
+    _check_tensor("T", T, ndim=2, dtypes=(torch.float64,))
+    if tuple(T.shape) != (4, 4):
+        raise ValueError(f"T must have shape (4, 4), got {tuple(T.shape)}")
+    _check_same("T", T, "packed", packed, dtype=False)
+    fn = get_op("odometry_pose_update", backend, T.device)
+    with torch.no_grad():
+        return fn(packed.detach(), T.detach().contiguous())

@@ -193,16 +193,17 @@ class Tracker:
         T_wr64 = T_wr.double().cpu()
         res = align(pyr, ref_pyr, invert(T_wr64) @ T_pred64, self.odometry_params())
         self.odometry_result = res
-        T = orthonormalize(T_wr64 @ res.T)
-        step_t = float((T[:3, 3] - T_pred64[:3, 3]).norm())
-        step_r = float(rotation_angle(T_pred64[:3, :3].T @ T[:3, :3]))
-        reason = None
+        T, reason = None, None
         if res.degenerate:
             reason = f"degenerate view (eigenvalue ratio {res.eig_ratio:.1e}, {res.inliers} inliers)"
         elif res.inlier_fraction < cfg.odometry_min_inliers:
             reason = f"only {res.inlier_fraction:.0%} of the points associated"
-        elif step_t > cfg.max_step_trans or step_r > cfg.max_step_rot:
-            reason = f"diverged: {step_t:.2f} m / {step_r:.2f} rad from the prediction"
+        else:
+            T = orthonormalize(T_wr64 @ res.T)
+            step_t = float((T[:3, 3] - T_pred64[:3, 3]).norm())
+            step_r = float(rotation_angle(T_pred64[:3, :3].T @ T[:3, :3]))
+            if step_t > cfg.max_step_trans or step_r > cfg.max_step_rot:
+                reason = f"diverged: {step_t:.2f} m / {step_r:.2f} rad from the prediction"
         if reason is not None:
             self.fallbacks.append((self.frames, reason))
             log.info("odometry falls back to rendering-only tracking: %s", reason)

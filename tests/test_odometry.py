@@ -107,6 +107,69 @@ def test_kernel_with_no_association_gives_zeros(backend, device):
     assert float(count) == 0 and float(cost) == 0 and not H.any() and not b.any()
 
 
+@pytest.mark.parametrize("backend, device", PARAMS)
+def test_points_without_depth_are_skipped(backend, device):
+    points, intensity, *rest = make_inputs(n=300, dtype=torch.float64, seed=5, device=device)
+    want = ops.odometry_normal_equations(points, intensity, *rest, **KW, backend=backend, packed=True)
+    holes = torch.cat([points, torch.zeros(50, 3, dtype=points.dtype, device=device)])
+    got = ops.odometry_normal_equations(holes, torch.cat([intensity, intensity[:50]]), *rest, **KW,
+                                        backend=backend, packed=True)
+    torch.testing.assert_close(got, want)
+
+
+UPDATE_PARAMS = backend_device_params("odometry_pose_update")
+
+
+def _packed(seed, device):
+    args = make_inputs(n=2000, dtype=torch.float64, seed=seed, device=device)
+    return ops.odometry_normal_equations(*args, **KW, backend="torch", packed=True), args[2]
+
+
+def test_pose_update_reference_is_the_gauss_newton_step():
+    packed, T = _packed(3, "cpu")
+    H, b, _, _ = ops.unpack_normal_equations(packed)
+    damped = H + torch.eye(6, dtype=H.dtype) * (1e-9 * H.diagonal().abs().max() + 1e-12)
+    want = update(T, -torch.linalg.solve(damped, b))
+    torch.testing.assert_close(ops.odometry_pose_update(packed, T, backend="torch"), want, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("backend, device", UPDATE_PARAMS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pose_update_kernel_equals_reference(backend, device, seed):
+    packed, T = _packed(seed + 20, device)
+    for sums in (packed, packed.float()):
+        want = ops.odometry_pose_update(sums, T, backend="torch")
+        got = ops.odometry_pose_update(sums, T, backend=backend)
+        assert got.dtype == torch.float64 and got.device == T.device
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+        assert not torch.equal(got, T)
+
+
+@pytest.mark.parametrize("backend, device", UPDATE_PARAMS)
+def test_pose_update_keeps_the_pose_without_a_step(backend, device):
+    packed, T = _packed(4, device)
+    few = packed.clone()
+    few[28] = 5                                     # fewer than 6 associated points
+    nan = packed.clone()
+    nan[3] = float("nan")
+    for sums in (few, torch.zeros_like(packed), nan):
+        with ops.trusted_inputs():
+            assert torch.equal(ops.odometry_pose_update(sums, T, backend=backend), T)
+
+
+@pytest.mark.parametrize("bad, exc, words", [
+    (dict(packed=torch.zeros(28)), ValueError, "packed"),
+    (dict(T=torch.eye(4)), TypeError, "T"),
+    (dict(T=torch.eye(3, dtype=torch.float64)), ValueError, "T"),
+    (dict(packed=torch.full((29,), float("nan"))), ValueError, "packed"),
+])
+def test_pose_update_bad_input(bad, exc, words):
+    args = dict(packed=torch.zeros(29), T=torch.eye(4, dtype=torch.float64))
+    args.update(bad)
+    with pytest.raises(exc, match=words):
+        ops.odometry_pose_update(**args)
+
+
 @pytest.mark.parametrize("bad, exc, words", [
     (dict(points=torch.rand(10, 2)), ValueError, "points"),
     (dict(intensity=torch.rand(9)), ValueError, "intensity"),

@@ -12,3 +12,9 @@ from ...kernels.warp import odometry as K
 def odometry_normal_equations(*args) -> torch.Tensor:
     """Same contract as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
     return K.normal_equations(*args)
+
+
+@torch.no_grad()
+def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Same contract as :func:`plgslam.kernels.reference.odometry.odometry_pose_update`."""
+    return K.pose_update(packed, T)

@@ -14,8 +14,8 @@ projection. With the left update T <- exp(xi) T, xi = [omega, upsilon], dq = ome
     c = \\sum \\lambda \\rho(r)
 
 with Huber weights w(r) = min(1, delta / |r|) and Huber cost rho. A point is associated when
-q_z > 0, its nearest pixel lies in the image with depth > 0 and a unit normal, and
-|q - v| < max_dist; its photometric term also needs the four bilinear neighbours in the image.
+p_z > 0 (one at z <= 0, e.g. a pixel without depth, is skipped), q_z > 0, its nearest pixel
+lies in the image with depth > 0 and a unit normal, and |q - v| < max_dist; its photometric term also needs the four bilinear neighbours in the image.
 """
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def terms(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gr
     zs = torch.where(z > 0, z, torch.ones_like(z))
     u, v = fx * q[:, 0] / zs + cx, fy * q[:, 1] / zs + cy
     ui, vi = torch.floor(u + 0.5), torch.floor(v + 0.5)
-    inside = (z > 0) & (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
+    inside = (points[:, 2] > 0) & (z > 0) & (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
     xi = torch.where(inside, ui, torch.zeros_like(ui)).long()
     yi = torch.where(inside, vi, torch.zeros_like(vi)).long()
     d = ref_depth[yi, xi]
@@ -112,3 +112,40 @@ def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, r
     cost = weight_geo * (rho_g * valid_g).sum() + weight_photo * (rho_p * valid_p).sum()
     count = valid_g.sum().to(points.dtype)
     return torch.cat([H[TRIU[0], TRIU[1]], b, cost[None], count[None]])
+
+
+def _so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """(3,) axis-angle -> (3, 3) rotation (Rodrigues, series near 0)."""
+    t2 = (w * w).sum()
+    t = torch.sqrt(t2 + 1e-24)
+    small = t2 < 1e-8
+    a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)
+    c = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / (t2 + 1e-24))
+    k = torch.zeros(3, 3, dtype=w.dtype, device=w.device)
+    k[0, 1], k[0, 2], k[1, 2] = -w[2], w[1], -w[0]
+    k = k - k.T
+    return torch.eye(3, dtype=w.dtype, device=w.device) + a * k + c * (k @ k)
+
+
+def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """One Gauss-Newton update of a pose from its normal equations, in float64.
+
+    Args:
+        packed: (29,) sums of :func:`odometry_normal_equations`; T: (4, 4) float64 T_ref_cur.
+    Returns:
+        (4, 4) float64 exp(xi) T with xi = [omega, upsilon] = -(H + eps I)^{-1} b (Cholesky;
+        eps = 1e-9 max|diag H| + 1e-12), so R' = exp(omega) R, t' = exp(omega) t + upsilon.
+        T itself where fewer than 6 points are associated, H + eps I is not positive definite
+        or the step is not finite.
+    """
+    H, b, _, count = unpack(packed.double())
+    eye = torch.eye(6, dtype=H.dtype, device=H.device)
+    L, info = torch.linalg.cholesky_ex(H + eye * (1e-9 * H.diagonal().abs().amax() + 1e-12))
+    x = torch.cholesky_solve(b[:, None], L)[:, 0]
+    ok = (count >= 6) & (info == 0) & torch.isfinite(x).all()
+    xi = torch.where(ok, -x, torch.zeros_like(x))
+    R = _so3_exp(xi[:3])
+    out = T.clone()
+    out[:3, :3] = R @ T[:3, :3]
+    out[:3, 3] = R @ T[:3, 3] + xi[3:]
+    return out

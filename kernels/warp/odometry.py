@@ -1,4 +1,5 @@
-"""Dense RGB-D odometry normal equations in Warp: one launch, per-thread partial sums.
+"""Dense RGB-D odometry in Warp: the normal equations in one launch (per-thread partial sums), and
+the pose update from them in one single-thread launch (6x6 Cholesky solve, SO(3) exponential).
 
 Thread t of P walks the points t, t + P, t + 2P, ... (coalesced on CUDA), accumulates its share
 of H (upper triangle), b, the cost and the inlier count in registers and writes them to row t of
@@ -57,7 +58,7 @@ def reduce_kernel(D):
                      T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3])
             i += threads
             z = q[2]
-            if z <= D(0.0):
+            if pz <= D(0.0) or z <= D(0.0):
                 continue
             u = fx * q[0] / z + cx
             v = fy * q[1] / z + cy
@@ -142,3 +143,91 @@ def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intens
               R.arr(ref_intensity), R.arr(ref_gradient),
               D(weight_geo), D(weight_photo), D(huber_geo), D(huber_photo), D(max_dist), threads, R.arr(partial)], dev)
     return partial.sum(0)
+
+
+mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
+vec6d = wp.types.vector(length=6, dtype=wp.float64)
+
+
+@wp.func
+def cholesky_solve6(H: mat66d, b: vec6d, eps: wp.float64):
+    """(x, ok): x = (H + eps I)^{-1} b by Cholesky; ok False where it is not positive definite."""
+    L = mat66d()
+    ok = True
+    for j in range(6):
+        s = H[j, j] + eps
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not (s > wp.float64(0.0)):
+            ok = False
+            s = wp.float64(1.0)
+        L[j, j] = wp.sqrt(s)
+        for i in range(j + 1, 6):
+            t = H[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    y = vec6d()
+    for i in range(6):
+        t = b[i]
+        for k in range(i):
+            t -= L[i, k] * y[k]
+        y[i] = t / L[i, i]
+    x = vec6d()
+    for ii in range(6):
+        i = 5 - ii
+        t = y[i]
+        for k in range(i + 1, 6):
+            t -= L[k, i] * x[k]
+        x[i] = t / L[i, i]
+    return x, ok
+
+
+@wp.kernel(enable_backward=False, module="unique", name="odometry_pose_update")
+def pose_update_kernel(packed: wp.array(dtype=wp.float64), T: wp.array2d(dtype=wp.float64),
+                       out: wp.array2d(dtype=wp.float64)):
+    """One thread: out = exp(xi) T, xi = -(H + eps I)^{-1} b (see the torch reference)."""
+    H = mat66d()
+    b = vec6d()
+    k = int(0)
+    big = wp.float64(0.0)
+    for r in range(6):
+        for col in range(r, 6):
+            H[r, col] = packed[k]
+            H[col, r] = packed[k]
+            k += 1
+        b[r] = packed[21 + r]
+        big = wp.max(big, wp.abs(H[r, r]))
+    x, ok = cholesky_solve6(H, b, wp.float64(1e-9) * big + wp.float64(1e-12))
+    finite = True
+    for r in range(6):
+        if not wp.isfinite(x[r]):
+            finite = False
+    w = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    v = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    if ok and finite and packed[28] >= wp.float64(6.0):
+        w = wp.vec3d(-x[0], -x[1], -x[2])
+        v = wp.vec3d(-x[3], -x[4], -x[5])
+    t2 = wp.dot(w, w)
+    t = wp.sqrt(t2 + wp.float64(1e-24))
+    a = wp.sin(t) / t
+    c = (wp.float64(1.0) - wp.cos(t)) / (t2 + wp.float64(1e-24))
+    if t2 < wp.float64(1e-8):
+        a = wp.float64(1.0) - t2 / wp.float64(6.0)
+        c = wp.float64(0.5) - t2 / wp.float64(24.0)
+    K = wp.skew(w)
+    R = wp.identity(n=3, dtype=wp.float64) + a * K + c * (K @ K)
+    for r in range(3):
+        for q in range(3):
+            out[r, q] = R[r, 0] * T[0, q] + R[r, 1] * T[1, q] + R[r, 2] * T[2, q]
+        out[r, 3] = R[r, 0] * T[0, 3] + R[r, 1] * T[1, 3] + R[r, 2] * T[2, 3] + v[r]
+        out[3, r] = T[3, r]
+    out[3, 3] = T[3, 3]
+
+
+def pose_update(packed: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """(4, 4) float64, as :func:`plgslam.kernels.reference.odometry.odometry_pose_update`."""
+    out = torch.empty_like(T)
+    sums = packed.double().contiguous()                 # alive until the launch is queued
+    R.launch(pose_update_kernel, 1, [R.arr(sums), R.arr(T), R.arr(out)], T.device)
+    return out

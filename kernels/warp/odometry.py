@@ -32,6 +32,12 @@ def reduce_kernel(D):
             return D(1.0), D(0.5) * r * r
         return delta / a, delta * (a - D(0.5) * delta)
 
+    @wp.func
+    def accumulate(Hm: mat6, b: vec6, cost: D, J: vec6, r: D, weight: D, delta: D):
+        """(H, b, cost) plus one robust residual r of Jacobian J and term weight ``weight``."""
+        wr, rho = huber_weight(r, delta)
+        return Hm + (weight * wr) * wp.outer(J, J), b + (weight * wr * r) * J, cost + weight * rho
+
     @wp.kernel(enable_backward=False, module="unique", name=f"odometry_reduce_{D.__name__}")
     def odometry_reduce(points: wp.array2d(dtype=D), intensity: wp.array(dtype=D), T: wp.array2d(dtype=D),
                         K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
@@ -81,10 +87,7 @@ def reduce_kernel(D):
             r = wp.dot(nrm, diff)
             c = wp.cross(q, nrm)
             J = vec6(c[0], c[1], c[2], nrm[0], nrm[1], nrm[2])
-            wr, rho = huber_weight(r, d_geo)
-            Hm += (w_geo * wr) * wp.outer(J, J)
-            b += (w_geo * wr * r) * J
-            cost += w_geo * rho
+            Hm, b, cost = accumulate(Hm, b, cost, J, r, w_geo, d_geo)
             if u < D(0.0) or u >= D(w - 1) or v < D(0.0) or v >= D(h - 1):
                 continue
             u0 = wp.floor(u)
@@ -107,10 +110,7 @@ def reduce_kernel(D):
             g = vec3(gu * fx / z, gv * fy / z, -(gu * fx * q[0] + gv * fy * q[1]) / (z * z))
             cg = wp.cross(q, g)
             Jp = vec6(cg[0], cg[1], cg[2], g[0], g[1], g[2])
-            wpr, rhop = huber_weight(rp, d_photo)
-            Hm += (w_photo * wpr) * wp.outer(Jp, Jp)
-            b += (w_photo * wpr * rp) * Jp
-            cost += w_photo * rhop
+            Hm, b, cost = accumulate(Hm, b, cost, Jp, rp, w_photo, d_photo)
         k = int(0)
         for r6 in range(6):
             for c6 in range(r6, 6):

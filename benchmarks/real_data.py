@@ -11,7 +11,9 @@ process under ``--peer-timeout``: its frame-to-model pipeline has been seen to h
     o3d_f2m        Open3D's dense SLAM (t.pipelines.slam): frame to model, TSDF voxel blocks, raycast
 
 Scores: ATE RMSE / mean / max (cm, after rigid alignment) and frames per second of the frame
-loop (plgslam: tracking and mapping; its final global BA and meshing are not counted).
+loop (plgslam: tracking and mapping; its final global BA and meshing are not counted); for
+plgslam also the tracking time per frame, mean and median (the first frame, which starts the
+map, left out of the median).
 
     python -m benchmarks.real_data --device cpu --size 320x240 --seeds 0 1 2
     python -m benchmarks.real_data --device cuda --sequences teddy fr1_rpy --out benchmarks/results/real-data-h100.json
@@ -89,14 +91,17 @@ def run_plgslam(frames: dict, dataset, args, seed: int) -> dict:
     cfg, _ = choose_config(dataset, args.config, [f"device={args.device}", f"seed={seed}", *args.set])
     slam = SLAM(cfg, intrinsics=dataset.intrinsics)
     n = len(frames["rgb"])
-    t0 = time.perf_counter()
+    t0, per_frame = time.perf_counter(), []
     for i in range(n):
+        before = slam.timings["track"]
         slam.track(frames["rgb"][i], frames["depth"][i], float(frames["t"][i]))
+        per_frame.append(slam.timings["track"] - before)
     slam.flush()
     loop = time.perf_counter() - t0
     slam.finish()
     row = ate_row(slam.trajectory(), frames["gt"], loop)
-    row.update(seed=seed, tracking_failures=len(slam.failures), track_s_per_frame=slam.timings["track"] / n)
+    row.update(seed=seed, tracking_failures=len(slam.failures), track_s_per_frame=slam.timings["track"] / n,
+               track_ms_median=float(np.median(per_frame[1:])) * 1e3 if n > 1 else None)
     slam.close()
     return row
 
@@ -221,7 +226,7 @@ def load_frames(dataset, frames: int | None) -> dict:
 def summary(rows: list[dict]) -> dict:
     """Mean and sample standard deviation over seeds of each measure."""
     out = {}
-    for key in ("ate_rmse_cm", "ate_mean_cm", "ate_max_cm", "fps", "track_s_per_frame"):
+    for key in ("ate_rmse_cm", "ate_mean_cm", "ate_max_cm", "fps", "track_s_per_frame", "track_ms_median"):
         v = np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
         if len(v):
             out[key] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": len(v)}
@@ -229,22 +234,23 @@ def summary(rows: list[dict]) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = ["| sequence | system | ATE RMSE [cm] | mean [cm] | max [cm] | FPS | tracking [s/frame] |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| sequence | system | ATE RMSE [cm] | mean [cm] | max [cm] | FPS | tracking [s/frame] | median [ms] |",
+             "|---|---|---|---|---|---|---|---|"]
     for seq, res in results.items():
         s = res["plgslam"]["summary"]
         cell = lambda k, d=2: (f"{s[k]['mean']:.{d}f} ± {s[k]['std']:.{d}f}" if k in s else "-")
         lines.append(f"| {seq} | plgslam ({s.get('ate_rmse_cm', {}).get('n', 0)} seeds) | {cell('ate_rmse_cm')} | "
-                     f"{cell('ate_mean_cm')} | {cell('ate_max_cm')} | {cell('fps', 1)} | {cell('track_s_per_frame', 3)} |")
+                     f"{cell('ate_mean_cm')} | {cell('ate_max_cm')} | {cell('fps', 1)} | {cell('track_s_per_frame', 3)} | "
+                     f"{cell('track_ms_median', 1)} |")
         for peer in PEERS:
             r = res.get(peer)
             if r is None:
                 continue
             if "not_run" in r:
-                lines.append(f"| {seq} | {peer} | not run: {r['not_run']} | | | | |")
+                lines.append(f"| {seq} | {peer} | not run: {r['not_run']} | | | | | |")
             else:
                 lines.append(f"| {seq} | {peer} | {r['ate_rmse_cm']:.2f} | {r['ate_mean_cm']:.2f} | "
-                             f"{r['ate_max_cm']:.2f} | {r['fps']:.1f} | {1 / r['fps']:.3f} |")
+                             f"{r['ate_max_cm']:.2f} | {r['fps']:.1f} | {1 / r['fps']:.3f} | |")
     return "\n".join(lines)
 
 

@@ -159,7 +159,7 @@ class GlobalBAConfig:
 
 @dataclass(frozen=True)
 class MeshConfig:
-    voxel: float = 0.04                   #: marching cubes spacing (m)
+    voxel: float = 0.02                   #: marching cubes spacing (m); finer gains < 1 % (docs/benchmarks.md)
     visibility: bool = True               #: mesh only space seen by a keyframe
     surface_share: float = 0.5            #: ... and where submaps that saw a surface carry this share of the fusion
 

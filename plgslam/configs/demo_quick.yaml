@@ -1,4 +1,4 @@
-# A first look in a few minutes on a laptop CPU (make demo: 40 frames at 80x60): fewer rays,
+# A first look in a few minutes on a laptop CPU (make demo: 40 frames at 160x120): fewer rays,
 # samples and iterations than the defaults, a coarser mesh, 3 short final global BA rounds.
 render:
   n_stratified: 16

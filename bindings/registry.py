@@ -4,6 +4,7 @@ Nothing is imported or initialised until an op is first called with that backend
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import os
@@ -31,7 +32,7 @@ _INSTALL_HINT = {
 AUTO_ORDER = {
     "cuda": {"triplane_sample": ("taichi", "warp", "torch"), "*": ("warp", "taichi", "torch")},
     "cpu": {"triplane_sample": ("warp", "torch"), "sample_along_rays": ("warp", "torch"),
-            "odometry_normal_equations": ("warp", "torch"), "odometry_pose_update": ("torch",), "*": ("torch",)},
+            "odometry_normal_equations": ("warp", "torch"), "odometry_pose_update": ("warp", "torch"), "*": ("torch",)},
 }
 _cache: dict = {}
 
@@ -42,10 +43,13 @@ def _module_name(backend: str, op_module: str) -> str:
     return f"{_PACKAGE}.{backend}.{op_module}"
 
 
-def _missing_packages(backend: str) -> list[str]:
-    return [m for m in _REQUIRES.get(backend, ()) if importlib.util.find_spec(m) is None]
+@functools.lru_cache(maxsize=None)
+def _missing_packages(backend: str) -> tuple[str, ...]:
+    """(Cached, as is :func:`_has_binding`: an op call must not search the import path, ~1 ms.)"""
+    return tuple(m for m in _REQUIRES.get(backend, ()) if importlib.util.find_spec(m) is None)
 
 
+@functools.lru_cache(maxsize=None)
 def _has_binding(backend: str, op_module: str) -> bool:
     try:
         return importlib.util.find_spec(_module_name(backend, op_module)) is not None
@@ -73,7 +77,7 @@ def resolve_backend(backend: str, device: torch.device, op: str | None = None) -
             if b in usable:
                 return b
         return "torch"
-    missing = _missing_packages(backend)
+    missing = list(_missing_packages(backend))
     if missing:
         raise RuntimeError(f"backend={backend!r} needs the Python package(s) {missing}: {_INSTALL_HINT[backend]}")
     if op is not None and not _has_binding(backend, OPS[op]):

@@ -108,6 +108,16 @@ def test_kernel_with_no_association_gives_zeros(backend, device):
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
+def test_a_non_finite_pose_associates_nothing(backend, device):
+    points, intensity, T, *rest = make_inputs(n=100, dtype=torch.float32, device=device)
+    T = T.clone()
+    T[0, 3] = float("nan")                      # unchecked inside trusted_inputs: must not index out of bounds
+    with ops.trusted_inputs():
+        H, b, cost, count = ops.odometry_normal_equations(points, intensity, T, *rest, **KW, backend=backend)
+    assert float(count) == 0 and float(cost) == 0 and not H.any() and not b.any()
+
+
+@pytest.mark.parametrize("backend, device", PARAMS)
 def test_points_without_depth_are_skipped(backend, device):
     points, intensity, *rest = make_inputs(n=300, dtype=torch.float64, seed=5, device=device)
     want = ops.odometry_normal_equations(points, intensity, *rest, **KW, backend=backend, packed=True)
@@ -256,3 +266,12 @@ def test_a_textureless_plane_is_degenerate(device):
     T0 = update(torch.eye(4, dtype=torch.float64), torch.tensor([0, 0, 0.01, 0.02, 0.0, 0.01], dtype=torch.float64))
     res = align(pyr, pyr, T0)
     assert res.degenerate and res.eig_ratio < 1e-6 and res.inliers > 1000
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_non_finite_guess_is_degenerate_not_a_pose(room, device):
+    ref_pyr, cur_pyr, _ = _pyramids(room, 0, 1, device=device)
+    T0 = torch.eye(4, dtype=torch.float64)
+    T0[0, 3] = float("nan")
+    res = align(cur_pyr, ref_pyr, T0)
+    assert res.degenerate and res.inliers == 0

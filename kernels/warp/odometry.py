@@ -64,31 +64,31 @@ def reduce_kernel(D):
                      T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3])
             i += threads
             z = q[2]
-            if pz <= D(0.0) or z <= D(0.0):
+            if not (pz > D(0.0) and z > D(0.0)):      # written so that NaN fails every test
                 continue
             u = fx * q[0] / z + cx
             v = fy * q[1] / z + cy
             uf = wp.floor(u + D(0.5))
             vf = wp.floor(v + D(0.5))
-            if uf < D(0.0) or uf > D(w - 1) or vf < D(0.0) or vf > D(h - 1):
+            if not (uf >= D(0.0) and uf <= D(w - 1) and vf >= D(0.0) and vf <= D(h - 1)):
                 continue
             xi = int(uf)
             yi = int(vf)
             d = ref_depth[yi, xi]
-            if d <= D(0.0):
+            if not (d > D(0.0)):
                 continue
             nrm = vec3(ref_normals[yi, xi, 0], ref_normals[yi, xi, 1], ref_normals[yi, xi, 2])
             if wp.dot(nrm, nrm) <= D(0.5):
                 continue
             diff = q - vec3((uf - cx) / fx * d, (vf - cy) / fy * d, d)
-            if wp.dot(diff, diff) >= max_dist * max_dist:
+            if not (wp.dot(diff, diff) < max_dist * max_dist):
                 continue
             count += D(1.0)
             r = wp.dot(nrm, diff)
             c = wp.cross(q, nrm)
             J = vec6(c[0], c[1], c[2], nrm[0], nrm[1], nrm[2])
             Hm, b, cost = accumulate(Hm, b, cost, J, r, w_geo, d_geo)
-            if u < D(0.0) or u >= D(w - 1) or v < D(0.0) or v >= D(h - 1):
+            if not (u >= D(0.0) and u < D(w - 1) and v >= D(0.0) and v < D(h - 1)):
                 continue
             u0 = wp.floor(u)
             v0 = wp.floor(v)

@@ -184,6 +184,28 @@ def test_backend_gradcheck_fp64(backend, device):
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
+def test_backend_gradcheck_fp64_at_a_parallel_size(backend, device):
+    """150 points x 2 levels x 32 channels: past the size below which the CPU kernels run
+    serially, so Taichi's CPU backward takes its per-thread gradient copies."""
+    pts, feats, layout = make_inputs(n=150, res=((4, 3, 5), (3, 4, 3)), channels=32, margin=0.01)
+    pts = pts.to(device).requires_grad_()
+    feats = feats.to(device).requires_grad_()
+    assert torch.autograd.gradcheck(lambda p, f: ops.triplane_sample(p, f, layout, backend=backend), (pts, feats))
+
+
+@pytest.mark.parametrize("backend, device", PARAMS)
+def test_backend_feature_gradient_alone(backend, device):
+    pts, feats, layout = make_inputs(n=2000, res=((31, 31, 16), (61, 61, 31)), channels=32, dtype=torch.float32)
+    gout = torch.randn(pts.shape[0], layout.out_channels, generator=seeded(8))
+    grads = []
+    for b in ("torch", backend):
+        f = feats.clone().to(device).requires_grad_()
+        ops.triplane_sample(pts.to(device), f, layout, backend=b).backward(gout.to(device))
+        grads.append(f.grad)
+    torch.testing.assert_close(grads[1], grads[0], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("backend, device", PARAMS)
 def test_backend_non_contiguous_and_empty(backend, device):
     pts, feats, layout = make_inputs(n=100, dtype=torch.float32)
     wide = torch.cat([pts, pts], dim=1).to(device)[:, ::2]  # strided view (100, 3)

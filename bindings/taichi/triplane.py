@@ -1,10 +1,22 @@
 """Taichi tri-plane sampling as a torch.autograd.Function (gradients to features and points)."""
 from __future__ import annotations
 
+import os
+
 import torch
 
 from ...kernels.taichi import _runtime as rt
 from ...kernels.taichi import triplane as K
+
+
+#: at most this many bytes of per-thread feature-gradient copies on the CPU
+PRIVATE_BYTES = 256 * 2 ** 20
+
+
+def private_blocks(features: torch.Tensor) -> int:
+    """Threads of the CPU backward, each with its own copy of the feature gradient (within PRIVATE_BYTES)."""
+    per = features.numel() * features.element_size()
+    return max(1, min(os.cpu_count() or 1, PRIVATE_BYTES // max(per, 1)))
 
 
 class _TriplaneSample(torch.autograd.Function):
@@ -30,7 +42,13 @@ class _TriplaneSample(torch.autograd.Function):
         gpts = torch.zeros_like(pts) if need_p else None
         gfeat = torch.zeros_like(feats) if need_f else None
         n, c = pts.shape[0], layout.channels
-        if n and (need_p or need_f):
+        if n and need_f and rt.is_cpu() and not rt.serial(n * c * layout.num_levels):
+            blocks = private_blocks(feats)
+            gpriv = feats.new_zeros(blocks, *feats.shape)
+            K.backward_private(pts.dtype, layout.num_levels, c, need_p)(
+                pts, feats, layout.meta(pts.device), grad_out.contiguous(), gpriv, gpts if need_p else pts.new_zeros(1, 1))
+            torch.sum(gpriv, 0, out=gfeat)
+        elif n and (need_p or need_f):
             rt.ensure(pts.device)
             dummy = pts.new_zeros(1, 1)
             K.backward(pts.dtype, layout.num_levels, c, rt.is_cpu(), rt.serial(n * c * layout.num_levels),

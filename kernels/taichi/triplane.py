@@ -143,3 +143,53 @@ def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
                 bwd_point(pts, feat, meta, gout, gfeat, gpts, n, c, c + 1)
 
     return rt.Launcher(triplane_bwd)
+
+
+@functools.lru_cache(maxsize=None)
+def backward_private(dtype, levels: int, channels: int, need_points: bool) -> rt.Launcher:
+    """CPU backward without atomics: Launcher(points, features, meta, grad_out, grad_private
+    (B, T, C) zeros, grad_points (N, 3) zeros). Block b of B (one CPU thread each) takes the
+    points b, b + B, ... and adds its feature gradients into its own slice grad_private[b] by
+    plain loads and stores; the caller sums the B slices. Point gradients go straight to their row."""
+    D, L, C = rt.ti_dtype(dtype), levels, channels
+    corner, point, _fwd = _helpers(D, L, C)
+
+    @ti.func
+    def add(g: ti.template(), b, i, c, v):
+        g[b, i, c] = g[b, i, c] + v           # not `+=`: Taichi makes that an atomic
+
+    @ti.kernel
+    def triplane_bwd_private(pts: _nd(dtype=D, ndim=2), feat: _nd(dtype=D, ndim=2),
+                             meta: _nd(dtype=ti.i32, ndim=2), gout: _nd(dtype=D, ndim=2),
+                             gpriv: _nd(dtype=D, ndim=3), gpts: _nd(dtype=D, ndim=2)):
+        blocks = gpriv.shape[0]
+        for blk in range(blocks):                       # the parallel loop: one block per thread
+            n = blk
+            while n < pts.shape[0]:
+                u, ok = point(pts, n)
+                if ok:
+                    du = ti.Vector.zero(D, 3)
+                    for l in range(L):
+                        for p in ti.static(range(3)):
+                            a, b = ti.static(AXES[p][0], AXES[p][1])
+                            base, fc, fr, w, h = corner(meta, 3 * l + p, u[a], u[b])
+                            da, db = D(0.0), D(0.0)
+                            for c in range(C):
+                                g = gout[n, l * C + c]
+                                add(gpriv, blk, base, c, g * (1 - fc) * (1 - fr))
+                                add(gpriv, blk, base + 1, c, g * fc * (1 - fr))
+                                add(gpriv, blk, base + w, c, g * (1 - fc) * fr)
+                                add(gpriv, blk, base + w + 1, c, g * fc * fr)
+                                if ti.static(need_points):
+                                    v00, v01 = feat[base, c], feat[base + 1, c]
+                                    v10, v11 = feat[base + w, c], feat[base + w + 1, c]
+                                    da += g * ((v01 - v00) * (1 - fr) + (v11 - v10) * fr)
+                                    db += g * ((v10 - v00) * (1 - fc) + (v11 - v01) * fc)
+                            du[a] += da * (w - 1)
+                            du[b] += db * (h - 1)
+                    if ti.static(need_points):
+                        for k in ti.static(range(3)):
+                            gpts[n, k] = du[k]
+                n += blocks
+
+    return rt.Launcher(triplane_bwd_private)

@@ -176,18 +176,11 @@ def test_backend_on_texel_borders_and_faces(backend, device):
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
-def test_backend_gradcheck_fp64(backend, device):
-    pts, feats, layout = make_inputs(n=12, res=((4, 3, 5), (3, 4, 3)), channels=2, margin=0.01)
-    pts = pts.to(device).requires_grad_()
-    feats = feats.to(device).requires_grad_()
-    assert torch.autograd.gradcheck(lambda p, f: ops.triplane_sample(p, f, layout, backend=backend), (pts, feats))
-
-
-@pytest.mark.parametrize("backend, device", PARAMS)
-def test_backend_gradcheck_fp64_at_a_parallel_size(backend, device):
-    """150 points x 2 levels x 32 channels: past the size below which the CPU kernels run
-    serially, so Taichi's CPU backward takes its per-thread gradient copies."""
-    pts, feats, layout = make_inputs(n=150, res=((4, 3, 5), (3, 4, 3)), channels=32, margin=0.01)
+@pytest.mark.parametrize("n, channels", [(12, 2), (150, 32)])
+def test_backend_gradcheck_fp64(backend, device, n, channels):
+    """(150 points x 2 levels x 32 channels is past the size below which the CPU kernels run
+    serially, so Taichi's CPU backward takes its per-thread gradient copies.)"""
+    pts, feats, layout = make_inputs(n=n, res=((4, 3, 5), (3, 4, 3)), channels=channels, margin=0.01)
     pts = pts.to(device).requires_grad_()
     feats = feats.to(device).requires_grad_()
     assert torch.autograd.gradcheck(lambda p, f: ops.triplane_sample(p, f, layout, backend=backend), (pts, feats))

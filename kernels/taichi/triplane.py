@@ -92,18 +92,22 @@ def forward(dtype, levels: int, channels: int, per_point: bool, serial: bool) ->
     return rt.Launcher(triplane_fwd)
 
 
-@functools.lru_cache(maxsize=None)
-def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
-             need_points: bool, need_features: bool) -> rt.Launcher:
-    """Launcher(points, features, meta, grad_out (N, L*C), grad_features (T, C) zeros,
-    grad_points (N, 3) zeros); a gradient not needed may be any (1, 1) tensor of the dtype.
-    Feature gradients scatter with atomics; point gradients reduce over channels."""
-    D, L, C = rt.ti_dtype(dtype), levels, channels
+def _bwd_point(D, L: int, C: int, need_points: bool, need_features: bool, private: bool):
+    """The backward of one point over channels c_lo <= c < c_hi, as a ti.func. ``private``: the
+    feature gradient is block ``blk``'s own slice gfeat[blk] (plain loads and stores) and the
+    point's row is written; else both scatter with atomics (``blk`` unused)."""
     corner, point, _fwd = _helpers(D, L, C)
 
     @ti.func
+    def add_feat(g: ti.template(), blk, i, c, v):
+        if ti.static(private):
+            g[blk, i, c] = g[blk, i, c] + v           # not `+=`: Taichi makes that an atomic
+        else:
+            ti.atomic_add(g[i, c], v)
+
+    @ti.func
     def bwd_point(pts: ti.template(), feat: ti.template(), meta: ti.template(), gout: ti.template(),
-                  gfeat: ti.template(), gpts: ti.template(), n, c_lo, c_hi):
+                  gfeat: ti.template(), gpts: ti.template(), n, c_lo, c_hi, blk):
         u, ok = point(pts, n)
         if ok:
             du = ti.Vector.zero(D, 3)
@@ -115,10 +119,10 @@ def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
                     for c in range(c_lo, c_hi):
                         g = gout[n, l * C + c]
                         if ti.static(need_features):
-                            ti.atomic_add(gfeat[base, c], g * (1 - fc) * (1 - fr))
-                            ti.atomic_add(gfeat[base + 1, c], g * fc * (1 - fr))
-                            ti.atomic_add(gfeat[base + w, c], g * (1 - fc) * fr)
-                            ti.atomic_add(gfeat[base + w + 1, c], g * fc * fr)
+                            add_feat(gfeat, blk, base, c, g * (1 - fc) * (1 - fr))
+                            add_feat(gfeat, blk, base + 1, c, g * fc * (1 - fr))
+                            add_feat(gfeat, blk, base + w, c, g * (1 - fc) * fr)
+                            add_feat(gfeat, blk, base + w + 1, c, g * fc * fr)
                         if ti.static(need_points):
                             v00, v01 = feat[base, c], feat[base + 1, c]
                             v10, v11 = feat[base + w, c], feat[base + w + 1, c]
@@ -128,7 +132,22 @@ def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
                     du[b] += db * (h - 1)
             if ti.static(need_points):
                 for k in ti.static(range(3)):
-                    ti.atomic_add(gpts[n, k], du[k])
+                    if ti.static(private):
+                        gpts[n, k] = du[k]
+                    else:
+                        ti.atomic_add(gpts[n, k], du[k])
+
+    return bwd_point
+
+
+@functools.lru_cache(maxsize=None)
+def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
+             need_points: bool, need_features: bool) -> rt.Launcher:
+    """Launcher(points, features, meta, grad_out (N, L*C), grad_features (T, C) zeros,
+    grad_points (N, 3) zeros); a gradient not needed may be any (1, 1) tensor of the dtype.
+    Feature gradients scatter with atomics; point gradients reduce over channels."""
+    D, C = rt.ti_dtype(dtype), channels
+    bwd_point = _bwd_point(D, levels, C, need_points, need_features, private=False)
 
     @ti.kernel
     def triplane_bwd(pts: _nd(dtype=D, ndim=2), feat: _nd(dtype=D, ndim=2),
@@ -137,10 +156,10 @@ def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
         ti.loop_config(serialize=serial)
         if ti.static(per_point):
             for n in range(pts.shape[0]):
-                bwd_point(pts, feat, meta, gout, gfeat, gpts, n, 0, C)
+                bwd_point(pts, feat, meta, gout, gfeat, gpts, n, 0, C, 0)
         else:
             for n, c in ti.ndrange(pts.shape[0], C):
-                bwd_point(pts, feat, meta, gout, gfeat, gpts, n, c, c + 1)
+                bwd_point(pts, feat, meta, gout, gfeat, gpts, n, c, c + 1, 0)
 
     return rt.Launcher(triplane_bwd)
 
@@ -149,14 +168,10 @@ def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
 def backward_private(dtype, levels: int, channels: int, need_points: bool) -> rt.Launcher:
     """CPU backward without atomics: Launcher(points, features, meta, grad_out, grad_private
     (B, T, C) zeros, grad_points (N, 3) zeros). Block b of B (one CPU thread each) takes the
-    points b, b + B, ... and adds its feature gradients into its own slice grad_private[b] by
-    plain loads and stores; the caller sums the B slices. Point gradients go straight to their row."""
-    D, L, C = rt.ti_dtype(dtype), levels, channels
-    corner, point, _fwd = _helpers(D, L, C)
-
-    @ti.func
-    def add(g: ti.template(), b, i, c, v):
-        g[b, i, c] = g[b, i, c] + v           # not `+=`: Taichi makes that an atomic
+    points b, b + B, ... and adds its feature gradients into its own slice grad_private[b]; the
+    caller sums the B slices. Point gradients go straight to their row."""
+    D, C = rt.ti_dtype(dtype), channels
+    bwd_point = _bwd_point(D, levels, C, need_points, True, private=True)
 
     @ti.kernel
     def triplane_bwd_private(pts: _nd(dtype=D, ndim=2), feat: _nd(dtype=D, ndim=2),
@@ -166,30 +181,7 @@ def backward_private(dtype, levels: int, channels: int, need_points: bool) -> rt
         for blk in range(blocks):                       # the parallel loop: one block per thread
             n = blk
             while n < pts.shape[0]:
-                u, ok = point(pts, n)
-                if ok:
-                    du = ti.Vector.zero(D, 3)
-                    for l in range(L):
-                        for p in ti.static(range(3)):
-                            a, b = ti.static(AXES[p][0], AXES[p][1])
-                            base, fc, fr, w, h = corner(meta, 3 * l + p, u[a], u[b])
-                            da, db = D(0.0), D(0.0)
-                            for c in range(C):
-                                g = gout[n, l * C + c]
-                                add(gpriv, blk, base, c, g * (1 - fc) * (1 - fr))
-                                add(gpriv, blk, base + 1, c, g * fc * (1 - fr))
-                                add(gpriv, blk, base + w, c, g * (1 - fc) * fr)
-                                add(gpriv, blk, base + w + 1, c, g * fc * fr)
-                                if ti.static(need_points):
-                                    v00, v01 = feat[base, c], feat[base + 1, c]
-                                    v10, v11 = feat[base + w, c], feat[base + w + 1, c]
-                                    da += g * ((v01 - v00) * (1 - fr) + (v11 - v10) * fr)
-                                    db += g * ((v10 - v00) * (1 - fc) + (v11 - v01) * fc)
-                            du[a] += da * (w - 1)
-                            du[b] += db * (h - 1)
-                    if ti.static(need_points):
-                        for k in ti.static(range(3)):
-                            gpts[n, k] = du[k]
+                bwd_point(pts, feat, meta, gout, gpriv, gpts, n, 0, C, blk)
                 n += blocks
 
     return rt.Launcher(triplane_bwd_private)

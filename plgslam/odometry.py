@@ -16,7 +16,7 @@ Example::
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -148,6 +148,10 @@ class Pyramid:
             levels.append(make_level(I, D, K))
         return cls(levels)
 
+    def clone(self) -> "Pyramid":
+        """A copy with its own tensors."""
+        return Pyramid([Level(*[getattr(lv, f.name).clone() for f in fields(Level)]) for lv in self.levels])
+
 
 @dataclass
 class OdometryResult:
@@ -176,22 +180,26 @@ def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams)
                                          p.huber_geo, p.huber_photo, p.max_dist, backend=p.backend, packed=True)
 
 
-def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
-    """T_ref_cur by coarse-to-fine Gauss-Newton from the guess ``T0`` (4, 4).
-
-    Both pyramids need at least ``len(params.iters)`` levels. The result's eigenvalue ratio and
-    inlier counts come from the normal equations at the final pose of the finest level."""
+def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor,
+                 params: OdometryParams = OdometryParams()) -> torch.Tensor:
+    """The steps of :func:`align` without a host synchronisation (CUDA-graph safe): (46,) float64 on
+    the frames' device, T_ref_cur (16, row-major), the finest level's 29 packed sums at it
+    (:func:`plgslam.ops.unpack_normal_equations`) and the number of its pixels with depth."""
     fine = cur.levels[0]
     T = T0.detach().to(device=fine.points.device, dtype=torch.float64)
     n = len(params.iters)
-    with ops.trusted_inputs():                   # the pyramids are finite by construction; T is checked below
+    with ops.trusted_inputs():                   # the pyramids are finite by construction; T is checked after
         for lvl in reversed(range(n)):
             c, r = cur.levels[lvl], ref.levels[lvl]
             for _ in range(params.iters[n - 1 - lvl]):
                 T = ops.odometry_pose_update(normal_equations(c, r, T, params), T, backend=params.backend)
         sums = normal_equations(fine, ref.levels[0], T, params)
-    with_depth = (fine.depth > 0).sum()
-    host = torch.cat([T.reshape(-1), sums.double(), with_depth.double()[None]]).cpu()    # the one read-back
+    return torch.cat([T.reshape(-1), sums.double(), (fine.depth > 0).sum().double()[None]])
+
+
+def read_result(packed: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
+    """The :class:`OdometryResult` of :func:`align_device`'s (46,) output (one read-back)."""
+    host = packed.cpu()
     finite = bool(torch.isfinite(host).all())
     T, (H, _, cost, inliers), with_depth = host[:16].reshape(4, 4), unpack_normal_equations(host[16:45]), host[45]
     cost, inliers, with_depth = float(cost), int(inliers), float(with_depth)
@@ -199,3 +207,11 @@ def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams =
     ratio = float(eig[0] / eig[-1]) if float(eig[-1]) > 0 else 0.0
     return OdometryResult(T, cost / max(inliers, 1), inliers, inliers / max(with_depth, 1), ratio,
                           not finite or ratio < params.min_eig_ratio or inliers < 6)
+
+
+def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
+    """T_ref_cur by coarse-to-fine Gauss-Newton from the guess ``T0`` (4, 4).
+
+    Both pyramids need at least ``len(params.iters)`` levels. The result's eigenvalue ratio and
+    inlier counts come from the normal equations at the final pose of the finest level."""
+    return read_result(align_device(cur, ref, T0, params), params)

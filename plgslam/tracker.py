@@ -10,12 +10,11 @@ The rendering-loss pose is the constant-velocity prediction updated by a minimal
 the camera centre, translation); outlier pixels (depth error > k x median) are masked out.
 With ``tracking.max_iters`` above ``iters``, further blocks of ``iters`` iterations follow, each
 from the best pose of the last, while a block still moves the pose (:meth:`Tracker._still_moving`).
-With ``tracking.cuda_graph`` on CUDA, the whole optimisation (every iteration's render, loss,
-gradient and Adam step) is captured once as a CUDA graph and replayed for each frame
-(:class:`TrackingGraph`): one launch instead of ~450 torch ops per iteration. The first replay
-is checked against eager execution; a failed capture or a mismatch turns graphs off with a
-warning. Off by default: its tests pass on an H100, but its accuracy on teddy is not yet settled
-(docs/benchmarks.md).
+With ``tracking.cuda_graph`` on CUDA, two captured CUDA graphs are replayed for each frame: the
+odometry's (pyramid and every Gauss-Newton step, :class:`~plgslam.graphs.OdometryGraph`) and the
+rendering-loss optimisation's (every iteration's render, loss, gradient and Adam step,
+:class:`TrackingGraph`): one launch each instead of hundreds of kernels. Each graph's first replay
+is checked against eager execution; a failed capture or a mismatch turns graphs off with a warning.
 """
 from __future__ import annotations
 
@@ -30,8 +29,9 @@ import torch
 from . import ops
 from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize, rotation_angle
+from .graphs import OdometryGraph, capture, graph_backend
 from .losses import rendering_loss
-from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align
+from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align_device, read_result
 from .render import pixel_dirs, rays_world, render_samples, sample_depths
 
 log = logging.getLogger(__name__)
@@ -86,6 +86,8 @@ class Tracker:
         self.frames = 0                          #: frames given to :meth:`track`
         self.reference = None                    #: (Pyramid, T_wc (4, 4)): what the odometry aligns to
         self.odometry_result: OdometryResult | None = None   #: the last frame's alignment (None: not run)
+        self.odometry_graph: OdometryGraph | None = None     #: the captured odometry (CUDA only)
+        self.odometry_graph_checked = False                  #: its replay has matched eager execution
         self.fallbacks: list[tuple[int, str]] = []   #: (frame count, why) of each odometry fallback
 
     def state_dict(self) -> dict:
@@ -120,8 +122,7 @@ class Tracker:
         frac = float((inner > 0).float().mean()) if inner.numel() else 0.0
         if frac < cfg.min_valid_fraction:
             return TrackResult(T_init, float("nan"), True, f"only {frac:.1%} valid depth pixels")
-        pyr = Pyramid.build(rgb, depth, self.K, len(cfg.odometry_iters)) if cfg.odometry else None
-        T_odo = self._odometry(field, pyr, T_init, max_depth) if pyr is not None else None
+        pyr, T_odo = self._odometry(rgb, depth, T_init) if cfg.odometry else (None, None)
         if T_odo is None:
             res = self._render_track(field, rgb, depth, T_init, T_init, max_depth)
         elif cfg.refine_iters == 0:
@@ -158,12 +159,12 @@ class Tracker:
         """Track one frame by the odometry alone against its keyframes, without a map (the
         front end of :meth:`track`); a fallback keeps the prediction ``T_pred`` (4, 4) and fails.
         The first frame (no keyframe yet) becomes the keyframe at ``T_pred``."""
-        pyr = Pyramid.build(rgb, depth, self.K, len(self.cfg.odometry_iters))
         self.frames += 1
-        if self.reference is None:
+        first = self.reference is None
+        pyr, T = self._odometry(rgb, depth, T_pred)
+        if first:
             self.reference = (pyr, T_pred.detach().clone())
             return TrackResult(T_pred, float("nan"))
-        T = self._odometry(None, pyr, T_pred, float("inf"))
         res = TrackResult(T_pred, float("nan"), True, self.fallbacks[-1][1]) if T is None else \
             TrackResult(T, self.odometry_result.cost)
         self._update_reference(pyr, res.pose, T is None)
@@ -180,19 +181,19 @@ class Tracker:
                               huber_geo=c.odometry_huber, max_dist=c.odometry_max_dist,
                               min_eig_ratio=c.odometry_min_eig_ratio)
 
-    def _odometry(self, field, pyr: Pyramid, T_pred: torch.Tensor, max_depth: float) -> torch.Tensor | None:
-        """T_wc (4, 4) by dense odometry of ``pyr`` from the prediction against the last keyframe.
-        None where there is no reference yet, or the alignment is degenerate or diverged (logged,
-        and counted in :attr:`fallbacks`)."""
+    def _odometry(self, rgb: torch.Tensor, depth: torch.Tensor, T_pred: torch.Tensor):
+        """(the frame's pyramid, T_wc (4, 4) by dense odometry from the prediction against the last
+        keyframe). T_wc is None where there is no reference yet, or the alignment is degenerate or
+        diverged (logged, and counted in :attr:`fallbacks`)."""
         self.odometry_result = None
         cfg = self.cfg
         if self.reference is None:
-            return None
+            return Pyramid.build(rgb, depth, self.K, len(cfg.odometry_iters)), None
         ref_pyr, T_wr = self.reference
         T_pred64 = T_pred.detach().double().cpu()
         T_wr64 = T_wr.double().cpu()
-        res = align(pyr, ref_pyr, invert(T_wr64) @ T_pred64, self.odometry_params())
-        self.odometry_result = res
+        pyr, packed = self._align(rgb, depth, ref_pyr, invert(T_wr64) @ T_pred64)
+        res = self.odometry_result = read_result(packed, self.odometry_params())
         T, reason = None, None
         if res.degenerate:
             reason = f"degenerate view (eigenvalue ratio {res.eig_ratio:.1e}, {res.inliers} inliers)"
@@ -207,8 +208,37 @@ class Tracker:
         if reason is not None:
             self.fallbacks.append((self.frames, reason))
             log.info("odometry falls back to rendering-only tracking: %s", reason)
-            return None
-        return T.to(T_pred)
+            return pyr, None
+        return pyr, T.to(T_pred)
+
+    def _align(self, rgb, depth, ref: Pyramid, T0: torch.Tensor):
+        """(the frame's pyramid, :func:`align_device`'s packed result) from the guess T_ref_cur
+        ``T0`` (4, 4), replayed from an :class:`OdometryGraph` where possible."""
+        params = self.odometry_params()
+        if not (self.cfg.cuda_graph and depth.is_cuda and self.graph_error is None):
+            pyr = Pyramid.build(rgb, depth, self.K, len(params.iters))
+            return pyr, align_device(pyr, ref, T0, params)
+        try:
+            g = self.odometry_graph
+            if g is None or not g.fits(rgb, depth, ref, params):
+                t0 = time.perf_counter()
+                g = self.odometry_graph = OdometryGraph(rgb, depth, self.K, ref, params)
+                self.captures += 1
+                self.capture_s += time.perf_counter() - t0
+            pyr, packed = g(rgb, depth, ref, T0)
+            if not self.odometry_graph_checked:        # once per tracker: the replay must match eager
+                want = align_device(Pyramid.build(rgb, depth, self.K, len(params.iters)), ref, T0, params)
+                if not torch.allclose(packed[:16], want[:16], atol=1e-4):
+                    raise RuntimeError(f"the odometry graph's pose disagrees with eager execution "
+                                       f"({packed[:16].tolist()} vs {want[:16].tolist()})")
+                self.odometry_graph_checked = True
+            return pyr, packed
+        except Exception as e:  # noqa: BLE001 - any capture failure: stay correct, run eagerly
+            self.graph_error = f"{type(e).__name__}: {e}"
+            self.graphs.clear()
+            self.odometry_graph = None
+            log.warning("tracking runs without CUDA graphs: %s", self.graph_error)
+            return self._align(rgb, depth, ref, T0)
 
     def _update_reference(self, pyr: Pyramid, T_wc: torch.Tensor, odometry_failed: bool) -> None:
         """The tracked frame becomes the odometry's keyframe when there is none, the odometry
@@ -220,6 +250,8 @@ class Tracker:
             moved_r = float(rotation_angle(T_wr[:3, :3].T @ T_wc[:3, :3]))
             if moved_t < cfg.odometry_keyframe_trans and moved_r < cfg.odometry_keyframe_rot:
                 return
+        if self.odometry_graph is not None and pyr is self.odometry_graph.pyramid:
+            pyr = pyr.clone()                          # the graph's buffers: the next replay overwrites them
         self.reference = (pyr, T_wc.detach().clone())
 
     def _render_track(self, field, rgb, depth, T_start, T_pred, max_depth) -> TrackResult:
@@ -360,33 +392,6 @@ class _Adam:
             p[sl].addcdiv_(self.m[sl], denom[sl], value=-lr * scale / (1 - b1 ** self.t))
 
 
-def graph_backend(backend: str) -> str:
-    """The kernel backend a CUDA graph can capture: Taichi launches outside torch's stream,
-    so ``auto`` uses Warp (or torch without Warp); an explicit ``taichi`` cannot be captured."""
-    if backend == "taichi":
-        raise RuntimeError("backend='taichi' launches outside torch's CUDA stream and cannot be captured; "
-                           "use backend='warp' or 'auto', or tracking.cuda_graph=false")
-    if backend == "auto":
-        return "warp" if "warp" in ops.available_backends() else "torch"
-    return backend
-
-
-def capture(fn, stream: torch.cuda.Stream):
-    """``fn()`` captured on ``stream`` as a CUDA graph: (graph, the outputs of fn).
-
-    Like ``torch.cuda.graph`` without its device sync, ``gc.collect`` and ``empty_cache`` (the
-    mapping thread keeps running); "thread_local" lets other threads work during the capture."""
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.stream(stream):
-        graph.capture_begin(capture_error_mode="thread_local")
-        try:
-            out = fn()
-        finally:
-            graph.capture_end()
-    torch.cuda.current_stream().wait_stream(stream)
-    return graph, out
-
-
 class TrackingGraph:
     """:meth:`Tracker.optimise` captured as one CUDA graph over static copies of the field and
     the inputs; each call copies the field's tensors and the frame's inputs in, then replays.
@@ -403,14 +408,9 @@ class TrackingGraph:
         self.field = static_field
         self.inputs = [x.detach().clone() for x in inputs]
         self._copy_in(field, inputs)
-        stream = torch.cuda.Stream(device=self.inputs[0].device)
-        stream.wait_stream(torch.cuda.current_stream())
         with ops.trusted_inputs():                   # value checks would sync: not allowed in a capture
-            with torch.cuda.stream(stream):          # compile the kernels, settle the allocator
-                for _ in range(warmup):
-                    tracker.optimise(self.field, *self.inputs)
-            torch.cuda.current_stream().wait_stream(stream)
-            self.graph, self.outputs = capture(lambda: tracker.optimise(self.field, *self.inputs), stream)
+            self.graph, self.outputs = capture(lambda: tracker.optimise(self.field, *self.inputs),
+                                               torch.cuda.Stream(device=self.inputs[0].device), warmup)
         tracker.captures += 1
 
     @staticmethod

@@ -285,3 +285,46 @@ def test_the_odometry_front_end_tracks_without_a_map():
     guess[0, 3] = 0.01
     res = flat.track_odometry(torch.full((60, 80, 3), 0.5), plane, guess)
     assert res.failed and "degenerate" in res.reason and torch.equal(res.pose, guess)
+
+
+def _odometry_frames(device: str, n: int = 6):
+    """The K (3, 3) of a small synthetic scene and its first n frames as (rgb, depth) on ``device``."""
+    from plgslam.datasets import SyntheticScene
+    scene = SyntheticScene(width=80, height=60, n_frames=n)
+    K = torch.tensor(scene.intrinsics.K, dtype=torch.float32, device=device)
+    frames = [(torch.from_numpy(scene[i].rgb).float().to(device) / 255, torch.from_numpy(scene[i].depth).float().to(device))
+              for i in range(n)]
+    return K, frames
+
+
+@needs_cuda
+def test_odometry_graph_equals_eager_across_keyframes():
+    """With tracking.cuda_graph the pyramid and every Gauss-Newton step replay from one graph:
+    the poses equal eager execution's over frames that change the keyframe (the graph's
+    reference buffers are refilled, its output pyramid is copied before it becomes a reference)."""
+    K, frames = _odometry_frames("cuda")
+    eager = T.Tracker(TrackingConfig(), LossConfig(), RenderConfig(), 0.06, K)
+    graphed = T.Tracker(TrackingConfig(cuda_graph=True), LossConfig(), RenderConfig(), 0.06, K)
+    pose_e = pose_g = torch.eye(4, device="cuda")
+    refs = set()
+    for rgb, depth in frames:
+        pose_e = eager.track_odometry(rgb, depth, pose_e).pose
+        pose_g = graphed.track_odometry(rgb, depth, pose_g).pose
+        refs.add(id(graphed.reference[0]))
+        assert torch.allclose(pose_e, pose_g, atol=1e-4)
+        assert graphed.reference[0] is not getattr(graphed.odometry_graph, "pyramid", None)
+    assert graphed.graph_error is None and graphed.odometry_graph_checked and graphed.captures == 1
+    assert len(refs) >= 2 and not graphed.fallbacks
+
+
+@needs_cuda
+def test_a_failed_odometry_capture_runs_eagerly(monkeypatch, caplog):
+    K, frames = _odometry_frames("cuda", 2)
+    def broken(*a, **k):
+        raise RuntimeError("capture refused")
+    monkeypatch.setattr(T, "OdometryGraph", broken)
+    tracker = T.Tracker(TrackingConfig(cuda_graph=True), LossConfig(), RenderConfig(), 0.06, K)
+    tracker.track_odometry(*frames[0], torch.eye(4, device="cuda"))
+    with caplog.at_level(logging.WARNING, logger="plgslam.tracker"):
+        res = tracker.track_odometry(*frames[1], torch.eye(4, device="cuda"))
+    assert not res.failed and "capture refused" in tracker.graph_error and "without CUDA graphs" in caplog.text

@@ -16,7 +16,7 @@ import torch
 
 from . import harness as H
 
-OPS = ("triplane", "raysample", "composite", "smoothness")
+OPS = ("triplane", "raysample", "composite", "render_loss", "smoothness")
 
 
 def build_parser() -> argparse.ArgumentParser:

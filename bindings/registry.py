@@ -16,6 +16,7 @@ OPS = {  # op function name -> module name (the same in kernels/*/ and bindings/
     "triplane_sample": "triplane",
     "sample_along_rays": "raysample",
     "composite": "composite",
+    "render_loss": "render_loss",
     "smoothness_loss": "smoothness",
     "odometry_normal_equations": "odometry",
     "odometry_pose_update": "odometry",

@@ -2,9 +2,12 @@
 split), the smoothness prior, and the bundle-adjustment terms between keyframe pairs (neural
 warping, eq. 6; SIFT reprojection, eq. 7).
 
-The rendering terms take the dict of :func:`plgslam.render.render_rays` and the observations of the rays.
+The rendering terms take the rays' samples (:func:`plgslam.render.query_samples`) and their
+observations; their formulas are those of :mod:`plgslam.kernels.reference.render_loss`.
 """
 from __future__ import annotations
+
+import functools
 
 import torch
 
@@ -13,45 +16,23 @@ from .config import LossConfig
 from .geometry import project
 
 
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum().clamp_min(1)
+@functools.lru_cache(maxsize=32)
+def loss_weights(cfg: LossConfig, use_sdf: bool, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """(5,) the weights of :data:`plgslam.ops.RENDER_LOSS_TERMS` on ``device`` (the SDF terms' 0
+    without ``use_sdf``); cached, so a captured CUDA graph copies nothing from the host."""
+    sdf = (cfg.free_space, cfg.sdf_center, cfg.sdf_tail) if use_sdf else (0.0, 0.0, 0.0)
+    return torch.tensor([cfg.color, cfg.depth, *sdf], dtype=dtype, device=device)
 
 
-def color_loss(r, color, mask):
-    return _masked_mean((r["color"] - color).pow(2).sum(-1), mask)
-
-
-def depth_loss(r, depth, mask):
-    return _masked_mean((r["depth"] - depth).pow(2), mask & (depth > 0))
-
-
-def sdf_losses(r, depth, mask, truncation: float):
-    """(free-space, centre, tail) losses of the samples of rays with a valid depth.
-
-    Samples in front of the surface beyond the truncation band (z < D - tr) are pushed to
-    sdf = 1; inside the band the SDF must equal (D - z) / tr, with samples within 0.4 tr
-    (centre) and the rest (tail) weighted apart. Samples behind the band are not supervised."""
-    z, sdf = r["z"], r["sdf"]
-    D = depth[:, None]
-    ok = (mask & (depth > 0))[:, None]
-    front = ok & (z < D - truncation)
-    band = ok & ((z - D).abs() <= truncation)
-    centre = band & ((z - D).abs() <= 0.4 * truncation)
-    tail = band & ~centre
-    err = (sdf * truncation - (D - z)).pow(2)
-    return _masked_mean((sdf - 1).pow(2), front), _masked_mean(err, centre), _masked_mean(err, tail)
-
-
-def rendering_loss(r, color, depth, mask, cfg: LossConfig, truncation: float, use_sdf: bool = True):
-    """Weighted sum of colour, depth and (optionally) SDF losses; returns (total, parts dict)."""
-    parts = {"color": color_loss(r, color, mask), "depth": depth_loss(r, depth, mask)}
-    total = cfg.color * parts["color"] + cfg.depth * parts["depth"]
-    if use_sdf:
-        fs, centre, tail = sdf_losses(r, depth, mask, truncation)
-        parts.update(free_space=fs, sdf_center=centre, sdf_tail=tail)
-        total = total + cfg.free_space * fs + cfg.sdf_center * centre + cfg.sdf_tail * tail
-    return total, parts
+def rendering_loss(sdf, rgb, z, beta, color, depth, mask, cfg: LossConfig, truncation: float,
+                   use_sdf: bool = True, backend: str = "auto"):
+    """Composite rays from their samples (sdf (R, K), rgb (R, K, 3) at depths z (R, K)) and weigh
+    their colour, depth and (optionally) SDF terms against the observations color (R, 3) and
+    depth (R,) over the rays of ``mask`` (R,) (one fused op). Returns (loss (), dict of the
+    rendered depth (R,) and color (R, 3), differentiable, and the unweighted terms (5,))."""
+    w = loss_weights(cfg, use_sdf, sdf.device, sdf.dtype)
+    loss, parts, d, c = ops.render_loss(sdf, rgb, z, beta, color, depth, mask, truncation, w, backend=backend)
+    return loss, {"depth": d, "color": c, "parts": parts}
 
 
 def smoothness(field, cfg: LossConfig, generator: torch.Generator) -> torch.Tensor:

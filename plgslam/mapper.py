@@ -14,7 +14,7 @@ from .config import LossConfig, MappingConfig, RenderConfig
 from .geometry import apply_delta
 from .keyframes import KeyframeDatabase, backproject
 from .losses import pack_matches, packed_reprojection_loss, rendering_loss, smoothness, warping_loss
-from .render import pixel_dirs, render_rays, rays_world
+from .render import pixel_dirs, query_samples, rays_world, sample_depths
 
 
 def map_optimizer(field, cfg: MappingConfig) -> torch.optim.Optimizer:
@@ -123,6 +123,14 @@ class Mapper:
             loss = loss + self.ba.reprojection * packed_reprojection_loss(packed, poses, self.kfs.K)
         return loss
 
+    def _rendering_loss(self, field, o, d, col, dep, seed: int, max_depth: float):
+        """(loss, render dict) of rays o, d (R, 3) with observed colour (R, 3) and depth (R,)
+        rendered from ``field`` at the ray samples of ``seed``; only rays ending inside it count."""
+        z = sample_depths(dep, self.render_cfg, seed=seed, max_depth=max_depth, backend=field.backend)
+        sdf, rgb = query_samples(field, o, d, z)
+        return rendering_loss(sdf, rgb, z, field.beta, col, dep, _ends_inside(field, o, d, dep), self.loss_cfg,
+                              self.truncation, backend=field.backend)
+
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
             optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None,
             fixed_kfs=()):
@@ -152,10 +160,8 @@ class Mapper:
                 poses = apply_delta(base, delta * free)
                 which, uv, col, dep = batch.sample(cfg.pixels, self.dgen)
                 o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
-                r = render_rays(field, o, d, dep, self.render_cfg, seed=10_000_019 + self.step, max_depth=max_depth)
+                loss, r = self._rendering_loss(field, o, d, col, dep, 10_000_019 + self.step, max_depth)
                 self.step += 1
-                loss, _ = rendering_loss(r, col, dep, _ends_inside(field, o, d, dep), self.loss_cfg,
-                                         self.truncation)
                 if self.loss_cfg.smooth > 0:
                     loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
                 if pose_opt is not None:
@@ -214,10 +220,8 @@ class Mapper:
                 for f, a, b in [(fields[s], a, b) for s, (a, b) in spans.items()]:     # (field, ray slice)
                     if b == a:
                         continue
-                    r = render_rays(f, o[a:b], d[a:b], dep[a:b], self.render_cfg,
-                                    seed=20_000_033 + self.step, max_depth=max_depth)
-                    l, _ = rendering_loss(r, col[a:b], dep[a:b], _ends_inside(f, o[a:b], d[a:b], dep[a:b]),
-                                          self.loss_cfg, self.truncation)
+                    l, r = self._rendering_loss(f, o[a:b], d[a:b], col[a:b], dep[a:b], 20_000_033 + self.step,
+                                                max_depth)
                     loss = loss + l * ((b - a) / len(dep))
                     renders.append(r)
                 self.step += 1

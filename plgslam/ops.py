@@ -23,6 +23,7 @@ import torch
 from .bindings.registry import available_backends, get_op, resolve_backend
 from .kernels.layout import PLANE_AXES, PLANE_NAMES, PlaneLayout
 from .kernels.reference.odometry import unpack as unpack_normal_equations
+from .kernels.reference.render_loss import TERMS as RENDER_LOSS_TERMS
 from .kernels.reference.smoothness import random_regions
 from .kernels.transfer import upload
 
@@ -30,7 +31,7 @@ __all__ = [
     "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
     "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
     "trusted_inputs", "upload", "odometry_normal_equations", "unpack_normal_equations",
-    "odometry_pose_update",
+    "odometry_pose_update", "render_loss", "RENDER_LOSS_TERMS",
 ]
 _FLOATS = (torch.float32, torch.float64)
 _local = threading.local()
@@ -151,20 +152,8 @@ def sample_along_rays(depth: torch.Tensor, near, far, n_stratified: int = 32, n_
                   float(band), seed, bool(jitter))
 
 
-def composite(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, beta,
-              return_weights: bool = False, backend: str = "auto"):
-    """Volume-render depth and colour from SDF samples (PLGSLAM eq. 4-5).
-
-    Args:
-        sdf: (R, K) SDF in truncation units; rgb: (R, K, 3); z: (R, K) sample depths
-            (sorted along K; no gradient flows to z).
-        beta: () tensor or number > 0, the sharpness; sigma = sigmoid(-sdf/beta)/beta.
-        return_weights: also return the (R, K) weights w_k.
-    Returns:
-        depth (R,), color (R, 3)[, weights (R, K)]; differentiable w.r.t. sdf, rgb, beta.
-
-    .. math:: w_k = e^{-\\sum_{m<k}\\sigma_m}(1 - e^{-\\sigma_k}),\\ \\hat d = \\sum_k w_k z_k
-    """
+def _composite_inputs(sdf, rgb, z, beta) -> torch.Tensor:
+    """Check the inputs of :func:`composite`; returns beta as a () tensor."""
     _check_tensor("sdf", sdf, ndim=2)
     _check_tensor("rgb", rgb, ndim=3)
     _check_tensor("z", z, ndim=2)
@@ -183,8 +172,63 @@ def composite(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, beta,
     beta = beta.reshape(())
     if _check_values() and not bool(beta > 0):
         raise ValueError(f"beta must be > 0, got {float(beta)}")
+    return beta
+
+
+def composite(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, beta,
+              return_weights: bool = False, backend: str = "auto"):
+    """Volume-render depth and colour from SDF samples (PLGSLAM eq. 4-5).
+
+    Args:
+        sdf: (R, K) SDF in truncation units; rgb: (R, K, 3); z: (R, K) sample depths
+            (sorted along K; no gradient flows to z).
+        beta: () tensor or number > 0, the sharpness; sigma = sigmoid(-sdf/beta)/beta.
+        return_weights: also return the (R, K) weights w_k.
+    Returns:
+        depth (R,), color (R, 3)[, weights (R, K)]; differentiable w.r.t. sdf, rgb, beta.
+
+    .. math:: w_k = e^{-\\sum_{m<k}\\sigma_m}(1 - e^{-\\sigma_k}),\\ \\hat d = \\sum_k w_k z_k
+    """
+    beta = _composite_inputs(sdf, rgb, z, beta)
     depth, color, weights = get_op("composite", backend, sdf.device)(sdf, rgb, z, beta)
     return (depth, color, weights) if return_weights else (depth, color)
+
+
+def render_loss(sdf: torch.Tensor, rgb: torch.Tensor, z: torch.Tensor, beta, color: torch.Tensor,
+                depth: torch.Tensor, mask: torch.Tensor, truncation: float, weights, backend: str = "auto"):
+    """Compositing and the rendering loss terms in one op (one kernel per direction).
+
+    Args:
+        sdf, rgb, z, beta: as in :func:`composite`.
+        color: (R, 3) and depth: (R,) the observations (depth 0: missing); mask: (R,) bool, the
+            rays whose terms count; truncation: the SDF band (m, > 0).
+        weights: 5 numbers or a (5,) tensor, the weights of :data:`RENDER_LOSS_TERMS` (colour,
+            depth, free space, SDF centre, SDF tail).
+    Returns:
+        loss (), parts (5,) the unweighted terms (no gradient), depth (R,), color (R, 3); loss,
+        depth and color differentiable w.r.t. sdf, rgb and beta.
+
+    .. math:: L = \\sum_i w_i L_i \\text{ (the terms: plgslam.kernels.reference.render_loss)}
+    """
+    beta = _composite_inputs(sdf, rgb, z, beta)
+    _check_tensor("color", color, ndim=2)
+    _check_tensor("depth", depth, ndim=1)
+    _check_same("color", color, "sdf", sdf)
+    _check_same("depth", depth, "sdf", sdf)
+    if tuple(color.shape) != (sdf.shape[0], 3) or depth.shape != sdf.shape[:1]:
+        raise ValueError(f"color and depth must have shapes {(sdf.shape[0], 3)} and {(sdf.shape[0],)} (R = rays of sdf), "
+                         f"got {tuple(color.shape)} and {tuple(depth.shape)}")
+    _check_tensor("mask", mask, ndim=1, dtypes=(torch.bool,), finite=False)
+    _check_same("mask", mask, "sdf", sdf, dtype=False)
+    if mask.shape != depth.shape:
+        raise ValueError(f"mask must have shape {tuple(depth.shape)}, got {tuple(mask.shape)}")
+    if not (isinstance(truncation, (int, float)) and math.isfinite(truncation) and truncation > 0):
+        raise ValueError(f"truncation must be a number > 0, got {truncation!r}")
+    weights = torch.as_tensor(weights, dtype=sdf.dtype, device=sdf.device) if not isinstance(weights, torch.Tensor) \
+        else weights.to(dtype=sdf.dtype, device=sdf.device)
+    if weights.shape != (len(RENDER_LOSS_TERMS),):
+        raise ValueError(f"weights must hold {len(RENDER_LOSS_TERMS)} values {RENDER_LOSS_TERMS}, got shape {tuple(weights.shape)}")
+    return get_op("render_loss", backend, sdf.device)(sdf, rgb, z, beta, color, depth, mask, float(truncation), weights)
 
 
 def smoothness_loss(features: torch.Tensor, layout: PlaneLayout, regions: torch.Tensor,

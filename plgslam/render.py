@@ -34,16 +34,21 @@ def sample_depths(depth, cfg: RenderConfig, seed: int = 0, jitter: bool = True, 
                                  band=cfg.surface_band, seed=seed, jitter=jitter, backend=backend)
 
 
+def query_samples(field: Field, origins, dirs, z):
+    """SDF (R, K) and colour (R, K, 3) of ``field`` at depths ``z`` (R, K) along rays (R, 3)."""
+    pts = origins[:, None, :] + z[..., None] * dirs[:, None, :]
+    sdf, rgb = field(pts.reshape(-1, 3))
+    r, k = z.shape
+    return sdf.view(r, k), rgb.view(r, k, 3)
+
+
 def render_samples(field: Field, origins, dirs, z):
     """Render rays (R, 3) of ``field`` at sample depths ``z`` (R, K).
 
     Returns:
         dict with depth (R,), color (R, 3), sdf (R, K), z (R, K).
     """
-    pts = origins[:, None, :] + z[..., None] * dirs[:, None, :]
-    sdf, rgb = field(pts.reshape(-1, 3))
-    r, k = z.shape
-    sdf, rgb = sdf.view(r, k), rgb.view(r, k, 3)
+    sdf, rgb = query_samples(field, origins, dirs, z)
     d, c = ops.composite(sdf, rgb, z, field.beta, backend=field.backend)
     return {"depth": d, "color": c, "sdf": sdf, "z": z}
 

@@ -32,7 +32,7 @@ from .geometry import apply_delta, invert, orthonormalize, rotation_angle
 from .graphs import OdometryGraph, capture, graph_backend
 from .losses import rendering_loss
 from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align_device, read_result
-from .render import pixel_dirs, rays_world, render_samples, sample_depths
+from .render import pixel_dirs, query_samples, rays_world, sample_depths
 
 log = logging.getLogger(__name__)
 
@@ -358,10 +358,12 @@ class Tracker:
         best_delta = torch.zeros(6, device=dev)
         for i in range(cfg.iters):
             o, d = rays_world(apply_delta(T_init, delta), dirs)
-            r = render_samples(field, o, d, z[i])
-            err = (r["depth"] - obs_d).abs().detach()
+            sdf, rgb = query_samples(field, o, d, z[i])
+            with torch.no_grad():                   # the robust mask needs the rendered depth first
+                err = (ops.composite(sdf, rgb, z[i], field.beta, backend=field.backend)[0] - obs_d).abs()
             mask = err < cfg.robust_k * err.median().clamp_min(1e-3)
-            loss, _ = rendering_loss(r, obs_c, obs_d, mask, self.loss_cfg, self.truncation, cfg.use_sdf_losses)
+            loss, _ = rendering_loss(sdf, rgb, z[i], field.beta, obs_c, obs_d, mask, self.loss_cfg, self.truncation,
+                                     cfg.use_sdf_losses, field.backend)
             better = loss.detach() < best_loss      # NaN is never better
             best_delta = torch.where(better, delta.detach(), best_delta)
             best_loss = torch.where(better, loss.detach(), best_loss)

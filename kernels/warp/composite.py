@@ -24,7 +24,7 @@ from . import _runtime as R
 
 
 @functools.lru_cache(maxsize=None)
-def _density(D):
+def density_func(D):
     @wp.func
     def density(s: D, b: D):
         """g = sigmoid(-s / b) and sigma = g / b."""
@@ -37,7 +37,7 @@ def _density(D):
 @functools.lru_cache(maxsize=None)
 def forward_kernel(D):
     """Kernel (sdf (R,K), rgb (R,K,3), z (R,K), beta (1,)) -> depth (R,), color (R,3), weights, trans (R,K)."""
-    density = _density(D)
+    density = density_func(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"composite_forward_{D.__name__}")
     def composite_forward(sdf: wp.array2d(dtype=D), rgb: wp.array3d(dtype=D), z: wp.array2d(dtype=D),
@@ -69,7 +69,7 @@ def forward_kernel(D):
 @functools.lru_cache(maxsize=None)
 def backward_kernel(D):
     """Kernel: reverse scan per ray -> grad_sdf (R,K), grad_rgb (R,K,3), per-ray beta grads (R,)."""
-    density = _density(D)
+    density = density_func(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"composite_backward_{D.__name__}")
     def composite_backward(sdf: wp.array2d(dtype=D), rgb: wp.array3d(dtype=D), z: wp.array2d(dtype=D),

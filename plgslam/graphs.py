@@ -62,7 +62,7 @@ class OdometryGraph:
 
     def __init__(self, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, ref: Pyramid,
                  params: OdometryParams):
-        self.rgb, self.depth, self.K = rgb.detach().clone(), depth.detach().clone(), K
+        self.rgb, self.depth, self.K = rgb.detach().clone(), depth.detach().clone(), K.to(depth.device)
         self.T0 = torch.eye(4, dtype=torch.float64, device=depth.device)
         self.ref, self._ref_src = ref.clone(), ref
         self.requested = params

@@ -16,6 +16,7 @@ Example::
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields
 
 import torch
@@ -109,11 +110,17 @@ def normals_from_depth(depth: torch.Tensor, K: torch.Tensor, max_jump: float = 0
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def sobel(device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """(2, 1, 3, 3) Sobel kernels along u and v, divided by 8 (cached: made once per device, never
+    inside a CUDA-graph capture, which forbids copies from the host)."""
+    kx = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]], dtype=dtype) / 8
+    return torch.stack([kx, kx.T])[:, None].to(device)
+
+
 def image_gradient(img: torch.Tensor) -> torch.Tensor:
     """(H, W) -> (H, W, 2) Sobel derivatives along u and v (per pixel); 0 at the border."""
-    kx = img.new_tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8
-    k = torch.stack([kx, kx.T])[:, None]
-    g = F.conv2d(img[None, None], k)[0]                      # (2, H-2, W-2)
+    g = F.conv2d(img[None, None], sobel(img.device, img.dtype))[0]     # (2, H-2, W-2)
     return F.pad(g, (1, 1, 1, 1)).permute(1, 2, 0).contiguous()
 
 

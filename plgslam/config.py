@@ -66,7 +66,7 @@ class TrackingConfig:
     max_step_trans: float = 0.15          #: a larger correction of the prediction (m) is a failure
     max_step_rot: float = 0.3             #: likewise for rotation (rad)
     const_velocity: bool = True           #: predict each pose by the last motion (else the last pose)
-    cuda_graph: bool = False              #: on CUDA, replay the optimisation as one captured CUDA graph
+    cuda_graph: bool = True               #: on CUDA, replay the odometry and the refinement as captured CUDA graphs
     odometry: bool = True                 #: dense RGB-D odometry (ICP + photometric) before the rendering refinement
     odometry_iters: tuple = (10, 6, 4)    #: Gauss-Newton steps per pyramid level, coarsest first
     odometry_weight_photo: float = 1.0    #: weight of the photometric term (point-to-plane has weight 1)

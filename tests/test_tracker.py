@@ -303,7 +303,7 @@ def test_odometry_graph_equals_eager_across_keyframes():
     the poses equal eager execution's over frames that change the keyframe (the graph's
     reference buffers are refilled, its output pyramid is copied before it becomes a reference)."""
     K, frames = _odometry_frames("cuda")
-    eager = T.Tracker(TrackingConfig(), LossConfig(), RenderConfig(), 0.06, K)
+    eager = T.Tracker(TrackingConfig(cuda_graph=False), LossConfig(), RenderConfig(), 0.06, K)
     graphed = T.Tracker(TrackingConfig(cuda_graph=True), LossConfig(), RenderConfig(), 0.06, K)
     pose_e = pose_g = torch.eye(4, device="cuda")
     refs = set()

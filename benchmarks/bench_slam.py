@@ -119,7 +119,7 @@ def _timed(dev, fn) -> float:
 
 
 def step_times(slam, data, reps: int = 5, short: int = 4, long: int = 24) -> dict:
-    """Median seconds of one tracking and one mapping iteration on the final map, measured as
+    """Median seconds of one tracking (rendering-loss) and one mapping iteration on the final map, measured as
     (time of ``long`` iterations - time of ``short``) / (long - short) through the real calls."""
     dev, fr = slam.device, data[len(slam.refs) - 1]
     rgb, depth = slam.frames.preview(fr.rgb, fr.depth)
@@ -130,7 +130,8 @@ def step_times(slam, data, reps: int = 5, short: int = 4, long: int = 24) -> dic
     state = {k: v.detach().clone() for k, v in slam.field.state_dict().items()}
 
     def track(iters):
-        tracker.cfg = dataclasses.replace(base_cfg, iters=iters)
+        # after a successful odometry the tracker runs refine_iters rendering-loss iterations
+        tracker.cfg = dataclasses.replace(base_cfg, iters=iters, refine_iters=iters, max_iters=0)
         return tracker.track(slam.field, rgb, depth, T, slam.max_depth)
 
     def map_(iters):
@@ -140,7 +141,7 @@ def step_times(slam, data, reps: int = 5, short: int = 4, long: int = 24) -> dic
     kf_poses = slam.keyframes.poses.clone()
     try:
         for name, fn in (("tracking", track), ("mapping", map_)):
-            fn(short)                                       # warm-up
+            fn(short), fn(long)                             # warm-up (and CUDA-graph capture)
             diffs = [(_timed(dev, lambda: fn(long)) - _timed(dev, lambda: fn(short))) / (long - short)
                      for _ in range(reps)]
             res[name] = {"median_ms": 1e3 * statistics.median(diffs), "min_ms": 1e3 * min(diffs), "reps": reps}

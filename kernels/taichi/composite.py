@@ -21,7 +21,7 @@ from . import _runtime as rt
 _nd = ti.types.ndarray
 
 
-def _sigmoid(D):
+def sigmoid_func(D):
     @ti.func
     def sigmoid(x):
         """Overflow-free logistic function."""
@@ -39,7 +39,7 @@ def forward(dtype, serial: bool) -> rt.Launcher:
     """Launcher(sdf (R, K), rgb (R, K, 3), z (R, K), beta (1,), depth (R,), color (R, 3),
     weights (R, K), trans (R, K) = T_k saved for the backward)."""
     D = rt.ti_dtype(dtype)
-    sigmoid = _sigmoid(D)
+    sigmoid = sigmoid_func(D)
 
     @ti.kernel
     def composite_fwd(sdf: _nd(dtype=D, ndim=2), rgb: _nd(dtype=D, ndim=3), z: _nd(dtype=D, ndim=2),
@@ -73,7 +73,7 @@ def backward(dtype, serial: bool) -> rt.Launcher:
     """Launcher(sdf, rgb, z, beta, weights, trans, grad_depth (R,), grad_color (R, 3),
     grad_weights (R, K), grad_sdf (R, K), grad_rgb (R, K, 3), grad_beta (1,) zeros)."""
     D = rt.ti_dtype(dtype)
-    sigmoid = _sigmoid(D)
+    sigmoid = sigmoid_func(D)
 
     @ti.kernel
     def composite_bwd(sdf: _nd(dtype=D, ndim=2), rgb: _nd(dtype=D, ndim=3), z: _nd(dtype=D, ndim=2),

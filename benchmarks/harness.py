@@ -423,8 +423,18 @@ def implementations(op: str, s: Settings, eslam, ref, make_backend, eslam_fn=Non
             out["torch-compile"] = compiled_impl(target, wrap)
     have = ops.available_backends(op)
     for b in ("warp", "taichi"):
-        out[b] = make_backend(b) if b in have else f"backend {b!r} is not installed here"
+        out[b] = make_backend(b) if b in have else _why_missing(b, op, s.device)
     return {k: v for k, v in out.items() if k in s.impls}
+
+
+def _why_missing(backend: str, op: str, device) -> str:
+    """The n/a reason of a backend without ``op``: its packages are missing, or it has no such kernel."""
+    from plgslam import ops
+    try:
+        ops.resolve_backend(backend, device)
+    except RuntimeError:
+        return f"backend {backend!r} is not installed here"
+    return f"backend {backend!r} has no {op} kernel"
 
 
 def backend_op(op: str, backend: str, s: Settings):

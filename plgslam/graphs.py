@@ -48,6 +48,7 @@ def capture(fn, stream: torch.cuda.Stream, warmup: int = 1):
 
 
 def level_tensors(level: Level) -> list[torch.Tensor]:
+    """The tensors of a pyramid level, in the order of its fields."""
     return [getattr(level, f.name) for f in fields(Level)]
 
 
@@ -78,7 +79,8 @@ class OdometryGraph:
     def fits(self, rgb: torch.Tensor, depth: torch.Tensor, ref: Pyramid, params: OdometryParams) -> bool:
         """Whether this graph runs this frame against ``ref`` with ``params``: same settings, shapes, dtypes."""
         same = lambda a, b: a.shape == b.shape and a.dtype == b.dtype      # noqa: E731
-        return (params == self.requested and same(rgb, self.rgb) and same(depth, self.depth) and len(ref.levels) == len(self.ref.levels)
+        return (params == self.requested and same(rgb, self.rgb) and same(depth, self.depth)
+                and len(ref.levels) == len(self.ref.levels)
                 and all(same(a, b) for lr, ls in zip(ref.levels, self.ref.levels)
                         for a, b in zip(level_tensors(lr), level_tensors(ls))))
 

@@ -12,12 +12,31 @@ from .composite import sigmoid_func
 _nd = ti.types.ndarray
 
 
+def bands_func(D):
+    """ti.func (s, z, D_obs, tr) -> (front, centre, tail, e): which SDF term a sample falls in (1 or
+    0) and its band error s tr - (D - z)."""
+
+    @ti.func
+    def bands(s, zk, obs, tr):
+        gap = ti.abs(zk - obs)
+        front, centre, tail = D(0.0), D(0.0), D(0.0)
+        if zk < obs - tr:
+            front = 1
+        if gap <= 0.4 * tr:
+            centre = 1
+        elif gap <= tr:
+            tail = 1
+        return front, centre, tail, s * tr - (obs - zk)
+
+    return bands
+
+
 @functools.lru_cache(maxsize=None)
 def forward(dtype, serial: bool) -> rt.Launcher:
     """Launcher(sdf (R, K), rgb (R, K, 3), z (R, K), beta (1,), color (R, 3), depth (R,), mask (R,) u8,
     truncation, depth_out (R,), color_out (R, 3), trans (R, K), partial sums (R, 10))."""
     D = rt.ti_dtype(dtype)
-    sigmoid = sigmoid_func(D)
+    sigmoid, bands = sigmoid_func(D), bands_func(D)
 
     @ti.kernel
     def render_loss_fwd(sdf: _nd(dtype=D, ndim=2), rgb: _nd(dtype=D, ndim=3), z: _nd(dtype=D, ndim=2),
@@ -45,17 +64,13 @@ def forward(dtype, serial: bool) -> rt.Launcher:
                     col[i] += w * rgb[r, k, i]
                 acc += sigma
                 if ok:
-                    gap = ti.abs(zk - obs)
-                    e = s * tr - (obs - zk)
-                    if zk < obs - tr:
-                        part[2] += (s - 1) * (s - 1)
-                        part[7] += 1
-                    if gap <= 0.4 * tr:
-                        part[3] += e * e
-                        part[8] += 1
-                    elif gap <= tr:
-                        part[4] += e * e
-                        part[9] += 1
+                    front, centre, tail, e = bands(s, zk, obs, tr)
+                    part[2] += front * (s - 1) * (s - 1)
+                    part[3] += centre * e * e
+                    part[4] += tail * e * e
+                    part[7] += front
+                    part[8] += centre
+                    part[9] += tail
             depth_out[r] = d
             for i in ti.static(range(3)):
                 color_out[r, i] = col[i]
@@ -78,7 +93,7 @@ def backward(dtype, serial: bool) -> rt.Launcher:
     trans (R, K), coef (5,), grad_depth (R,), grad_color (R, 3), grad_sdf (R, K), grad_rgb (R, K, 3),
     grad_beta (1,) zeros)."""
     D = rt.ti_dtype(dtype)
-    sigmoid = sigmoid_func(D)
+    sigmoid, bands = sigmoid_func(D), bands_func(D)
 
     @ti.kernel
     def render_loss_bwd(sdf: _nd(dtype=D, ndim=2), rgb: _nd(dtype=D, ndim=3), z: _nd(dtype=D, ndim=2),
@@ -120,14 +135,8 @@ def backward(dtype, serial: bool) -> rt.Launcher:
                 dg = g * (1 - g)
                 direct = D(0.0)
                 if ok:
-                    gap = ti.abs(zk - obs)
-                    e = s * tr - (obs - zk)
-                    if zk < obs - tr:
-                        direct += 2 * coef[2] * (s - 1)
-                    if gap <= 0.4 * tr:
-                        direct += 2 * coef[3] * e * tr
-                    elif gap <= tr:
-                        direct += 2 * coef[4] * e * tr
+                    front, centre, tail, e = bands(s, zk, obs, tr)
+                    direct = 2 * (coef[2] * front * (s - 1) + (coef[3] * centre + coef[4] * tail) * e * tr)
                 gsdf[r, k] = direct - gsig * dg / (b * b)
                 gb += gsig * (dg * s / (b * b * b) - g / (b * b))
                 k -= 1

@@ -35,9 +35,43 @@ def density_func(D):
 
 
 @functools.lru_cache(maxsize=None)
+def scan_func(D):
+    """wp.func (s, b, acc) -> (T_k, w_k, acc'): one sample of the forward scan, ``acc`` the sum of
+    sigma over the samples before it."""
+    density = density_func(D)
+
+    @wp.func
+    def scan(s: D, b: D, acc: D):
+        g, sigma = density(s, b)
+        t = wp.exp(-acc)
+        return t, t * (D(1.0) - wp.exp(-sigma)), acc + sigma
+
+    return scan
+
+
+@functools.lru_cache(maxsize=None)
+def adjoint_func(D):
+    """wp.func (s, b, t, a, suffix) -> (w, ds, dbeta, suffix'): one sample of the reverse scan, with
+    T_k = ``t``, a_k = ``a`` and ``suffix`` = sum_{j>k} a_j w_j: the sample's weight, the gradients of
+    its SDF and of beta, and the suffix for the sample before it."""
+    density = density_func(D)
+
+    @wp.func
+    def adjoint(s: D, b: D, t: D, a: D, suffix: D):
+        g, sigma = density(s, b)
+        e = wp.exp(-sigma)
+        w = t * (D(1.0) - e)
+        d_sigma = a * t * e - suffix
+        slope = g * (D(1.0) - g) / (b * b)
+        return w, -d_sigma * slope, d_sigma * (slope * s / b - g / (b * b)), suffix + a * w
+
+    return adjoint
+
+
+@functools.lru_cache(maxsize=None)
 def forward_kernel(D):
     """Kernel (sdf (R,K), rgb (R,K,3), z (R,K), beta (1,)) -> depth (R,), color (R,3), weights, trans (R,K)."""
-    density = density_func(D)
+    scan = scan_func(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"composite_forward_{D.__name__}")
     def composite_forward(sdf: wp.array2d(dtype=D), rgb: wp.array3d(dtype=D), z: wp.array2d(dtype=D),
@@ -48,16 +82,13 @@ def forward_kernel(D):
         acc = D(0.0)  # sum of sigma over the samples before k
         d, c0, c1, c2 = D(0.0), D(0.0), D(0.0), D(0.0)
         for k in range(sdf.shape[1]):
-            g, sigma = density(sdf[r, k], b)
-            t = wp.exp(-acc)
-            w = t * (D(1.0) - wp.exp(-sigma))
+            t, w, acc = scan(sdf[r, k], b, acc)
             trans[r, k] = t
             weights[r, k] = w
             d += w * z[r, k]
             c0 += w * rgb[r, k, 0]
             c1 += w * rgb[r, k, 1]
             c2 += w * rgb[r, k, 2]
-            acc += sigma
         depth[r] = d
         color[r, 0] = c0
         color[r, 1] = c1
@@ -69,7 +100,7 @@ def forward_kernel(D):
 @functools.lru_cache(maxsize=None)
 def backward_kernel(D):
     """Kernel: reverse scan per ray -> grad_sdf (R,K), grad_rgb (R,K,3), per-ray beta grads (R,)."""
-    density = density_func(D)
+    adjoint = adjoint_func(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"composite_backward_{D.__name__}")
     def composite_backward(sdf: wp.array2d(dtype=D), rgb: wp.array3d(dtype=D), z: wp.array2d(dtype=D),
@@ -87,17 +118,12 @@ def backward_kernel(D):
         K = sdf.shape[1]
         for i in range(K):
             k = K - 1 - i
-            s = sdf[r, k]
-            g, sigma = density(s, b)
-            w = weights[r, k]
             a = gd * z[r, k] + gc0 * rgb[r, k, 0] + gc1 * rgb[r, k, 1] + gc2 * rgb[r, k, 2]
             if has_grad_weights != 0:
                 a += grad_weights[r, k]
-            d_sigma = a * trans[r, k] * wp.exp(-sigma) - suffix
-            suffix += a * w
-            slope = g * (D(1.0) - g) / (b * b)
-            grad_sdf[r, k] = -d_sigma * slope
-            gb += d_sigma * (slope * s / b - g / (b * b))
+            w, ds, db, suffix = adjoint(sdf[r, k], b, trans[r, k], a, suffix)
+            grad_sdf[r, k] = ds
+            gb += db
             grad_rgb[r, k, 0] = gc0 * w
             grad_rgb[r, k, 1] = gc1 * w
             grad_rgb[r, k, 2] = gc2 * w

@@ -17,13 +17,28 @@ import torch
 import warp as wp
 
 from . import _runtime as R
-from .composite import density_func
+from .composite import adjoint_func, scan_func
+
+
+@functools.lru_cache(maxsize=None)
+def bands_func(D):
+    """wp.func (s, z, D_obs, tr) -> (front, centre, tail, e): which SDF term a sample falls in (1 or 0:
+    in front of the band, its centre 0.4 tr, the rest of it) and its band error s tr - (D - z)."""
+
+    @wp.func
+    def bands(s: D, zk: D, obs: D, tr: D):
+        gap = wp.abs(zk - obs)
+        centre = wp.where(gap <= D(0.4) * tr, D(1.0), D(0.0))
+        tail = wp.where(gap <= tr, D(1.0), D(0.0)) - centre
+        return wp.where(zk < obs - tr, D(1.0), D(0.0)), centre, tail, s * tr - (obs - zk)
+
+    return bands
 
 
 @functools.lru_cache(maxsize=None)
 def forward_kernel(D):
     """Kernel -> depth (R,), color (R, 3), trans (R, K), partial sums (R, 10): 5 terms, 5 counts."""
-    density = density_func(D)
+    scan, bands = scan_func(D), bands_func(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"render_loss_forward_{D.__name__}")
     def render_loss_forward(sdf: wp.array2d(dtype=D), rgb: wp.array3d(dtype=D), z: wp.array2d(dtype=D),
@@ -41,27 +56,20 @@ def forward_kernel(D):
         for k in range(sdf.shape[1]):
             s = sdf[r, k]
             zk = z[r, k]
-            g, sigma = density(s, b)
-            t = wp.exp(-acc)
-            w = t * (D(1.0) - wp.exp(-sigma))
+            t, w, acc = scan(s, b, acc)
             trans[r, k] = t
             d += w * zk
             c0 += w * rgb[r, k, 0]
             c1 += w * rgb[r, k, 1]
             c2 += w * rgb[r, k, 2]
-            acc += sigma
             if ok:
-                gap = wp.abs(zk - obs)
-                e = s * tr - (obs - zk)
-                if zk < obs - tr:
-                    fs += (s - D(1.0)) * (s - D(1.0))
-                    n_fs += D(1.0)
-                if gap <= D(0.4) * tr:
-                    ce += e * e
-                    n_ce += D(1.0)
-                elif gap <= tr:
-                    ta += e * e
-                    n_ta += D(1.0)
+                front, centre, tail, e = bands(s, zk, obs, tr)
+                fs += front * (s - D(1.0)) * (s - D(1.0))
+                ce += centre * e * e
+                ta += tail * e * e
+                n_fs += front
+                n_ce += centre
+                n_ta += tail
         depth_out[r] = d
         color_out[r, 0] = c0
         color_out[r, 1] = c1
@@ -92,7 +100,7 @@ def forward_kernel(D):
 @functools.lru_cache(maxsize=None)
 def backward_kernel(D):
     """Kernel -> grad_sdf (R, K), grad_rgb (R, K, 3), per-ray beta gradients (R,)."""
-    density = density_func(D)
+    adjoint, bands = adjoint_func(D), bands_func(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"render_loss_backward_{D.__name__}")
     def render_loss_backward(sdf: wp.array2d(dtype=D), rgb: wp.array3d(dtype=D), z: wp.array2d(dtype=D),
@@ -123,26 +131,13 @@ def backward_kernel(D):
             k = K - 1 - i
             s = sdf[r, k]
             zk = z[r, k]
-            g, sigma = density(s, b)
-            e_sig = wp.exp(-sigma)
-            t = trans[r, k]
-            w = t * (D(1.0) - e_sig)
             a = gd * zk + gc0 * rgb[r, k, 0] + gc1 * rgb[r, k, 1] + gc2 * rgb[r, k, 2]
-            d_sigma = a * t * e_sig - suffix
-            suffix += a * w
-            slope = g * (D(1.0) - g) / (b * b)
-            direct = D(0.0)
+            w, ds, db, suffix = adjoint(s, b, trans[r, k], a, suffix)
             if ok:
-                gap = wp.abs(zk - obs)
-                e = s * tr - (obs - zk)
-                if zk < obs - tr:
-                    direct += D(2.0) * coef[2] * (s - D(1.0))
-                if gap <= D(0.4) * tr:
-                    direct += D(2.0) * coef[3] * e * tr
-                elif gap <= tr:
-                    direct += D(2.0) * coef[4] * e * tr
-            grad_sdf[r, k] = direct - d_sigma * slope
-            gb += d_sigma * (slope * s / b - g / (b * b))
+                front, centre, tail, e = bands(s, zk, obs, tr)
+                ds += D(2.0) * (coef[2] * front * (s - D(1.0)) + (coef[3] * centre + coef[4] * tail) * e * tr)
+            grad_sdf[r, k] = ds
+            gb += db
             grad_rgb[r, k, 0] = gc0 * w
             grad_rgb[r, k, 1] = gc1 * w
             grad_rgb[r, k, 2] = gc2 * w

@@ -92,7 +92,8 @@ def test_backend_matches_reference(backend, device, dtype, r, k, seed):
     for a, b in zip(o1, o0):
         torch.testing.assert_close(a, b, **tol)
     for a, b in zip(g1, g0):
-        # fp32: the sums of 200 samples' terms in another order; measured worst case 3e-5 relative
+        # fp32: the scans and the beta sum (12k samples) in another order; measured worst case over
+        # these cases, Warp and Taichi: 3.1e-5 absolute (beta), 2.3e-5 on the SDF gradients
         torch.testing.assert_close(a, b, **(dict(atol=1e-4, rtol=1e-4) if dtype == torch.float32 else tol))
 
 

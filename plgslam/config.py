@@ -69,8 +69,9 @@ class TrackingConfig:
     cuda_graph: bool = True               #: on CUDA, replay the odometry and the refinement as captured CUDA graphs
     odometry: bool = True                 #: dense RGB-D odometry (ICP + photometric) before the rendering refinement
     odometry_iters: tuple = (10, 6, 4)    #: Gauss-Newton steps per pyramid level, coarsest first
-    odometry_weight_photo: float = 1.0    #: weight of the photometric term (point-to-plane has weight 1)
-    odometry_huber: float = 0.02          #: Huber threshold of the point-to-plane residual (m)
+    odometry_weight_photo: float = 1.0    #: weight of the photometric term against point-to-plane (each scaled by its estimated noise)
+    odometry_huber_k: float = 1.345       #: Huber threshold of both odometry residuals, in units of their estimated noise
+    odometry_depth_noise: float = 1.58    #: depth noise growth: 1 + this x (z - 0.4 m)^2 (Kinect-type sensors; 0: flat)
     odometry_max_dist: float = 0.07       #: odometry association distance (m)
     odometry_min_eig_ratio: float = 1e-4  #: smaller lambda_min / lambda_max of the normal equations: degenerate view
     odometry_min_inliers: float = 0.3     #: a smaller share of the frame's points associated: odometry failure
@@ -87,6 +88,9 @@ class TrackingConfig:
         if self.refine_iters < 0 or not self.odometry_iters or any(int(n) < 0 for n in self.odometry_iters):
             raise ConfigError(f"tracking.refine_iters and tracking.odometry_iters must be >= 0, "
                               f"got {self.refine_iters} and {list(self.odometry_iters)}")
+        if not self.odometry_huber_k > 0 or not self.odometry_depth_noise >= 0:
+            raise ConfigError(f"tracking.odometry_huber_k must be > 0 and tracking.odometry_depth_noise >= 0, "
+                              f"got {self.odometry_huber_k} and {self.odometry_depth_noise}")
 
 
 @dataclass(frozen=True)

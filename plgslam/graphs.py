@@ -12,7 +12,7 @@ from dataclasses import fields, replace
 import torch
 
 from . import ops
-from .odometry import Level, OdometryParams, Pyramid, align_device
+from .odometry import Level, OdometryParams, Pyramid, align_device, initial_scales
 
 
 def graph_backend(backend: str) -> str:
@@ -56,15 +56,17 @@ class OdometryGraph:
     """:meth:`Pyramid.build` of a frame and :func:`plgslam.odometry.align_device` against a
     reference pyramid, captured as one CUDA graph.
 
-    Static buffers: the frame (rgb (H, W, 3), depth (H, W)), the guess T_ref_cur (4, 4) and the
-    reference's level tensors (copied in only when the reference changes). A call returns the
-    frame's pyramid, whose tensors the next replay overwrites (:meth:`Pyramid.clone` to keep
-    it), and the (46,) packed result for :func:`plgslam.odometry.read_result`."""
+    Static buffers: the frame (rgb (H, W, 3), depth (H, W)), the guess T_ref_cur (4, 4), the
+    noise scales (levels, 2) and the reference's level tensors (copied in only when the
+    reference changes). A call returns the frame's pyramid, whose tensors the next replay
+    overwrites (:meth:`Pyramid.clone` to keep it), and the (49,) packed result for
+    :func:`plgslam.odometry.read_result`; it updates the caller's scales as the eager steps do."""
 
     def __init__(self, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, ref: Pyramid,
                  params: OdometryParams):
         self.rgb, self.depth, self.K = rgb.detach().clone(), depth.detach().clone(), K.to(depth.device)
         self.T0 = torch.eye(4, dtype=torch.float64, device=depth.device)
+        self.scales = initial_scales(len(params.iters), depth.device)
         self.ref, self._ref_src = ref.clone(), ref
         self.requested = params
         self.params = replace(params, backend=graph_backend(params.backend))
@@ -74,7 +76,7 @@ class OdometryGraph:
 
     def _run(self):
         pyr = Pyramid.build(self.rgb, self.depth, self.K, self.n_levels)
-        return pyr, align_device(pyr, self.ref, self.T0, self.params)
+        return pyr, align_device(pyr, self.ref, self.T0, self.params, self.scales)
 
     def fits(self, rgb: torch.Tensor, depth: torch.Tensor, ref: Pyramid, params: OdometryParams) -> bool:
         """Whether this graph runs this frame against ``ref`` with ``params``: same settings, shapes, dtypes."""
@@ -85,15 +87,19 @@ class OdometryGraph:
                         for a, b in zip(level_tensors(lr), level_tensors(ls))))
 
     @torch.no_grad()
-    def __call__(self, rgb: torch.Tensor, depth: torch.Tensor, ref: Pyramid, T0: torch.Tensor):
-        """(the frame's pyramid, (46,) packed result) for the frame against ``ref`` from ``T0``."""
+    def __call__(self, rgb: torch.Tensor, depth: torch.Tensor, ref: Pyramid, T0: torch.Tensor,
+                 scales: torch.Tensor):
+        """(the frame's pyramid, (49,) packed result) for the frame against ``ref`` from ``T0``
+        with noise ``scales`` (levels, 2), which it updates in place."""
         self.rgb.copy_(rgb)
         self.depth.copy_(depth)
         self.T0.copy_(T0)
+        self.scales.copy_(scales)
         if ref is not self._ref_src:
             for lr, ls in zip(ref.levels, self.ref.levels):
                 for src, dst in zip(level_tensors(lr), level_tensors(ls)):
                     dst.copy_(src)
             self._ref_src = ref
         self.graph.replay()
+        scales.copy_(self.scales)
         return self.pyramid, self.packed.clone()

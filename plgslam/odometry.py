@@ -9,6 +9,13 @@ term), coarsest level first. The steps run on the frames' device without a host 
 :func:`plgslam.ops.odometry_pose_update`); one read-back at the end gives the pose and the
 finest level's statistics.
 
+The two residuals are weighed by their noise: each is divided by its scale, the point-to-plane
+one also by a depth-noise profile that grows with the square of the range (the noise model of
+Kinect-type depth). The scales are estimated from the residuals themselves (Huber's proposal 2,
+:func:`scale_update`), one step per Gauss-Newton step, per pyramid level, carried from frame to
+frame (``scales`` of :func:`align_device`): a blurred or badly exposed sequence leans on its
+geometry, a flat but textured one on its intensity, with no weight set by hand.
+
 Example::
 
     ref, cur = Pyramid.build(rgb0, depth0, K), Pyramid.build(rgb1, depth1, K)
@@ -17,6 +24,7 @@ Example::
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -31,10 +39,10 @@ from .ops import unpack_normal_equations
 class OdometryParams:
     """Settings of :func:`align` (the tracker fills them from TrackingConfig)."""
     iters: tuple = (10, 6, 4)          #: Gauss-Newton steps per level, coarsest first
-    weight_geo: float = 1.0            #: weight of the point-to-plane term
-    weight_photo: float = 1.0          #: weight of the photometric term (intensity in [0, 1])
-    huber_geo: float = 0.02            #: Huber threshold of the point-to-plane residual (m)
-    huber_photo: float = 0.05          #: Huber threshold of the intensity residual
+    weight_geo: float = 1.0            #: weight of the point-to-plane term (of its scaled residual)
+    weight_photo: float = 1.0          #: weight of the photometric term (of its scaled residual)
+    huber_k: float = 1.345             #: Huber threshold, in units of the estimated noise scales
+    depth_noise: float = 1.58          #: beta of the depth-noise profile 1 + beta max(z - 0.4 m, 0)^2 (0: flat)
     max_dist: float = 0.07             #: association distance (m)
     min_eig_ratio: float = 1e-4        #: smaller lambda_min / lambda_max of the finest H: degenerate
     backend: str = "auto"
@@ -179,36 +187,68 @@ def update(T: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams) -> torch.Tensor:
-    """(29,) packed sums of the op for ``cur`` against ``ref`` at T_ref_cur ``T``."""
+def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams, scales: torch.Tensor) -> torch.Tensor:
+    """(32,) packed sums of the op for ``cur`` against ``ref`` at T_ref_cur ``T`` with noise ``scales`` (2,)."""
     Td = T.to(device=cur.points.device, dtype=cur.points.dtype)
     return ops.odometry_normal_equations(cur.points, cur.point_intensity, Td, ref.K, ref.depth, ref.normals,
-                                         ref.intensity, ref.gradient, p.weight_geo, p.weight_photo,
-                                         p.huber_geo, p.huber_photo, p.max_dist, backend=p.backend, packed=True)
+                                         ref.intensity, ref.gradient, scales.to(cur.points.dtype), p.weight_geo,
+                                         p.weight_photo, p.huber_k, p.depth_noise, p.max_dist, backend=p.backend,
+                                         packed=True)
 
 
-def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor,
-                 params: OdometryParams = OdometryParams()) -> torch.Tensor:
-    """The steps of :func:`align` without a host synchronisation (CUDA-graph safe): (46,) float64 on
-    the frames' device, T_ref_cur (16, row-major), the finest level's 29 packed sums at it
-    (:func:`plgslam.ops.unpack_normal_equations`) and the number of its pixels with depth."""
+def scale_consistency(k: float) -> float:
+    """E[min(u^2, k^2)] for a standard normal u: the value the scale statistic has at the true scale."""
+    Phi, phi = 0.5 * (1 + math.erf(k / math.sqrt(2))), math.exp(-k * k / 2) / math.sqrt(2 * math.pi)
+    return (2 * Phi - 1) - 2 * k * phi + 2 * k * k * (1 - Phi)
+
+
+def scale_update(packed: torch.Tensor, scales: torch.Tensor, huber_k: float, min_count: int = 16) -> torch.Tensor:
+    """(2,) the scales after one fixed-point step of Huber's proposal 2 from the packed sums
+    computed at ``scales`` (2,): sigma' = sigma sqrt(sum min(u^2, k^2) / (n E[min(u^2, k^2)])),
+    which keeps sigma where the residuals are normal with that scale. A term with fewer than
+    ``min_count`` points keeps its scale. Tensor ops only (no host synchronisation)."""
+    n = torch.stack([packed[28], packed[31]]).to(scales.dtype)     # no index tensor: capture safe
+    s = packed[29:31].to(scales.dtype)
+    new = scales * torch.sqrt(s / (n.clamp_min(1) * scale_consistency(huber_k)))
+    return torch.where(n >= min_count, new.clamp_min(1e-6), scales)
+
+
+def initial_scales(n_levels: int, device=None) -> torch.Tensor:
+    """(n_levels, 2) float64 noise scales to start :func:`align_device` from: 2 mm point-to-plane
+    at near range, 0.02 intensity (they adapt within a few steps)."""
+    return torch.tensor([[0.002, 0.02]] * n_levels, dtype=torch.float64, device=device)
+
+
+def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams(),
+                 scales: torch.Tensor | None = None) -> torch.Tensor:
+    """The steps of :func:`align` without a host synchronisation (CUDA-graph safe): (49,) float64 on
+    the frames' device, T_ref_cur (16, row-major), the finest level's 32 packed sums at it
+    (:func:`plgslam.ops.unpack_normal_equations`) and the number of its pixels with depth.
+
+    ``scales`` ((levels, 2) float64 on the frames' device, :func:`initial_scales`): each level's
+    noise scales, updated in place after every step (pass the same tensor frame after frame to
+    carry them); None starts from :func:`initial_scales`."""
     fine = cur.levels[0]
     T = T0.detach().to(device=fine.points.device, dtype=torch.float64)
     n = len(params.iters)
+    if scales is None:
+        scales = initial_scales(n, fine.points.device)
     with ops.trusted_inputs():                   # the pyramids are finite by construction; T is checked after
         for lvl in reversed(range(n)):
             c, r = cur.levels[lvl], ref.levels[lvl]
             for _ in range(params.iters[n - 1 - lvl]):
-                T = ops.odometry_pose_update(normal_equations(c, r, T, params), T, backend=params.backend)
-        sums = normal_equations(fine, ref.levels[0], T, params)
+                sums = normal_equations(c, r, T, params, scales[lvl])
+                T = ops.odometry_pose_update(sums, T, backend=params.backend)
+                scales[lvl].copy_(scale_update(sums, scales[lvl], params.huber_k))
+        sums = normal_equations(fine, ref.levels[0], T, params, scales[0])
     return torch.cat([T.reshape(-1), sums.double(), (fine.depth > 0).sum().double()[None]])
 
 
 def read_result(packed: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
-    """The :class:`OdometryResult` of :func:`align_device`'s (46,) output (one read-back)."""
+    """The :class:`OdometryResult` of :func:`align_device`'s (49,) output (one read-back)."""
     host = packed.cpu()
     finite = bool(torch.isfinite(host).all())
-    T, (H, _, cost, inliers), with_depth = host[:16].reshape(4, 4), unpack_normal_equations(host[16:45]), host[45]
+    T, (H, _, cost, inliers), with_depth = host[:16].reshape(4, 4), unpack_normal_equations(host[16:48]), host[48]
     cost, inliers, with_depth = float(cost), int(inliers), float(with_depth)
     eig = torch.linalg.eigvalsh(H) if finite else torch.zeros(6, dtype=torch.float64)
     ratio = float(eig[0] / eig[-1]) if float(eig[-1]) > 0 else 0.0
@@ -216,9 +256,11 @@ def read_result(packed: torch.Tensor, params: OdometryParams = OdometryParams())
                           not finite or ratio < params.min_eig_ratio or inliers < 6)
 
 
-def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
-    """T_ref_cur by coarse-to-fine Gauss-Newton from the guess ``T0`` (4, 4).
+def align(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams(),
+          scales: torch.Tensor | None = None) -> OdometryResult:
+    """T_ref_cur by coarse-to-fine Gauss-Newton from the guess ``T0`` (4, 4) (``scales``: see
+    :func:`align_device`).
 
     Both pyramids need at least ``len(params.iters)`` levels. The result's eigenvalue ratio and
     inlier counts come from the normal equations at the final pose of the finest level."""
-    return read_result(align_device(cur, ref, T0, params), params)
+    return read_result(align_device(cur, ref, T0, params, scales), params)

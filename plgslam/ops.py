@@ -22,6 +22,7 @@ import torch
 
 from .bindings.registry import available_backends, get_op, resolve_backend
 from .kernels.layout import PLANE_AXES, PLANE_NAMES, PlaneLayout
+from .kernels.reference.odometry import PACKED as PACKED_NORMAL_EQUATIONS
 from .kernels.reference.odometry import unpack as unpack_normal_equations
 from .kernels.reference.render_loss import TERMS as RENDER_LOSS_TERMS
 from .kernels.reference.smoothness import random_regions
@@ -271,9 +272,9 @@ def _check_image(name: str, x, ref: torch.Tensor, shape: tuple):
 
 def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: torch.Tensor, K: torch.Tensor,
                               ref_depth: torch.Tensor, ref_normals: torch.Tensor, ref_intensity: torch.Tensor,
-                              ref_gradient: torch.Tensor, weight_geo: float = 1.0, weight_photo: float = 0.1,
-                              huber_geo: float = 0.01, huber_photo: float = 0.05, max_dist: float = 0.1,
-                              backend: str = "auto", packed: bool = False):
+                              ref_gradient: torch.Tensor, scales: torch.Tensor, weight_geo: float = 1.0,
+                              weight_photo: float = 1.0, huber_k: float = 1.345, depth_noise: float = 0.0,
+                              max_dist: float = 0.1, backend: str = "auto", packed: bool = False):
     """The Gauss-Newton normal equations of dense RGB-D odometry (projective ICP + photometric),
     reduced over all points in one launch. Not differentiable (a solver step, not a loss).
 
@@ -285,16 +286,21 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
         ref_depth: (H, W) metres, 0 where missing; ref_normals: (H, W, 3) unit normals in the
             reference camera (0 where missing); ref_intensity: (H, W); ref_gradient: (H, W, 2)
             d intensity / d u (column) and / d v (row) per pixel.
-        weight_geo, weight_photo: weights of the point-to-plane and photometric terms.
-        huber_geo (m), huber_photo: Huber thresholds; max_dist (m): association distance.
-        packed: return the (29,) sums as they are (H's upper triangle, b, cost, count; see
-            :func:`unpack_normal_equations`), the input of :func:`odometry_pose_update`.
+        scales: (2,) noise scales of the point-to-plane (m, at near range) and intensity
+            residuals, which divide them (on the points' device; read there, never synchronised).
+        weight_geo, weight_photo: weights of the two terms; huber_k: the Huber threshold in
+            units of the scales; depth_noise: beta of the depth-noise profile
+            s(z) = 1 + beta max(z - 0.4, 0)^2 that also divides the point-to-plane residual
+            (0: the same noise at every depth); max_dist (m): association distance.
+        packed: return the (32,) sums as they are (H's upper triangle, b, cost, count, the
+            scale statistics; see :func:`unpack_normal_equations` and
+            :func:`plgslam.odometry.scale_update`), the input of :func:`odometry_pose_update`.
     Returns:
         H (6, 6), b (6,), cost (), count () on the device, for the left update
         T <- exp(xi) T with xi = [rotation, translation]: the step is xi = -H^{-1} b.
 
-    .. math:: H = \\sum \\lambda w J J^T,\\ b = \\sum \\lambda w J r,\\
-              r_g = n \\cdot (T p - v),\\ r_p = I_{ref}(\\pi(T p)) - I
+    .. math:: H = \\sum \\lambda w J_u J_u^T,\\ b = \\sum \\lambda w J_u u,\\
+              u_g = n \\cdot (T p - v) / (\\sigma_g s(p_z)),\\ u_p = (I_{ref}(\\pi(T p)) - I) / \\sigma_p
     """
     _check_tensor("points", points, ndim=2)
     if points.shape[-1] != 3:
@@ -302,21 +308,24 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
     _check_image("intensity", intensity, points, (points.shape[0],))
     _check_image("T", T, points, (4, 4))
     _check_image("K", K, points, (3, 3))
+    _check_image("scales", scales, points, (2,))
+    if _check_values() and not bool(((scales > 0) & torch.isfinite(scales)).all()):
+        raise ValueError(f"scales must be finite and > 0, got {scales.tolist()}")
     _check_tensor("ref_depth", ref_depth, ndim=2, finite=False)
     h, w = ref_depth.shape
     _check_image("ref_depth", ref_depth, points, (h, w))
     _check_image("ref_normals", ref_normals, points, (h, w, 3))
     _check_image("ref_intensity", ref_intensity, points, (h, w))
     _check_image("ref_gradient", ref_gradient, points, (h, w, 2))
-    for name, v in (("weight_geo", weight_geo), ("weight_photo", weight_photo), ("huber_geo", huber_geo),
-                    ("huber_photo", huber_photo), ("max_dist", max_dist)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name.startswith("h") and v == 0):
-            raise ValueError(f"{name} must be a finite number >= 0 (> 0 for a Huber threshold), got {v!r}")
+    for name, v in (("weight_geo", weight_geo), ("weight_photo", weight_photo), ("huber_k", huber_k),
+                    ("depth_noise", depth_noise), ("max_dist", max_dist)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "huber_k" and v == 0):
+            raise ValueError(f"{name} must be a finite number >= 0 (> 0 for huber_k), got {v!r}")
     fn = get_op("odometry_normal_equations", backend, points.device)
     with torch.no_grad():
         sums = fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
-                  ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), float(weight_geo),
-                  float(weight_photo), float(huber_geo), float(huber_photo), float(max_dist))
+                  ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), scales.detach(),
+                  float(weight_geo), float(weight_photo), float(huber_k), float(depth_noise), float(max_dist))
     return sums if packed else unpack_normal_equations(sums)
 
 
@@ -325,14 +334,14 @@ def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor, backend: str = "
     on their device without a host synchronisation. Not differentiable.
 
     Args:
-        packed: (29,) the normal equations' sums (float32 or float64); T: (4, 4) float64 pose.
+        packed: (32,) the normal equations' sums (float32 or float64); T: (4, 4) float64 pose.
     Returns:
         (4, 4) float64 exp(xi) T, xi = -(H + eps I)^{-1} b (eps: a 1e-9 relative damping); T
         unchanged where fewer than 6 points are associated or the step is not finite.
     """
     _check_tensor("packed", packed, ndim=1)
-    if packed.shape[0] != 29:
-        raise ValueError(f"packed must have shape (29,), got {tuple(packed.shape)}")
+    if packed.shape[0] != PACKED_NORMAL_EQUATIONS:
+        raise ValueError(f"packed must have shape ({PACKED_NORMAL_EQUATIONS},), got {tuple(packed.shape)}")
     _check_tensor("T", T, ndim=2, dtypes=(torch.float64,))
     if tuple(T.shape) != (4, 4):
         raise ValueError(f"T must have shape (4, 4), got {tuple(T.shape)}")

@@ -31,7 +31,7 @@ from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize, rotation_angle
 from .graphs import OdometryGraph, capture, graph_backend
 from .losses import rendering_loss
-from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align_device, read_result
+from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align_device, initial_scales, read_result
 from .render import pixel_dirs, query_samples, rays_world, sample_depths
 
 log = logging.getLogger(__name__)
@@ -88,6 +88,7 @@ class Tracker:
         self.odometry_result: OdometryResult | None = None   #: the last frame's alignment (None: not run)
         self.odometry_graph: OdometryGraph | None = None     #: the captured odometry (CUDA only)
         self.odometry_graph_checked = False                  #: its replay has matched eager execution
+        self.odometry_scales: torch.Tensor | None = None     #: (levels, 2) the odometry's noise scales, carried
         self.fallbacks: list[tuple[int, str]] = []   #: (frame count, why) of each odometry fallback
 
     def state_dict(self) -> dict:
@@ -97,8 +98,9 @@ class Tracker:
         if self.reference is not None:
             pyr, T = self.reference
             ref = ([[getattr(lv, f.name).cpu() for f in fields(Level)] for lv in pyr.levels], T.cpu())
+        scales = None if self.odometry_scales is None else self.odometry_scales.cpu()
         return {"gen": self.gen.get_state(), "step": self.step, "frames": self.frames,
-                "fallbacks": list(self.fallbacks), "reference": ref}
+                "fallbacks": list(self.fallbacks), "reference": ref, "odometry_scales": scales}
 
     def load_state_dict(self, st: dict) -> None:
         self.gen.set_state(st["gen"])
@@ -108,6 +110,8 @@ class Tracker:
             levels, T = st["reference"]
             dev = self.K.device
             self.reference = (Pyramid([Level(*[t.to(dev) for t in lv]) for lv in levels]), T.to(dev))
+        scales = st.get("odometry_scales")
+        self.odometry_scales = None if scales is None else scales.to(self.K.device)
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
@@ -178,7 +182,7 @@ class Tracker:
     def odometry_params(self) -> OdometryParams:
         c = self.cfg
         return OdometryParams(iters=tuple(int(n) for n in c.odometry_iters), weight_photo=c.odometry_weight_photo,
-                              huber_geo=c.odometry_huber, max_dist=c.odometry_max_dist,
+                              huber_k=c.odometry_huber_k, depth_noise=c.odometry_depth_noise, max_dist=c.odometry_max_dist,
                               min_eig_ratio=c.odometry_min_eig_ratio)
 
     def _odometry(self, rgb: torch.Tensor, depth: torch.Tensor, T_pred: torch.Tensor):
@@ -211,13 +215,23 @@ class Tracker:
             return pyr, None
         return pyr, T.to(T_pred)
 
+    def _scales(self, n_levels: int, device) -> torch.Tensor:
+        """The odometry's (n_levels, 2) noise scales, carried from frame to frame (started anew
+        when the pyramid's depth or the device changes)."""
+        sc = self.odometry_scales
+        if sc is None or sc.shape[0] != n_levels or sc.device != torch.device(device):
+            sc = self.odometry_scales = initial_scales(n_levels, device)
+        return sc
+
     def _align(self, rgb, depth, ref: Pyramid, T0: torch.Tensor):
         """(the frame's pyramid, :func:`align_device`'s packed result) from the guess T_ref_cur
         ``T0`` (4, 4), replayed from an :class:`OdometryGraph` where possible."""
         params = self.odometry_params()
+        scales = self._scales(len(params.iters), depth.device)
         if not (self.cfg.cuda_graph and depth.is_cuda and self.graph_error is None):
             pyr = Pyramid.build(rgb, depth, self.K, len(params.iters))
-            return pyr, align_device(pyr, ref, T0, params)
+            return pyr, align_device(pyr, ref, T0, params, scales)
+        before = scales.clone()
         try:
             g = self.odometry_graph
             if g is None or not g.fits(rgb, depth, ref, params):
@@ -225,9 +239,9 @@ class Tracker:
                 g = self.odometry_graph = OdometryGraph(rgb, depth, self.K, ref, params)
                 self.captures += 1
                 self.capture_s += time.perf_counter() - t0
-            pyr, packed = g(rgb, depth, ref, T0)
+            pyr, packed = g(rgb, depth, ref, T0, scales)
             if not self.odometry_graph_checked:        # once per tracker: the replay must match eager
-                want = align_device(Pyramid.build(rgb, depth, self.K, len(params.iters)), ref, T0, params)
+                want = align_device(Pyramid.build(rgb, depth, self.K, len(params.iters)), ref, T0, params, before.clone())
                 if not torch.allclose(packed[:16], want[:16], atol=1e-4):
                     raise RuntimeError(f"the odometry graph's pose disagrees with eager execution "
                                        f"({packed[:16].tolist()} vs {want[:16].tolist()})")
@@ -238,6 +252,7 @@ class Tracker:
             self.graphs.clear()
             self.odometry_graph = None
             log.warning("tracking runs without CUDA graphs: %s", self.graph_error)
+            scales.copy_(before)                       # the eager run starts where the replay did
             return self._align(rgb, depth, ref, T0)
 
     def _update_reference(self, pyr: Pyramid, T_wc: torch.Tensor, odometry_failed: bool) -> None:

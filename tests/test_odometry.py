@@ -11,8 +11,9 @@ from plgslam import ops
 from plgslam.datasets.synthetic import SyntheticScene
 from plgslam.geometry import rotation_angle
 from plgslam.kernels.reference import odometry as ref
-from plgslam.odometry import (OdometryParams, Pyramid, align, half_intrinsics, normals_from_depth, update,
-                              vertex_map)
+from plgslam.odometry import (OdometryParams, Pyramid, align, half_intrinsics, initial_scales, normals_from_depth,
+                              grey as to_grey,
+                              scale_update, update, vertex_map)
 
 PARAMS = backend_device_params("odometry_normal_equations")
 H, W, FX = 24, 32, 30.0
@@ -38,11 +39,12 @@ def make_inputs(n=600, dtype=torch.float64, seed=0, device="cpu", linear=False):
     z = 1.5 + 0.3 * torch.rand(n, generator=g, dtype=dtype)
     points = torch.stack([(u - K[0, 2]) / FX * z, (v - K[1, 2]) / FX * z, z], -1)
     T = update(torch.eye(4, dtype=torch.float64), 0.02 * torch.randn(6, generator=g, dtype=torch.float64)).to(dtype)
-    out = (points, torch.rand(n, generator=g, dtype=dtype), T, K, depth, normals, intensity, gradient)
+    scales = torch.tensor([0.004, 0.05], dtype=dtype) * (1 + torch.rand(2, generator=g, dtype=dtype))
+    out = (points, torch.rand(n, generator=g, dtype=dtype), T, K, depth, normals, intensity, gradient, scales)
     return tuple(x.to(device) for x in out)
 
 
-KW = dict(weight_geo=1.0, weight_photo=0.3, huber_geo=0.05, huber_photo=0.2, max_dist=0.25)
+KW = dict(weight_geo=1.0, weight_photo=0.3, huber_k=1.5, depth_noise=1.58, max_dist=0.25)
 
 
 def _pixel(points, T, K):
@@ -55,14 +57,14 @@ def _pixel(points, T, K):
 def test_reference_jacobians_match_finite_differences():
     args = make_inputs(n=200, linear=True)
     points, T, K = args[0], args[2], args[3]
-    base = ref.terms(*args, max_dist=KW["max_dist"])
+    base = ref.terms(*args[:8], max_dist=KW["max_dist"])
     eps = 1e-6
     for k in range(6):
         xi = torch.zeros(6, dtype=torch.float64)
         xi[k] = eps
         Tp, Tm = update(T, xi), update(T, -xi)
-        plus = ref.terms(points, args[1], Tp, *args[3:], max_dist=KW["max_dist"])
-        minus = ref.terms(points, args[1], Tm, *args[3:], max_dist=KW["max_dist"])
+        plus = ref.terms(points, args[1], Tp, *args[3:8], max_dist=KW["max_dist"])
+        minus = ref.terms(points, args[1], Tm, *args[3:8], max_dist=KW["max_dist"])
         same_pixel = (_pixel(points, Tp, K) == _pixel(points, T, K)) & (_pixel(points, Tm, K) == _pixel(points, T, K))
         for r in (0, 3):                           # point-to-plane, photometric
             keep = base[r + 2] & plus[r + 2] & minus[r + 2] & same_pixel
@@ -73,16 +75,59 @@ def test_reference_jacobians_match_finite_differences():
 
 def test_reference_normal_equations_are_the_weighted_sums():
     args = make_inputs(n=300)
-    H, b, cost, count = ref.unpack(ref.odometry_normal_equations(*args, **KW))
-    r_g, J_g, v_g, r_p, J_p, v_p = ref.terms(*args, max_dist=KW["max_dist"])
-    w_g = ref.huber(r_g, KW["huber_geo"])[0] * v_g
-    w_p = ref.huber(r_p, KW["huber_photo"])[0] * v_p
-    H_loop = sum(KW["weight_geo"] * w_g[i] * torch.outer(J_g[i], J_g[i]) + KW["weight_photo"] * w_p[i]
-                 * torch.outer(J_p[i], J_p[i]) for i in range(len(r_g)))
+    packed = ref.odometry_normal_equations(*args, **KW)
+    H, b, cost, count = ref.unpack(packed)
+    r_g, J_g, v_g, r_p, J_p, v_p = ref.terms(*args[:8], max_dist=KW["max_dist"])
+    z, (s_g, s_p), k = args[0][:, 2], args[8], KW["huber_k"]
+    H_loop, b_loop, clip_g, clip_p = torch.zeros(6, 6, dtype=H.dtype), torch.zeros(6, dtype=H.dtype), 0.0, 0.0
+    for i in range(len(r_g)):                  # one point at a time, from the formulas of the docstring
+        sigma = s_g * (1 + KW["depth_noise"] * max(float(z[i]) - 0.4, 0.0) ** 2)
+        for valid, r, J, lam, sc in ((v_g, r_g, J_g, KW["weight_geo"], sigma), (v_p, r_p, J_p, KW["weight_photo"], s_p)):
+            if valid[i]:
+                u, Ju = r[i] / sc, J[i] / sc
+                w = lam * min(1.0, k / abs(float(u)))
+                H_loop += w * torch.outer(Ju, Ju)
+                b_loop += w * Ju * u
+        clip_g += min(float(r_g[i] / sigma) ** 2, k * k) * bool(v_g[i])
+        clip_p += min(float(r_p[i] / s_p) ** 2, k * k) * bool(v_p[i])
     torch.testing.assert_close(H, H_loop)
+    torch.testing.assert_close(b, b_loop)
     torch.testing.assert_close(H, H.T)
+    torch.testing.assert_close(packed[29:31], packed.new_tensor([clip_g, clip_p]))
     assert int(count) == int(v_g.sum()) and 0 < int(count) < 300 and float(cost) > 0
-    assert (b.abs() > 0).all()
+    assert int(packed[31]) == int(v_p.sum()) > 0
+
+
+@pytest.mark.parametrize("sigma, start", [(0.01, 0.002), (0.01, 0.05), (0.3, 1.0)])
+def test_scale_update_converges_to_the_noise_of_the_residuals(sigma, start):
+    """The fixed point of :func:`scale_update` on normal residuals is their standard deviation,
+    and outliers (10 % here, 50 sigma away) barely move it."""
+    g, k = seeded(7), 1.345
+    r = sigma * torch.randn(20000, generator=g, dtype=torch.float64)
+    r[:2000] = 50 * sigma
+    est = torch.tensor([start, start], dtype=torch.float64)
+    for _ in range(40):
+        u = r / est[0]
+        stats = torch.tensor([len(r), float(u.square().clamp(max=k * k).sum()), float(u.square().clamp(max=k * k).sum()),
+                              len(r)], dtype=torch.float64)
+        est = scale_update(torch.cat([torch.zeros(28, dtype=torch.float64), stats]), est, k)
+    assert abs(float(est[0]) / sigma - 1) < 0.25            # Huber's proposal 2 at 10 % outliers: about +17 %
+    clean = r[2000:]
+    est = torch.tensor([start, start], dtype=torch.float64)
+    for _ in range(40):
+        u = clean / est[0]
+        c = float(u.square().clamp(max=k * k).sum())
+        est = scale_update(torch.cat([torch.zeros(28, dtype=torch.float64), torch.tensor([len(clean), c, c, len(clean)],
+                                                                                          dtype=torch.float64)]), est, k)
+    assert abs(float(est[0]) / sigma - 1) < 0.02
+
+
+def test_scale_update_keeps_a_scale_without_points():
+    est = torch.tensor([0.01, 0.05], dtype=torch.float64)
+    packed = torch.zeros(32, dtype=torch.float64)
+    packed[28], packed[29], packed[30], packed[31] = 1000, 900.0, 3.0, 5     # photometric: 5 points only
+    new = scale_update(packed, est, 1.345)
+    assert float(new[0]) > 0.01 and float(new[1]) == 0.05
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
@@ -90,21 +135,20 @@ def test_reference_normal_equations_are_the_weighted_sums():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_kernel_equals_reference(backend, device, dtype, seed):
     args = make_inputs(n=2000, dtype=dtype, seed=seed + 10, device=device)
-    want = ops.odometry_normal_equations(*args, **KW, backend="torch")
-    got = ops.odometry_normal_equations(*args, **KW, backend=backend)
+    want = ops.odometry_normal_equations(*args, **KW, backend="torch", packed=True)
+    got = ops.odometry_normal_equations(*args, **KW, backend=backend, packed=True)
+    assert got.shape == (32,) and got.device == want.device and got.dtype == dtype
     # summation order differs (per-thread partial sums): fp32 worst case measured 3e-7 relative
-    tol = dict(rtol=2e-5, atol=2e-5 * float(want[0].abs().max())) if dtype == torch.float32 else {}
-    for g, w in zip(got, want):
-        assert g.device == w.device and g.dtype == dtype
-        torch.testing.assert_close(g, w, **tol)
+    tol = dict(rtol=2e-5, atol=2e-5 * float(want.abs().max())) if dtype == torch.float32 else {}
+    torch.testing.assert_close(got, want, **tol)
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
 def test_kernel_with_no_association_gives_zeros(backend, device):
     points, intensity, T, *rest = make_inputs(n=100, dtype=torch.float32, device=device)
     behind = points * points.new_tensor([1.0, 1.0, -1.0])
-    H, b, cost, count = ops.odometry_normal_equations(behind, intensity, T, *rest, **KW, backend=backend)
-    assert float(count) == 0 and float(cost) == 0 and not H.any() and not b.any()
+    sums = ops.odometry_normal_equations(behind, intensity, T, *rest, **KW, backend=backend, packed=True)
+    assert not sums.any()
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
@@ -113,8 +157,8 @@ def test_a_non_finite_pose_associates_nothing(backend, device):
     T = T.clone()
     T[0, 3] = float("nan")                      # unchecked inside trusted_inputs: must not index out of bounds
     with ops.trusted_inputs():
-        H, b, cost, count = ops.odometry_normal_equations(points, intensity, T, *rest, **KW, backend=backend)
-    assert float(count) == 0 and float(cost) == 0 and not H.any() and not b.any()
+        sums = ops.odometry_normal_equations(points, intensity, T, *rest, **KW, backend=backend, packed=True)
+    assert not sums.any()
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
@@ -171,10 +215,10 @@ def test_pose_update_keeps_the_pose_without_a_step(backend, device):
     (dict(packed=torch.zeros(28)), ValueError, "packed"),
     (dict(T=torch.eye(4)), TypeError, "T"),
     (dict(T=torch.eye(3, dtype=torch.float64)), ValueError, "T"),
-    (dict(packed=torch.full((29,), float("nan"))), ValueError, "packed"),
+    (dict(packed=torch.full((32,), float("nan"))), ValueError, "packed"),
 ])
 def test_pose_update_bad_input(bad, exc, words):
-    args = dict(packed=torch.zeros(29), T=torch.eye(4, dtype=torch.float64))
+    args = dict(packed=torch.zeros(32), T=torch.eye(4, dtype=torch.float64))
     args.update(bad)
     with pytest.raises(exc, match=words):
         ops.odometry_pose_update(**args)
@@ -188,13 +232,16 @@ def test_pose_update_bad_input(bad, exc, words):
     (dict(ref_gradient=torch.rand(H, W, 3)), ValueError, "ref_gradient"),
     (dict(ref_intensity=torch.rand(H, W).double()), TypeError, "ref_intensity"),
     (dict(points=torch.full((10, 3), float("nan"))), ValueError, "points"),
-    (dict(huber_geo=0.0), ValueError, "huber_geo"),
+    (dict(huber_k=0.0), ValueError, "huber_k"),
+    (dict(depth_noise=-1.0), ValueError, "depth_noise"),
     (dict(max_dist=-1.0), ValueError, "max_dist"),
+    (dict(scales=torch.tensor([0.01, -0.05])), ValueError, "scales"),
+    (dict(scales=torch.ones(3)), ValueError, "scales"),
 ])
 def test_bad_input(bad, exc, words):
     args = dict(points=torch.rand(10, 3), intensity=torch.rand(10), T=torch.eye(4), K=torch.eye(3),
                 ref_depth=torch.rand(H, W), ref_normals=torch.rand(H, W, 3), ref_intensity=torch.rand(H, W),
-                ref_gradient=torch.rand(H, W, 2))
+                ref_gradient=torch.rand(H, W, 2), scales=torch.tensor([0.01, 0.05]))
     args.update(bad)
     with pytest.raises(exc, match=words):
         ops.odometry_normal_equations(**args)
@@ -242,10 +289,7 @@ def room():
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("weight_photo", [0.0, 0.1])
 def test_align_recovers_a_known_motion(room, device, weight_photo):
-    """From the identity, 7.6 cm / 3.6 deg away. A heavier photometric term narrows the basin on
-    this synthetic texture (measured: 0.3 and 1.0 converge elsewhere, 31 % inliers at 1.0); the
-    tracker's default 1.0 is for real frames from a constant-velocity prediction (teddy: 1.22 cm
-    ATE against 2.09 at 0.1)."""
+    """From the identity, 7.6 cm / 3.6 deg away, with the photometric term off and light."""
     ref_pyr, cur_pyr, T_true = _pyramids(room, 0, 3, device=device)
     angle = float(rotation_angle(T_true[:3, :3]))
     assert float(T_true[:3, 3].norm()) > 0.05 and angle > math.radians(3)    # a real motion: 7.6 cm, 3.6 deg
@@ -275,3 +319,27 @@ def test_a_non_finite_guess_is_degenerate_not_a_pose(room, device):
     T0[0, 3] = float("nan")
     res = align(cur_pyr, ref_pyr, T0)
     assert res.degenerate and res.inliers == 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_align_estimates_the_noise_of_each_residual(room, device):
+    """Gaussian noise of 0.05 added to the current frame's intensity: the finest level's
+    photometric scale rises to it (measured 0.046, from 0.0015 without), halved per level by the
+    2x2 averaging, while the geometric scale (noise-free synthetic depth) stays tiny and the pose exact."""
+    ref_pyr, _, T_true = _pyramids(room, 0, 1, device=device)
+    f = room[1]
+    K = torch.tensor(room.intrinsics.K, dtype=torch.float32, device=device)
+    rgb = torch.from_numpy(f.rgb).float().to(device) / 255
+    found = []
+    for noise in (0.0, 0.05):
+        grey = to_grey(rgb) + noise * torch.randn(rgb.shape[:2], generator=seeded(0)).to(device)
+        scales = initial_scales(3, device)
+        res = align(Pyramid.build(grey, torch.from_numpy(f.depth).float().to(device), K), ref_pyr,
+                    torch.eye(4, dtype=torch.float64), scales=scales)
+        E = torch.linalg.inv(T_true) @ res.T
+        assert float(E[:3, 3].norm()) < 1e-4
+        found.append(scales.cpu())
+    clean, noisy = found
+    assert float(clean[0, 1]) < 0.005 and 0.04 < float(noisy[0, 1]) < 0.055
+    assert float(noisy[1, 1]) < float(noisy[0, 1]) and float(noisy[2, 1]) < float(noisy[1, 1])
+    assert float(noisy[0, 0]) < 1e-4

@@ -10,10 +10,18 @@ projection. With the left update T <- exp(xi) T, xi = [omega, upsilon], dq = ome
     r_g = n \\cdot (q - v), \\quad J_g = [q \\times n, n] \\\\
     r_p = J(\\pi(q)) - I_i, \\quad J_p = [q \\times g, g], \\quad
     g = \\nabla J^T \\frac{\\partial \\pi}{\\partial q} \\\\
-    H = \\sum \\lambda w(r) J J^T, \\quad b = \\sum \\lambda w(r) J r, \\quad
-    c = \\sum \\lambda \\rho(r)
+    u_g = r_g / (\\sigma_g s(p_z)), \\quad u_p = r_p / \\sigma_p, \\quad
+    s(z) = 1 + \\beta \\max(z - z_0, 0)^2 \\\\
+    H = \\sum \\lambda w(u) J_u J_u^T, \\quad b = \\sum \\lambda w(u) J_u u, \\quad
+    c = \\sum \\lambda \\rho(u)
 
-with Huber weights w(r) = min(1, delta / |r|) and Huber cost rho. A point is associated when
+with J_u = J / (sigma s) the Jacobian of the scaled residual, Huber weights
+w(u) = min(1, k / |u|) and Huber cost rho. The residuals are divided by their noise scales
+sigma (``scales``), the geometric one also by the depth-noise profile s of the current point's
+depth (Kinect-type sensors: noise growing with the square of the range from z_0 = 0.4 m); the
+Huber threshold k is in units of the scales. Besides the sums the op returns, per term, the
+number of associated points and the sum of min(u^2, k^2): the statistics of a scale estimate
+(:func:`plgslam.odometry.scale_update`). A point is associated when
 p_z > 0 (one at z <= 0, e.g. a pixel without depth, is skipped), q_z > 0, its nearest pixel
 lies in the image with depth > 0 and a unit normal, and |q - v| < max_dist; its photometric term also needs the four bilinear neighbours in the image.
 """
@@ -22,8 +30,15 @@ from __future__ import annotations
 import torch
 
 #: layout of the packed per-launch sums: 21 upper-triangular entries of H, 6 of b, cost, count
+#: (geometric inliers), then sum min(u_g^2, k^2), sum min(u_p^2, k^2), photometric count
 TRIU = torch.triu_indices(6, 6)
-PACKED = 21 + 6 + 2
+PACKED = 21 + 6 + 2 + 3
+NOISE_Z0 = 0.4       #: depth (m) from which the depth-noise profile grows
+
+
+def noise_profile(z: torch.Tensor, depth_noise: float) -> torch.Tensor:
+    """s(z) = 1 + depth_noise * max(z - NOISE_Z0, 0)^2: the geometric noise at depth z relative to near range."""
+    return 1 + depth_noise * (z - NOISE_Z0).clamp_min(0) ** 2
 
 
 def huber(r: torch.Tensor, delta: float):
@@ -36,7 +51,7 @@ def huber(r: torch.Tensor, delta: float):
 
 
 def unpack(packed: torch.Tensor):
-    """(29,) packed sums -> H (6, 6), b (6,), cost (), count ()."""
+    """(32,) packed sums -> H (6, 6), b (6,), cost (), count () (the geometric inliers)."""
     H = packed.new_zeros(6, 6)
     H[TRIU[0], TRIU[1]] = packed[:21]
     H = H + H.triu(1).T
@@ -88,7 +103,7 @@ def terms(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gr
 
 
 def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
-                              weight_geo: float, weight_photo: float, huber_geo: float, huber_photo: float,
+                              scales, weight_geo: float, weight_photo: float, huber_k: float, depth_noise: float,
                               max_dist: float) -> torch.Tensor:
     """Args:
         points: (N, 3) current-frame points (camera coordinates); intensity: (N,) their intensity.
@@ -96,22 +111,30 @@ def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, r
         ref_depth: (H, W) metres (0: missing); ref_normals: (H, W, 3) unit normals in reference
             camera coordinates (0: missing); ref_intensity: (H, W); ref_gradient: (H, W, 2) its
             derivatives along u (columns) and v (rows) per pixel.
-        weight_geo, weight_photo: lambda of the two terms; huber_*: their Huber thresholds;
+        scales: (2,) noise scales sigma_g (m, at near range), sigma_p of the two residuals.
+        weight_geo, weight_photo: lambda of the two terms; huber_k: k, in units of the scales;
+        depth_noise: beta of the depth-noise profile (0: the same noise at every depth);
         max_dist: association distance (m).
     Returns:
-        (29,) packed sums: H's upper triangle (row-major), b, cost, inlier count (see :func:`unpack`).
+        (32,) packed sums: H's upper triangle (row-major), b, cost, inlier count, then the scale
+        statistics (see :data:`PACKED`, :func:`unpack`).
     """
     r_g, J_g, valid_g, r_p, J_p, valid_p = terms(points, intensity, T, K, ref_depth, ref_normals,
                                                  ref_intensity, ref_gradient, max_dist)
-    wg, rho_g = huber(r_g, huber_geo)
-    wp, rho_p = huber(r_p, huber_photo)
+    sg = scales[0] * noise_profile(points[:, 2], depth_noise)
+    u_g, J_g = r_g / sg, J_g / sg[:, None]
+    u_p, J_p = r_p / scales[1], J_p / scales[1]
+    wg, rho_g = huber(u_g, huber_k)
+    wp, rho_p = huber(u_p, huber_k)
     wg = weight_geo * wg * valid_g
     wp = weight_photo * wp * valid_p
     H = (J_g * wg[:, None]).T @ J_g + (J_p * wp[:, None]).T @ J_p
-    b = (J_g * (wg * r_g)[:, None]).sum(0) + (J_p * (wp * r_p)[:, None]).sum(0)
+    b = (J_g * (wg * u_g)[:, None]).sum(0) + (J_p * (wp * u_p)[:, None]).sum(0)
     cost = weight_geo * (rho_g * valid_g).sum() + weight_photo * (rho_p * valid_p).sum()
-    count = valid_g.sum().to(points.dtype)
-    return torch.cat([H[TRIU[0], TRIU[1]], b, cost[None], count[None]])
+    k2 = huber_k * huber_k
+    stats = torch.stack([valid_g.sum().to(points.dtype), (u_g.square().clamp(max=k2) * valid_g).sum(),
+                         (u_p.square().clamp(max=k2) * valid_p).sum(), valid_p.sum().to(points.dtype)])
+    return torch.cat([H[TRIU[0], TRIU[1]], b, cost[None], stats])
 
 
 def _so3_exp(w: torch.Tensor) -> torch.Tensor:
@@ -131,7 +154,7 @@ def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     """One Gauss-Newton update of a pose from its normal equations, in float64.
 
     Args:
-        packed: (29,) sums of :func:`odometry_normal_equations`; T: (4, 4) float64 T_ref_cur.
+        packed: (32,) sums of :func:`odometry_normal_equations`; T: (4, 4) float64 T_ref_cur.
     Returns:
         (4, 4) float64 exp(xi) T with xi = [omega, upsilon] = -(H + eps I)^{-1} b (Cholesky;
         eps = 1e-9 max|diag H| + 1e-12), so R' = exp(omega) R, t' = exp(omega) t + upsilon.

@@ -2,8 +2,8 @@
 the pose update from them in one single-thread launch (6x6 Cholesky solve, SO(3) exponential).
 
 Thread t of P walks the points t, t + P, t + 2P, ... (coalesced on CUDA), accumulates its share
-of H (upper triangle), b, the cost and the inlier count in registers and writes them to row t of
-a (P, 29) buffer that torch sums: no atomics, the same result on every run. The terms are those
+of H (upper triangle), b, the cost, the inlier counts and the scale statistics in registers and
+writes them to row t of a (P, 32) buffer that torch sums: no atomics, the same result on every run. The terms are those
 of :mod:`plgslam.kernels.reference.odometry`.
 """
 
@@ -14,13 +14,14 @@ import warp as wp
 
 from . import _runtime as R
 
-PACKED = 29
+PACKED = 32
+NOISE_Z0 = 0.4       #: as in the reference
 
 
 @functools.lru_cache(maxsize=None)
 def reduce_kernel(D):
     """Kernel (points (N,3), intensity (N,), T (4,4), K (3,3), ref_depth (H,W), ref_normals (H,W,3),
-    ref_intensity (H,W), ref_gradient (H,W,2), 5 scalars, n threads) -> partial (P, 29); dim P."""
+    ref_intensity (H,W), ref_gradient (H,W,2), scales (2,), 5 scalars, n threads) -> partial (P, 32); dim P."""
     vec6 = wp.types.vector(length=6, dtype=D)
     mat6 = wp.types.matrix(shape=(6, 6), dtype=D)
     vec3 = wp.types.vector(length=3, dtype=D)
@@ -34,15 +35,20 @@ def reduce_kernel(D):
 
     @wp.func
     def accumulate(Hm: mat6, b: vec6, cost: D, J: vec6, r: D, weight: D, delta: D):
-        """(H, b, cost) plus one robust residual r of Jacobian J and term weight ``weight``."""
+        """(H, b, cost) plus one robust scaled residual r of Jacobian J and term weight ``weight``."""
         wr, rho = huber_weight(r, delta)
         return Hm + (weight * wr) * wp.outer(J, J), b + (weight * wr * r) * J, cost + weight * rho
+
+    @wp.func
+    def clipped_square(u: D, k: D):
+        return wp.min(u * u, k * k)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"odometry_reduce_{D.__name__}")
     def odometry_reduce(points: wp.array2d(dtype=D), intensity: wp.array(dtype=D), T: wp.array2d(dtype=D),
                         K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
                         ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D),
-                        w_geo: D, w_photo: D, d_geo: D, d_photo: D, max_dist: D, threads: int,
+                        scales: wp.array(dtype=D), w_geo: D, w_photo: D, huber_k: D, depth_noise: D, max_dist: D,
+                        threads: int,
                         partial: wp.array2d(dtype=D)):
         t = wp.tid()
         n_pts = points.shape[0]
@@ -56,6 +62,10 @@ def reduce_kernel(D):
         b = vec6()
         cost = D(0.0)
         count = D(0.0)
+        clip_g = D(0.0)
+        clip_p = D(0.0)
+        count_p = D(0.0)
+        s_photo = scales[1]
         i = t
         while i < n_pts:
             px, py, pz = points[i, 0], points[i, 1], points[i, 2]
@@ -84,10 +94,13 @@ def reduce_kernel(D):
             if not (wp.dot(diff, diff) < max_dist * max_dist):
                 continue
             count += D(1.0)
-            r = wp.dot(nrm, diff)
-            c = wp.cross(q, nrm)
-            J = vec6(c[0], c[1], c[2], nrm[0], nrm[1], nrm[2])
-            Hm, b, cost = accumulate(Hm, b, cost, J, r, w_geo, d_geo)
+            near = wp.max(pz - D(NOISE_Z0), D(0.0))
+            s_geo = scales[0] * (D(1.0) + depth_noise * near * near)
+            r = wp.dot(nrm, diff) / s_geo
+            c = wp.cross(q, nrm) / s_geo
+            J = vec6(c[0], c[1], c[2], nrm[0] / s_geo, nrm[1] / s_geo, nrm[2] / s_geo)
+            Hm, b, cost = accumulate(Hm, b, cost, J, r, w_geo, huber_k)
+            clip_g += clipped_square(r, huber_k)
             if not (u >= D(0.0) and u < D(w - 1) and v >= D(0.0) and v < D(h - 1)):
                 continue
             u0 = wp.floor(u)
@@ -106,11 +119,13 @@ def reduce_kernel(D):
                   + k10 * ref_gradient[y0 + 1, x0, 0] + k11 * ref_gradient[y0 + 1, x0 + 1, 0])
             gv = (k00 * ref_gradient[y0, x0, 1] + k01 * ref_gradient[y0, x0 + 1, 1]
                   + k10 * ref_gradient[y0 + 1, x0, 1] + k11 * ref_gradient[y0 + 1, x0 + 1, 1])
-            rp = s - intensity[i - threads]
-            g = vec3(gu * fx / z, gv * fy / z, -(gu * fx * q[0] + gv * fy * q[1]) / (z * z))
+            rp = (s - intensity[i - threads]) / s_photo
+            g = vec3(gu * fx / z, gv * fy / z, -(gu * fx * q[0] + gv * fy * q[1]) / (z * z)) / s_photo
             cg = wp.cross(q, g)
             Jp = vec6(cg[0], cg[1], cg[2], g[0], g[1], g[2])
-            Hm, b, cost = accumulate(Hm, b, cost, Jp, rp, w_photo, d_photo)
+            Hm, b, cost = accumulate(Hm, b, cost, Jp, rp, w_photo, huber_k)
+            clip_p += clipped_square(rp, huber_k)
+            count_p += D(1.0)
         k = int(0)
         for r6 in range(6):
             for c6 in range(r6, 6):
@@ -120,6 +135,9 @@ def reduce_kernel(D):
             partial[t, 21 + r6] = b[r6]
         partial[t, 27] = cost
         partial[t, 28] = count
+        partial[t, 29] = clip_g
+        partial[t, 30] = clip_p
+        partial[t, 31] = count_p
 
     return odometry_reduce
 
@@ -132,16 +150,16 @@ def threads_for(n: int, device: torch.device) -> int:
 
 
 def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
-                     weight_geo, weight_photo, huber_geo, huber_photo, max_dist) -> torch.Tensor:
-    """(29,) packed sums, as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
-    D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient)
+                     scales, weight_geo, weight_photo, huber_k, depth_noise, max_dist) -> torch.Tensor:
+    """(32,) packed sums, as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
+    D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales)
     dev = points.device
     threads = threads_for(points.shape[0], dev)
     partial = torch.zeros(threads, PACKED, dtype=points.dtype, device=dev)
     R.launch(reduce_kernel(D), threads,
              [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
-              R.arr(ref_intensity), R.arr(ref_gradient),
-              D(weight_geo), D(weight_photo), D(huber_geo), D(huber_photo), D(max_dist), threads, R.arr(partial)], dev)
+              R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales),
+              D(weight_geo), D(weight_photo), D(huber_k), D(depth_noise), D(max_dist), threads, R.arr(partial)], dev)
     return partial.sum(0)
 
 

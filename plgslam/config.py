@@ -75,9 +75,7 @@ class TrackingConfig:
     odometry_max_dist: float = 0.07       #: odometry association distance (m)
     odometry_min_eig_ratio: float = 1e-4  #: smaller lambda_min / lambda_max of the normal equations: degenerate view
     odometry_min_inliers: float = 0.3     #: a smaller share of the frame's points associated: odometry failure
-    odometry_model: bool = True           #: track against a surfel model fused from the tracked frames, rendered at the last pose
-    odometry_model_depth: float = 3.0     #: depth fused into that model (m); the last frame's own depth fills the rest
-    odometry_keyframe_trans: float = 0.05 #: without the model: a new odometry reference frame when the camera moved this far from it (m)
+    odometry_keyframe_trans: float = 0.05 #: a new odometry reference frame when the camera moved this far from it (m)
     odometry_keyframe_rot: float = 0.1    #: likewise for rotation (rad)
     refine_iters: int = 10                #: rendering-loss iterations after a successful odometry (0: none)
 
@@ -90,8 +88,6 @@ class TrackingConfig:
         if self.refine_iters < 0 or not self.odometry_iters or any(int(n) < 0 for n in self.odometry_iters):
             raise ConfigError(f"tracking.refine_iters and tracking.odometry_iters must be >= 0, "
                               f"got {self.refine_iters} and {list(self.odometry_iters)}")
-        if not self.odometry_model_depth > 0:
-            raise ConfigError(f"tracking.odometry_model_depth must be > 0, got {self.odometry_model_depth}")
         if not self.odometry_huber_k > 0 or not self.odometry_depth_noise >= 0:
             raise ConfigError(f"tracking.odometry_huber_k must be > 0 and tracking.odometry_depth_noise >= 0, "
                               f"got {self.odometry_huber_k} and {self.odometry_depth_noise}")

@@ -1,9 +1,7 @@
 """Per-frame camera tracking: dense RGB-D odometry, then the rendering losses of a frozen map.
 
 With ``tracking.odometry`` (the default) a frame is first aligned by :func:`plgslam.odometry.align`
-from the constant-velocity prediction to the odometry's reference: with ``tracking.odometry_model``
-(the default) a :class:`~plgslam.surfels.SurfelModel` fused from every tracked frame, rendered at
-the last pose (frame to model), else the last odometry keyframe; ``refine_iters`` rendering-loss
+from the constant-velocity prediction to the last odometry keyframe; ``refine_iters`` rendering-loss
 iterations then start from that pose.
 A degenerate or diverged alignment (see :meth:`Tracker._odometry`) is logged and the frame is
 tracked by the rendering losses alone from the prediction, as is a frame with no reference.
@@ -33,9 +31,8 @@ from .config import LossConfig, RenderConfig, TrackingConfig
 from .geometry import apply_delta, invert, orthonormalize, rotation_angle
 from .graphs import OdometryGraph, capture, graph_backend
 from .losses import rendering_loss
-from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align_device, grey, initial_scales, read_result
+from .odometry import Level, OdometryParams, OdometryResult, Pyramid, align_device, initial_scales, read_result
 from .render import pixel_dirs, query_samples, rays_world, sample_depths
-from .surfels import SurfelModel
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +89,6 @@ class Tracker:
         self.odometry_graph: OdometryGraph | None = None     #: the captured odometry (CUDA only)
         self.odometry_graph_checked = False                  #: its replay has matched eager execution
         self.odometry_scales: torch.Tensor | None = None     #: (levels, 2) the odometry's noise scales, carried
-        self.model: SurfelModel | None = None                #: the fused depth of the tracked frames (odometry_model)
         self.fallbacks: list[tuple[int, str]] = []   #: (frame count, why) of each odometry fallback
 
     def state_dict(self) -> dict:
@@ -104,8 +100,7 @@ class Tracker:
             ref = ([[getattr(lv, f.name).cpu() for f in fields(Level)] for lv in pyr.levels], T.cpu())
         scales = None if self.odometry_scales is None else self.odometry_scales.cpu()
         return {"gen": self.gen.get_state(), "step": self.step, "frames": self.frames,
-                "fallbacks": list(self.fallbacks), "reference": ref, "odometry_scales": scales,
-                "model": None if self.model is None else self.model.state_dict()}
+                "fallbacks": list(self.fallbacks), "reference": ref, "odometry_scales": scales}
 
     def load_state_dict(self, st: dict) -> None:
         self.gen.set_state(st["gen"])
@@ -117,11 +112,6 @@ class Tracker:
             self.reference = (Pyramid([Level(*[t.to(dev) for t in lv]) for lv in levels]), T.to(dev))
         scales = st.get("odometry_scales")
         self.odometry_scales = None if scales is None else scales.to(self.K.device)
-        self.model = None
-        if st.get("model") is not None:
-            h, w = self.reference[0].levels[0].depth.shape
-            self.model = self._new_model(h, w)
-            self.model.load_state_dict(st["model"])
 
     def track(self, field, rgb: torch.Tensor, depth: torch.Tensor, T_init: torch.Tensor,
               max_depth: float) -> TrackResult:
@@ -150,7 +140,7 @@ class Tracker:
             if res.failed and "mapped" in res.reason:       # an unmapped view: the odometry's pose stands
                 res = TrackResult(T_odo, self.odometry_result.cost)
         if pyr is not None and not res.failed:
-            self._update_reference(pyr, res.pose, T_odo is None, rgb, depth)
+            self._update_reference(pyr, res.pose, T_odo is None)
         return res
 
     def track_frame(self, frame, field, poses: list[torch.Tensor]) -> None:
@@ -177,21 +167,17 @@ class Tracker:
         first = self.reference is None
         pyr, T = self._odometry(rgb, depth, T_pred)
         if first:
-            self.observe(rgb, depth, T_pred)
+            self.reference = (pyr, T_pred.detach().clone())
             return TrackResult(T_pred, float("nan"))
         res = TrackResult(T_pred, float("nan"), True, self.fallbacks[-1][1]) if T is None else \
             TrackResult(T, self.odometry_result.cost)
-        self._update_reference(pyr, res.pose, T is None, rgb, depth)
+        self._update_reference(pyr, res.pose, T is None)
         return res
 
     def observe(self, rgb: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor) -> None:
-        """Make a frame of known pose (e.g. the first) the odometry's reference (and the start of its model)."""
+        """Make a frame of known pose (e.g. the first) the odometry's reference."""
         if self.cfg.odometry:
-            self.model = None
-            self._update_reference(None, T_wc, False, rgb, depth)
-
-    def _new_model(self, height: int, width: int) -> SurfelModel:
-        return SurfelModel(self.K, height, width, max_depth=self.cfg.odometry_model_depth)
+            self.reference = (Pyramid.build(rgb, depth, self.K, len(self.cfg.odometry_iters)), T_wc.detach().clone())
 
     def odometry_params(self) -> OdometryParams:
         c = self.cfg
@@ -269,38 +255,17 @@ class Tracker:
             scales.copy_(before)                       # the eager run starts where the replay did
             return self._align(rgb, depth, ref, T0)
 
-    def _update_reference(self, pyr: Pyramid | None, T_wc: torch.Tensor, odometry_failed: bool, rgb: torch.Tensor,
-                          depth: torch.Tensor) -> None:
-        """The odometry's next reference after a tracked frame (rgb (H, W, 3), depth (H, W); ``pyr``
-        its pyramid, None: build it).
-
-        With ``odometry_model``: the frame is fused into the surfel model and the model rendered
-        at its pose is the reference: the model's depth, the frame's own where the model has
-        none (beyond ``odometry_model_depth``), and the model's intensity (0 where it has none:
-        those pixels are outliers of the photometric term). After a failed odometry the frame
-        itself is the reference and is not fused. Without the model, the frame becomes the
-        keyframe when there is none, the odometry failed, or the camera moved more than
-        ``odometry_keyframe_trans`` / ``_rot`` from it."""
+    def _update_reference(self, pyr: Pyramid, T_wc: torch.Tensor, odometry_failed: bool) -> None:
+        """The tracked frame becomes the odometry's keyframe when there is none, the odometry
+        failed, or the camera moved more than ``odometry_keyframe_trans`` / ``_rot`` from it."""
         cfg = self.cfg
-        if cfg.odometry_model and not odometry_failed:
-            if self.model is None:
-                self.model = self._new_model(*depth.shape)
-            self.model.fuse(depth, grey(rgb) if rgb.dim() == 3 else rgb, T_wc)
-            rendered, shade = self.model.render(T_wc)
-            own = torch.where(torch.isfinite(depth) & (depth > 0), depth, torch.zeros_like(depth))
-            filled = torch.where(rendered > 0, rendered.to(own.dtype), own)
-            self.reference = (Pyramid.build(shade.to(own.dtype), filled, self.K, len(cfg.odometry_iters)),
-                              T_wc.detach().clone())
-            return
         if self.reference is not None and not odometry_failed:
             T_wr = self.reference[1]
             moved_t = float((T_wc[:3, 3] - T_wr[:3, 3]).norm())
             moved_r = float(rotation_angle(T_wr[:3, :3].T @ T_wc[:3, :3]))
             if moved_t < cfg.odometry_keyframe_trans and moved_r < cfg.odometry_keyframe_rot:
                 return
-        if pyr is None:
-            pyr = Pyramid.build(rgb, depth, self.K, len(cfg.odometry_iters))
-        elif self.odometry_graph is not None and pyr is self.odometry_graph.pyramid:
+        if self.odometry_graph is not None and pyr is self.odometry_graph.pyramid:
             pyr = pyr.clone()                          # the graph's buffers: the next replay overwrites them
         self.reference = (pyr, T_wc.detach().clone())
 

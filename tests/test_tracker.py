@@ -217,21 +217,19 @@ def _slam_after_frame0(*overrides):
     return slam, scene
 
 
-@pytest.mark.parametrize("model, tol", [(False, 2e-3), (True, 5e-3)])
-def test_odometry_tracks_a_frame_from_the_first_one(model, tol):
+def test_odometry_tracks_a_frame_from_the_first_one():
     """Frame 3 is 7.7 cm from frame 0: the odometry (no refinement) gets within 2 mm at 80x60
-    against frame 0 (measured 1.05 mm), within 5 mm against the surfel model of frame 0
-    (measured 4.2 mm: the model renders each surfel over 2x2 pixels, a blur at this size)."""
+    (measured 1.05 mm)."""
     import numpy as np
-    slam, scene = _slam_after_frame0("tracking.refine_iters=0", f"tracking.odometry_model={str(model).lower()}")
+    slam, scene = _slam_after_frame0("tracking.refine_iters=0")
     gt = scene.gt_poses()
     want = np.linalg.inv(gt[0]) @ gt[3]
     rgb, depth = slam.frames.preview(scene[3].rgb, scene[3].depth)
     res = slam.tracker.track(slam.field, rgb.float() / 255, depth, torch.eye(4), slam.max_depth)
     assert not res.failed and not slam.tracker.fallbacks
     assert slam.tracker.odometry_result is not None and not slam.tracker.odometry_result.degenerate
-    assert float(np.linalg.norm(res.pose[:3, 3].numpy() - want[:3, 3])) < tol
-    assert torch.equal(slam.tracker.reference[1], res.pose)   # the model at the last pose, or 7.7 cm > odometry_keyframe_trans
+    assert float(np.linalg.norm(res.pose[:3, 3].numpy() - want[:3, 3])) < 2e-3
+    assert torch.equal(slam.tracker.reference[1], res.pose)   # 7.7 cm > odometry_keyframe_trans: frame 3 is the new reference
     slam.tracker.cfg = replace(slam.tracker.cfg, refine_iters=2)
     before = slam.tracker.blocks
     res2 = slam.tracker.track(slam.field, rgb.float() / 255, depth, res.pose, slam.max_depth)
@@ -262,17 +260,15 @@ def test_odometry_config_is_validated():
         TrackingConfig(refine_iters=-1)
 
 
-@pytest.mark.parametrize("model, tol", [(False, 2e-3), (True, 5e-3)])
-def test_the_odometry_front_end_tracks_without_a_map(model, tol):
-    """Tracker.track_odometry: frame 0 becomes the reference, frame 3 (7.7 cm away) is found to
-    2 mm from the identity (5 mm against the surfel model: see the test above); a textureless
-    plane falls back to the prediction, marked failed."""
+def test_the_odometry_front_end_tracks_without_a_map():
+    """Tracker.track_odometry: frame 0 becomes the keyframe, frame 3 (7.7 cm away) is found to
+    2 mm from the identity; a textureless plane falls back to the prediction, marked failed."""
     import numpy as np
     from plgslam.datasets import SyntheticScene
     from plgslam.odometry import vertex_map
     scene = SyntheticScene(width=80, height=60, n_frames=4)
     K = torch.tensor(scene.intrinsics.K, dtype=torch.float32)
-    cfg = TrackingConfig(odometry_model=model)
+    cfg = TrackingConfig()
     tracker = T.Tracker(cfg, LossConfig(), RenderConfig(), 0.06, K)
     frame = lambda i: (torch.from_numpy(scene[i].rgb).float() / 255, torch.from_numpy(scene[i].depth).float())  # noqa: E731
     first = tracker.track_odometry(*frame(0), torch.eye(4))
@@ -280,8 +276,7 @@ def test_the_odometry_front_end_tracks_without_a_map(model, tol):
     gt = scene.gt_poses()
     want = np.linalg.inv(gt[0]) @ gt[3]
     res = tracker.track_odometry(*frame(3), torch.eye(4))
-    assert not res.failed and float(np.linalg.norm(res.pose[:3, 3].numpy() - want[:3, 3])) < tol
-    assert (tracker.model is not None) == model
+    assert not res.failed and float(np.linalg.norm(res.pose[:3, 3].numpy() - want[:3, 3])) < 2e-3
     n = torch.nn.functional.normalize(torch.tensor([0.1, 0.2, -1.0]), dim=0)
     plane = -1.5 / (vertex_map(torch.ones(60, 80), K) @ n)
     flat = T.Tracker(cfg, LossConfig(), RenderConfig(), 0.06, K)

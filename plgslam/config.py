@@ -69,8 +69,8 @@ class TrackingConfig:
     cuda_graph: bool = True               #: on CUDA, replay the odometry and the refinement as captured CUDA graphs
     odometry: bool = True                 #: dense RGB-D odometry (ICP + photometric) before the rendering refinement
     odometry_iters: tuple = (10, 6, 4)    #: Gauss-Newton steps per pyramid level, coarsest first
-    odometry_weight_photo: float = 1.0    #: weight of the photometric term against point-to-plane (each scaled by its estimated noise)
-    odometry_huber_k: float = 1.345       #: Huber threshold of both odometry residuals, in units of their estimated noise
+    odometry_weight_photo: float = 1.0    #: weight of the photometric term (both residuals over their estimated noise)
+    odometry_huber_k: float = 1.345       #: Huber threshold of both odometry residuals, in units of their noise
     odometry_depth_noise: float = 1.58    #: depth noise growth: 1 + this x (z - 0.4 m)^2 (Kinect-type sensors; 0: flat)
     odometry_max_dist: float = 0.07       #: odometry association distance (m)
     odometry_min_eig_ratio: float = 1e-4  #: smaller lambda_min / lambda_max of the normal equations: degenerate view

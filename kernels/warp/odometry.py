@@ -3,8 +3,8 @@ the pose update from them in one single-thread launch (6x6 Cholesky solve, SO(3)
 
 Thread t of P walks the points t, t + P, t + 2P, ... (coalesced on CUDA), accumulates its share
 of H (upper triangle), b, the cost, the inlier counts and the scale statistics in registers and
-writes them to row t of a (P, 32) buffer that torch sums: no atomics, the same result on every run. The terms are those
-of :mod:`plgslam.kernels.reference.odometry`.
+writes them to row t of a (P, 32) buffer that torch sums: no atomics, the same result on every
+run. The terms are those of :mod:`plgslam.kernels.reference.odometry`.
 """
 
 import functools
@@ -12,10 +12,8 @@ import functools
 import torch
 import warp as wp
 
+from ..reference.odometry import NOISE_Z0, PACKED
 from . import _runtime as R
-
-PACKED = 32
-NOISE_Z0 = 0.4       #: as in the reference
 
 
 @functools.lru_cache(maxsize=None)

@@ -102,24 +102,20 @@ def test_reference_normal_equations_are_the_weighted_sums():
 def test_scale_update_converges_to_the_noise_of_the_residuals(sigma, start):
     """The fixed point of :func:`scale_update` on normal residuals is their standard deviation,
     and outliers (10 % here, 50 sigma away) barely move it."""
-    g, k = seeded(7), 1.345
-    r = sigma * torch.randn(20000, generator=g, dtype=torch.float64)
+    r = sigma * torch.randn(20000, generator=seeded(7), dtype=torch.float64)
     r[:2000] = 50 * sigma
+    assert abs(_fixed_point(r, start) / sigma - 1) < 0.25     # Huber's proposal 2 at 10 % outliers: about +17 %
+    assert abs(_fixed_point(r[2000:], start) / sigma - 1) < 0.02
+
+
+def _fixed_point(r: torch.Tensor, start: float, k: float = 1.345, steps: int = 40) -> float:
+    """The scale after ``steps`` of :func:`scale_update` on residuals r (both terms alike), from ``start``."""
     est = torch.tensor([start, start], dtype=torch.float64)
-    for _ in range(40):
-        u = r / est[0]
-        stats = torch.tensor([len(r), float(u.square().clamp(max=k * k).sum()), float(u.square().clamp(max=k * k).sum()),
-                              len(r)], dtype=torch.float64)
+    for _ in range(steps):
+        c = float((r / est[0]).square().clamp(max=k * k).sum())
+        stats = torch.tensor([len(r), c, c, len(r)], dtype=torch.float64)
         est = scale_update(torch.cat([torch.zeros(28, dtype=torch.float64), stats]), est, k)
-    assert abs(float(est[0]) / sigma - 1) < 0.25            # Huber's proposal 2 at 10 % outliers: about +17 %
-    clean = r[2000:]
-    est = torch.tensor([start, start], dtype=torch.float64)
-    for _ in range(40):
-        u = clean / est[0]
-        c = float(u.square().clamp(max=k * k).sum())
-        est = scale_update(torch.cat([torch.zeros(28, dtype=torch.float64), torch.tensor([len(clean), c, c, len(clean)],
-                                                                                          dtype=torch.float64)]), est, k)
-    assert abs(float(est[0]) / sigma - 1) < 0.02
+    return float(est[0])
 
 
 def test_scale_update_keeps_a_scale_without_points():

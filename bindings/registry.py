@@ -20,6 +20,7 @@ OPS = {  # op function name -> module name (the same in kernels/*/ and bindings/
     "smoothness_loss": "smoothness",
     "odometry_normal_equations": "odometry",
     "odometry_pose_update": "odometry",
+    "odometry_residual_histogram": "odometry",
 }
 _PACKAGE = __name__.rsplit(".", 1)[0]                     # plgslam.bindings
 _KERNELS = _PACKAGE.rsplit(".", 1)[0] + ".kernels"         # plgslam.kernels
@@ -33,7 +34,8 @@ _INSTALL_HINT = {
 AUTO_ORDER = {
     "cuda": {"triplane_sample": ("taichi", "warp", "torch"), "*": ("warp", "taichi", "torch")},
     "cpu": {"triplane_sample": ("warp", "torch"), "sample_along_rays": ("warp", "torch"),
-            "odometry_normal_equations": ("warp", "torch"), "odometry_pose_update": ("warp", "torch"), "*": ("torch",)},
+            "odometry_normal_equations": ("warp", "torch"), "odometry_pose_update": ("warp", "torch"),
+            "odometry_residual_histogram": ("warp", "torch"), "*": ("torch",)},
 }
 _cache: dict = {}
 

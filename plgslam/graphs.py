@@ -59,7 +59,7 @@ class OdometryGraph:
     Static buffers: the frame (rgb (H, W, 3), depth (H, W)), the guess T_ref_cur (4, 4), the
     noise scales (levels, 2) and the reference's level tensors (copied in only when the
     reference changes). A call returns the frame's pyramid, whose tensors the next replay
-    overwrites (:meth:`Pyramid.clone` to keep it), and the (49,) packed result for
+    overwrites (:meth:`Pyramid.clone` to keep it), and the (46,) packed result for
     :func:`plgslam.odometry.read_result`; it updates the caller's scales as the eager steps do."""
 
     def __init__(self, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, ref: Pyramid,
@@ -89,7 +89,7 @@ class OdometryGraph:
     @torch.no_grad()
     def __call__(self, rgb: torch.Tensor, depth: torch.Tensor, ref: Pyramid, T0: torch.Tensor,
                  scales: torch.Tensor):
-        """(the frame's pyramid, (49,) packed result) for the frame against ``ref`` from ``T0``
+        """(the frame's pyramid, (46,) packed result) for the frame against ``ref`` from ``T0``
         with noise ``scales`` (levels, 2), which it updates in place."""
         self.rgb.copy_(rgb)
         self.depth.copy_(depth)

@@ -5,16 +5,19 @@ gradients, intrinsics, and the valid pixels as camera-frame points); :func:`alig
 T_ref_cur, the current camera in the reference camera, from a guess by Gauss-Newton steps on
 :func:`plgslam.ops.odometry_normal_equations` (projective point-to-plane ICP plus a photometric
 term), coarsest level first. The steps run on the frames' device without a host synchronisation
-(a fixed number per level, each two launches: :func:`plgslam.ops.odometry_normal_equations` and
-:func:`plgslam.ops.odometry_pose_update`); one read-back at the end gives the pose and the
+(a fixed number per level, each three launches: :func:`plgslam.ops.odometry_residual_histogram`,
+:func:`plgslam.ops.odometry_normal_equations` and :func:`plgslam.ops.odometry_pose_update`); one read-back at the end gives the pose and the
 finest level's statistics.
 
 The two residuals are weighed by their noise: each is divided by its scale, the point-to-plane
 one also by a depth-noise profile that grows with the square of the range (the noise model of
-Kinect-type depth). The scales are estimated from the residuals themselves (Huber's proposal 2,
-:func:`scale_update`), one step per Gauss-Newton step, per pyramid level, carried from frame to
-frame (``scales`` of :func:`align_device`): a blurred or badly exposed sequence leans on its
-geometry, a flat but textured one on its intensity, with no weight set by hand.
+Kinect-type depth). Before every Gauss-Newton step the scales are estimated from the residuals
+at the current pose, as their median absolute value over 0.6745 (the MAD, which outliers up to
+half of the points do not move; :func:`scale_from_histogram` on
+:func:`plgslam.ops.odometry_residual_histogram`): a blurred or badly exposed sequence leans on
+its geometry, a flat but textured one on its intensity, and a frame far from its guess starts
+with scales wide enough to converge, with no weight set by hand. Each level's scales are carried
+from frame to frame (``scales`` of :func:`align_device`) only to centre the histogram's bins.
 
 Example::
 
@@ -24,7 +27,6 @@ Example::
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -43,6 +45,7 @@ class OdometryParams:
     weight_photo: float = 1.0          #: weight of the photometric term (of its scaled residual)
     huber_k: float = 1.345             #: Huber threshold, in units of the estimated noise scales
     depth_noise: float = 1.58          #: beta of the depth-noise profile 1 + beta max(z - 0.4 m, 0)^2 (0: flat)
+    noise_floor: tuple = (0.0005, 0.0039)  #: smallest scales at the finest level (m, intensity), halved per level
     max_dist: float = 0.07             #: association distance (m)
     min_eig_ratio: float = 1e-4        #: smaller lambda_min / lambda_max of the finest H: degenerate
     backend: str = "auto"
@@ -187,47 +190,66 @@ def update(T: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams, scales: torch.Tensor) -> torch.Tensor:
-    """(32,) packed sums of the op for ``cur`` against ``ref`` at T_ref_cur ``T`` with noise ``scales`` (2,)."""
+def _op_args(cur: Level, ref: Level, T: torch.Tensor, scales: torch.Tensor) -> tuple:
+    """The tensors of the odometry ops for ``cur`` against ``ref`` at T_ref_cur ``T`` with noise ``scales`` (2,)."""
     Td = T.to(device=cur.points.device, dtype=cur.points.dtype)
-    return ops.odometry_normal_equations(cur.points, cur.point_intensity, Td, ref.K, ref.depth, ref.normals,
-                                         ref.intensity, ref.gradient, scales.to(cur.points.dtype), p.weight_geo,
-                                         p.weight_photo, p.huber_k, p.depth_noise, p.max_dist, backend=p.backend,
-                                         packed=True)
+    return (cur.points, cur.point_intensity, Td, ref.K, ref.depth, ref.normals, ref.intensity, ref.gradient,
+            scales.to(cur.points.dtype))
 
 
-def scale_consistency(k: float) -> float:
-    """E[min(u^2, k^2)] for a standard normal u: the value the scale statistic has at the true scale."""
-    Phi, phi = 0.5 * (1 + math.erf(k / math.sqrt(2))), math.exp(-k * k / 2) / math.sqrt(2 * math.pi)
-    return (2 * Phi - 1) - 2 * k * phi + 2 * k * k * (1 - Phi)
+def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams, scales: torch.Tensor) -> torch.Tensor:
+    """(29,) packed sums of the op for ``cur`` against ``ref`` at T_ref_cur ``T`` with noise ``scales`` (2,)."""
+    return ops.odometry_normal_equations(*_op_args(cur, ref, T, scales), p.weight_geo, p.weight_photo, p.huber_k,
+                                         p.depth_noise, p.max_dist, backend=p.backend, packed=True)
 
 
-def scale_update(packed: torch.Tensor, scales: torch.Tensor, huber_k: float, min_count: int = 16) -> torch.Tensor:
-    """(2,) the scales after one fixed-point step of Huber's proposal 2 from the packed sums
-    computed at ``scales`` (2,): sigma' = sigma sqrt(sum min(u^2, k^2) / (n E[min(u^2, k^2)])),
-    which keeps sigma where the residuals are normal with that scale. A term with fewer than
-    ``min_count`` points keeps its scale. Tensor ops only (no host synchronisation)."""
-    n = torch.stack([packed[28], packed[31]]).to(scales.dtype)     # no index tensor: capture safe
-    s = packed[29:31].to(scales.dtype)
-    new = scales * torch.sqrt(s / (n.clamp_min(1) * scale_consistency(huber_k)))
-    return torch.where(n >= min_count, new.clamp_min(1e-6), scales)
+def residual_histogram(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams, scales: torch.Tensor) -> torch.Tensor:
+    """(2, bins) counts of the scaled residuals |u| (see :func:`plgslam.ops.odometry_residual_histogram`)."""
+    return ops.odometry_residual_histogram(*_op_args(cur, ref, T, scales), p.depth_noise, p.max_dist,
+                                           backend=p.backend)
+
+
+#: the median of |u| for a standard normal u: MAD / MAD_NORMAL estimates the standard deviation
+MAD_NORMAL = 0.6744897501960817
+
+
+def scale_from_histogram(hist: torch.Tensor, scales: torch.Tensor, floor=(1e-6, 1e-6), min_count: int = 16) -> torch.Tensor:
+    """(2,) noise scales from the (2, bins) histogram of |u| = |r| / sigma computed at ``scales``
+    (2,): sigma median(|u|) / 0.6745, the median interpolated log-linearly inside its bin (a
+    normal residual of standard deviation s gives s), at least ``floor`` (2,) (the sensor's
+    precision: without it, noise-free depth whose residuals are mostly zero would weigh every
+    other point down to nothing). A term with fewer than ``min_count`` points keeps its scale.
+    Tensor ops only (no host synchronisation)."""
+    bins = hist.shape[1]
+    width = (ops.ODOMETRY_HISTOGRAM_LOG2_HI - ops.ODOMETRY_HISTOGRAM_LOG2_LO) / bins
+    h = hist.to(scales.dtype)
+    cum = h.cumsum(1)
+    n = cum[:, -1]
+    half = n[:, None] / 2
+    j = (cum < half).sum(1, keepdim=True).clamp(max=bins - 1)            # the bin holding the median
+    before = torch.where(j > 0, cum.gather(1, (j - 1).clamp_min(0)), torch.zeros_like(half))
+    frac = ((half - before) / h.gather(1, j).clamp_min(1)).clamp(0, 1)
+    log2_median = ops.ODOMETRY_HISTOGRAM_LOG2_LO + (j.to(scales.dtype) + frac) * width
+    new = scales * torch.exp2(log2_median[:, 0]) / MAD_NORMAL
+    new = torch.stack([new[0].clamp_min(floor[0]), new[1].clamp_min(floor[1])])    # no host copy: capture safe
+    return torch.where(n >= min_count, new, scales)
 
 
 def initial_scales(n_levels: int, device=None) -> torch.Tensor:
     """(n_levels, 2) float64 noise scales to start :func:`align_device` from: 2 mm point-to-plane
-    at near range, 0.02 intensity (they adapt within a few steps)."""
+    at near range, 0.02 intensity (the first histogram re-estimates them)."""
     return torch.tensor([[0.002, 0.02]] * n_levels, dtype=torch.float64, device=device)
 
 
 def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryParams = OdometryParams(),
                  scales: torch.Tensor | None = None) -> torch.Tensor:
-    """The steps of :func:`align` without a host synchronisation (CUDA-graph safe): (49,) float64 on
-    the frames' device, T_ref_cur (16, row-major), the finest level's 32 packed sums at it
+    """The steps of :func:`align` without a host synchronisation (CUDA-graph safe): (46,) float64 on
+    the frames' device, T_ref_cur (16, row-major), the finest level's 29 packed sums at it
     (:func:`plgslam.ops.unpack_normal_equations`) and the number of its pixels with depth.
 
     ``scales`` ((levels, 2) float64 on the frames' device, :func:`initial_scales`): each level's
-    noise scales, updated in place after every step (pass the same tensor frame after frame to
-    carry them); None starts from :func:`initial_scales`."""
+    noise scales, re-estimated in place before every step (pass the same tensor frame after frame
+    to carry them); None starts from :func:`initial_scales`."""
     fine = cur.levels[0]
     T = T0.detach().to(device=fine.points.device, dtype=torch.float64)
     n = len(params.iters)
@@ -236,19 +258,20 @@ def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryP
     with ops.trusted_inputs():                   # the pyramids are finite by construction; T is checked after
         for lvl in reversed(range(n)):
             c, r = cur.levels[lvl], ref.levels[lvl]
+            floor = tuple(f / 2 ** lvl for f in params.noise_floor)   # 2x2 averaging halves the noise
             for _ in range(params.iters[n - 1 - lvl]):
-                sums = normal_equations(c, r, T, params, scales[lvl])
-                T = ops.odometry_pose_update(sums, T, backend=params.backend)
-                scales[lvl].copy_(scale_update(sums, scales[lvl], params.huber_k))
+                hist = residual_histogram(c, r, T, params, scales[lvl])
+                scales[lvl].copy_(scale_from_histogram(hist, scales[lvl], floor))
+                T = ops.odometry_pose_update(normal_equations(c, r, T, params, scales[lvl]), T, backend=params.backend)
         sums = normal_equations(fine, ref.levels[0], T, params, scales[0])
     return torch.cat([T.reshape(-1), sums.double(), (fine.depth > 0).sum().double()[None]])
 
 
 def read_result(packed: torch.Tensor, params: OdometryParams = OdometryParams()) -> OdometryResult:
-    """The :class:`OdometryResult` of :func:`align_device`'s (49,) output (one read-back)."""
+    """The :class:`OdometryResult` of :func:`align_device`'s (46,) output (one read-back)."""
     host = packed.cpu()
     finite = bool(torch.isfinite(host).all())
-    T, (H, _, cost, inliers), with_depth = host[:16].reshape(4, 4), unpack_normal_equations(host[16:48]), host[48]
+    T, (H, _, cost, inliers), with_depth = host[:16].reshape(4, 4), unpack_normal_equations(host[16:45]), host[45]
     cost, inliers, with_depth = float(cost), int(inliers), float(with_depth)
     eig = torch.linalg.eigvalsh(H) if finite else torch.zeros(6, dtype=torch.float64)
     ratio = float(eig[0] / eig[-1]) if float(eig[-1]) > 0 else 0.0

@@ -22,6 +22,9 @@ import torch
 
 from .bindings.registry import available_backends, get_op, resolve_backend
 from .kernels.layout import PLANE_AXES, PLANE_NAMES, PlaneLayout
+from .kernels.reference.odometry import HIST_BINS as ODOMETRY_HISTOGRAM_BINS
+from .kernels.reference.odometry import HIST_LOG2_HI as ODOMETRY_HISTOGRAM_LOG2_HI
+from .kernels.reference.odometry import HIST_LOG2_LO as ODOMETRY_HISTOGRAM_LOG2_LO
 from .kernels.reference.odometry import PACKED as PACKED_NORMAL_EQUATIONS
 from .kernels.reference.odometry import unpack as unpack_normal_equations
 from .kernels.reference.render_loss import TERMS as RENDER_LOSS_TERMS
@@ -32,7 +35,8 @@ __all__ = [
     "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
     "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
     "trusted_inputs", "upload", "odometry_normal_equations", "unpack_normal_equations",
-    "odometry_pose_update", "render_loss", "RENDER_LOSS_TERMS",
+    "odometry_pose_update", "odometry_residual_histogram", "ODOMETRY_HISTOGRAM_BINS",
+    "ODOMETRY_HISTOGRAM_LOG2_LO", "ODOMETRY_HISTOGRAM_LOG2_HI", "render_loss", "RENDER_LOSS_TERMS",
 ]
 _FLOATS = (torch.float32, torch.float64)
 _local = threading.local()
@@ -270,6 +274,29 @@ def _check_image(name: str, x, ref: torch.Tensor, shape: tuple):
         raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
 
 
+def _check_odometry_inputs(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales,
+                           **numbers) -> None:
+    """The checks shared by the odometry ops (``numbers``: finite, >= 0; huber_k > 0)."""
+    _check_tensor("points", points, ndim=2)
+    if points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+    _check_image("intensity", intensity, points, (points.shape[0],))
+    _check_image("T", T, points, (4, 4))
+    _check_image("K", K, points, (3, 3))
+    _check_image("scales", scales, points, (2,))
+    if _check_values() and not bool(((scales > 0) & torch.isfinite(scales)).all()):
+        raise ValueError(f"scales must be finite and > 0, got {scales.tolist()}")
+    _check_tensor("ref_depth", ref_depth, ndim=2, finite=False)
+    h, w = ref_depth.shape
+    _check_image("ref_depth", ref_depth, points, (h, w))
+    _check_image("ref_normals", ref_normals, points, (h, w, 3))
+    _check_image("ref_intensity", ref_intensity, points, (h, w))
+    _check_image("ref_gradient", ref_gradient, points, (h, w, 2))
+    for name, v in numbers.items():
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "huber_k" and v == 0):
+            raise ValueError(f"{name} must be a finite number >= 0 (> 0 for huber_k), got {v!r}")
+
+
 def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: torch.Tensor, K: torch.Tensor,
                               ref_depth: torch.Tensor, ref_normals: torch.Tensor, ref_intensity: torch.Tensor,
                               ref_gradient: torch.Tensor, scales: torch.Tensor, weight_geo: float = 1.0,
@@ -292,9 +319,8 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
             units of the scales; depth_noise: beta of the depth-noise profile
             s(z) = 1 + beta max(z - 0.4, 0)^2 that also divides the point-to-plane residual
             (0: the same noise at every depth); max_dist (m): association distance.
-        packed: return the (32,) sums as they are (H's upper triangle, b, cost, count, the
-            scale statistics; see :func:`unpack_normal_equations` and
-            :func:`plgslam.odometry.scale_update`), the input of :func:`odometry_pose_update`.
+        packed: return the (29,) sums as they are (H's upper triangle, b, cost, count; see
+            :func:`unpack_normal_equations`), the input of :func:`odometry_pose_update`.
     Returns:
         H (6, 6), b (6,), cost (), count () on the device, for the left update
         T <- exp(xi) T with xi = [rotation, translation]: the step is xi = -H^{-1} b.
@@ -302,25 +328,9 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
     .. math:: H = \\sum \\lambda w J_u J_u^T,\\ b = \\sum \\lambda w J_u u,\\
               u_g = n \\cdot (T p - v) / (\\sigma_g s(p_z)),\\ u_p = (I_{ref}(\\pi(T p)) - I) / \\sigma_p
     """
-    _check_tensor("points", points, ndim=2)
-    if points.shape[-1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
-    _check_image("intensity", intensity, points, (points.shape[0],))
-    _check_image("T", T, points, (4, 4))
-    _check_image("K", K, points, (3, 3))
-    _check_image("scales", scales, points, (2,))
-    if _check_values() and not bool(((scales > 0) & torch.isfinite(scales)).all()):
-        raise ValueError(f"scales must be finite and > 0, got {scales.tolist()}")
-    _check_tensor("ref_depth", ref_depth, ndim=2, finite=False)
-    h, w = ref_depth.shape
-    _check_image("ref_depth", ref_depth, points, (h, w))
-    _check_image("ref_normals", ref_normals, points, (h, w, 3))
-    _check_image("ref_intensity", ref_intensity, points, (h, w))
-    _check_image("ref_gradient", ref_gradient, points, (h, w, 2))
-    for name, v in (("weight_geo", weight_geo), ("weight_photo", weight_photo), ("huber_k", huber_k),
-                    ("depth_noise", depth_noise), ("max_dist", max_dist)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (name == "huber_k" and v == 0):
-            raise ValueError(f"{name} must be a finite number >= 0 (> 0 for huber_k), got {v!r}")
+    _check_odometry_inputs(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales,
+                           weight_geo=weight_geo, weight_photo=weight_photo, huber_k=huber_k,
+                           depth_noise=depth_noise, max_dist=max_dist)
     fn = get_op("odometry_normal_equations", backend, points.device)
     with torch.no_grad():
         sums = fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
@@ -329,12 +339,35 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
     return sums if packed else unpack_normal_equations(sums)
 
 
+def odometry_residual_histogram(points: torch.Tensor, intensity: torch.Tensor, T: torch.Tensor, K: torch.Tensor,
+                                ref_depth: torch.Tensor, ref_normals: torch.Tensor, ref_intensity: torch.Tensor,
+                                ref_gradient: torch.Tensor, scales: torch.Tensor, depth_noise: float = 0.0,
+                                max_dist: float = 0.1, backend: str = "auto") -> torch.Tensor:
+    """Counts of the scaled residuals |u| of :func:`odometry_normal_equations` (same association,
+    same arguments) in log-spaced bins, in one launch: the statistics of a median scale estimate
+    (:func:`plgslam.odometry.scale_from_histogram`). Not differentiable.
+
+    Returns:
+        (2, ODOMETRY_HISTOGRAM_BINS) of the points' dtype on their device: row 0 the point-to-plane
+        term, row 1 the photometric one; bin j counts 2^(lo + j w) <= |u| < 2^(lo + (j + 1) w) with
+        lo, hi = ODOMETRY_HISTOGRAM_LOG2_LO, _HI and w = (hi - lo) / bins; the first bin also
+        holds the smaller |u|, the last the larger.
+    """
+    _check_odometry_inputs(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales,
+                           depth_noise=depth_noise, max_dist=max_dist)
+    fn = get_op("odometry_residual_histogram", backend, points.device)
+    with torch.no_grad():
+        return fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
+                  ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), scales.detach(),
+                  float(depth_noise), float(max_dist))
+
+
 def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor, backend: str = "auto") -> torch.Tensor:
     """One Gauss-Newton update of T_ref_cur from the sums of :func:`odometry_normal_equations`,
     on their device without a host synchronisation. Not differentiable.
 
     Args:
-        packed: (32,) the normal equations' sums (float32 or float64); T: (4, 4) float64 pose.
+        packed: (29,) the normal equations' sums (float32 or float64); T: (4, 4) float64 pose.
     Returns:
         (4, 4) float64 exp(xi) T, xi = -(H + eps I)^{-1} b (eps: a 1e-9 relative damping); T
         unchanged where fewer than 6 points are associated or the step is not finite.

@@ -13,9 +13,10 @@ from plgslam.geometry import rotation_angle
 from plgslam.kernels.reference import odometry as ref
 from plgslam.odometry import (OdometryParams, Pyramid, align, half_intrinsics, initial_scales, normals_from_depth,
                               grey as to_grey,
-                              scale_update, update, vertex_map)
+                              scale_from_histogram, update, vertex_map)
 
 PARAMS = backend_device_params("odometry_normal_equations")
+HIST_PARAMS = backend_device_params("odometry_residual_histogram")
 H, W, FX = 24, 32, 30.0
 
 
@@ -79,7 +80,7 @@ def test_reference_normal_equations_are_the_weighted_sums():
     H, b, cost, count = ref.unpack(packed)
     r_g, J_g, v_g, r_p, J_p, v_p = ref.terms(*args[:8], max_dist=KW["max_dist"])
     z, (s_g, s_p), k = args[0][:, 2], args[8], KW["huber_k"]
-    H_loop, b_loop, clip_g, clip_p = torch.zeros(6, 6, dtype=H.dtype), torch.zeros(6, dtype=H.dtype), 0.0, 0.0
+    H_loop, b_loop = torch.zeros(6, 6, dtype=H.dtype), torch.zeros(6, dtype=H.dtype)
     for i in range(len(r_g)):                  # one point at a time, from the formulas of the docstring
         sigma = s_g * (1 + KW["depth_noise"] * max(float(z[i]) - 0.4, 0.0) ** 2)
         for valid, r, J, lam, sc in ((v_g, r_g, J_g, KW["weight_geo"], sigma), (v_p, r_p, J_p, KW["weight_photo"], s_p)):
@@ -88,42 +89,70 @@ def test_reference_normal_equations_are_the_weighted_sums():
                 w = lam * min(1.0, k / abs(float(u)))
                 H_loop += w * torch.outer(Ju, Ju)
                 b_loop += w * Ju * u
-        clip_g += min(float(r_g[i] / sigma) ** 2, k * k) * bool(v_g[i])
-        clip_p += min(float(r_p[i] / s_p) ** 2, k * k) * bool(v_p[i])
     torch.testing.assert_close(H, H_loop)
     torch.testing.assert_close(b, b_loop)
     torch.testing.assert_close(H, H.T)
-    torch.testing.assert_close(packed[29:31], packed.new_tensor([clip_g, clip_p]))
     assert int(count) == int(v_g.sum()) and 0 < int(count) < 300 and float(cost) > 0
-    assert int(packed[31]) == int(v_p.sum()) > 0
+    assert packed.shape == (29,)
 
 
-@pytest.mark.parametrize("sigma, start", [(0.01, 0.002), (0.01, 0.05), (0.3, 1.0)])
-def test_scale_update_converges_to_the_noise_of_the_residuals(sigma, start):
-    """The fixed point of :func:`scale_update` on normal residuals is their standard deviation,
-    and outliers (10 % here, 50 sigma away) barely move it."""
-    r = sigma * torch.randn(20000, generator=seeded(7), dtype=torch.float64)
-    r[:2000] = 50 * sigma
-    assert abs(_fixed_point(r, start) / sigma - 1) < 0.25     # Huber's proposal 2 at 10 % outliers: about +17 %
-    assert abs(_fixed_point(r[2000:], start) / sigma - 1) < 0.02
+def test_reference_histogram_counts_each_scaled_residual_once():
+    args = make_inputs(n=300)
+    hist = ref.odometry_residual_histogram(*args, depth_noise=KW["depth_noise"], max_dist=KW["max_dist"])
+    r_g, _, v_g, r_p, _, v_p = ref.terms(*args[:8], max_dist=KW["max_dist"])
+    z, (s_g, s_p) = args[0][:, 2], args[8]
+    want = torch.zeros(2, ref.HIST_BINS, dtype=hist.dtype)
+    width = (ref.HIST_LOG2_HI - ref.HIST_LOG2_LO) / ref.HIST_BINS
+    for i in range(len(r_g)):                  # one point at a time: j = floor((log2 |u| - lo) / w), clamped
+        sigma = s_g * (1 + KW["depth_noise"] * max(float(z[i]) - 0.4, 0.0) ** 2)
+        for row, (valid, u) in enumerate(((v_g, r_g[i] / sigma), (v_p, r_p[i] / s_p))):
+            if valid[i]:
+                j = math.floor((math.log2(max(abs(float(u)), 2.0 ** ref.HIST_LOG2_LO)) - ref.HIST_LOG2_LO) / width)
+                want[row, min(max(j, 0), ref.HIST_BINS - 1)] += 1
+    torch.testing.assert_close(hist, want, rtol=0, atol=0)
+    assert hist[0].sum() == v_g.sum() and hist[1].sum() == v_p.sum() > 0
 
-
-def _fixed_point(r: torch.Tensor, start: float, k: float = 1.345, steps: int = 40) -> float:
-    """The scale after ``steps`` of :func:`scale_update` on residuals r (both terms alike), from ``start``."""
-    est = torch.tensor([start, start], dtype=torch.float64)
-    for _ in range(steps):
-        c = float((r / est[0]).square().clamp(max=k * k).sum())
-        stats = torch.tensor([len(r), c, c, len(r)], dtype=torch.float64)
-        est = scale_update(torch.cat([torch.zeros(28, dtype=torch.float64), stats]), est, k)
+def _estimate(r: torch.Tensor, start: float) -> float:
+    """One :func:`scale_from_histogram` of residuals r (both terms alike), binned at the scale ``start``."""
+    j = ref.histogram_bin(r / start)
+    row = torch.zeros(ref.HIST_BINS, dtype=torch.float64).index_add_(0, j, torch.ones_like(r))
+    est = scale_from_histogram(torch.stack([row, row]), torch.tensor([start, start], dtype=torch.float64))
     return float(est[0])
 
 
-def test_scale_update_keeps_a_scale_without_points():
+@pytest.mark.parametrize("sigma, start", [(0.01, 0.002), (0.01, 0.05), (0.3, 1.0), (0.3, 0.3)])
+def test_scale_from_histogram_is_the_mad_of_the_residuals(sigma, start):
+    """From any binning scale, one estimate on normal residuals is their standard deviation and
+    equals the exact MAD / 0.6745; outliers (10 % here, 50 sigma away) move it by the MAD's +13 %."""
+    r = sigma * torch.randn(20000, generator=seeded(7), dtype=torch.float64)
+    clean = r[2000:]
+    assert abs(_estimate(clean, start) / float(clean.abs().median() / 0.6745) - 1) < 0.005
+    assert abs(_estimate(clean, start) / sigma - 1) < 0.02
+    r[:2000] = 50 * sigma
+    assert 0.08 < _estimate(r, start) / sigma - 1 < 0.18
+
+
+def test_scale_from_histogram_keeps_a_scale_without_points():
     est = torch.tensor([0.01, 0.05], dtype=torch.float64)
-    packed = torch.zeros(32, dtype=torch.float64)
-    packed[28], packed[29], packed[30], packed[31] = 1000, 900.0, 3.0, 5     # photometric: 5 points only
-    new = scale_update(packed, est, 1.345)
-    assert float(new[0]) > 0.01 and float(new[1]) == 0.05
+    hist = torch.zeros(2, ref.HIST_BINS, dtype=torch.float64)
+    hist[0, 30], hist[1, 30] = 1000, 5                          # photometric: 5 points only
+    new = scale_from_histogram(hist, est)
+    assert float(new[0]) != 0.01 and float(new[1]) == 0.05
+
+
+@pytest.mark.parametrize("backend, device", HIST_PARAMS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_histogram_kernel_equals_reference(backend, device, dtype, seed):
+    args = make_inputs(n=2000, dtype=dtype, seed=seed + 10, device=device)
+    kw = dict(depth_noise=KW["depth_noise"], max_dist=KW["max_dist"])
+    want = ops.odometry_residual_histogram(*args, **kw, backend="torch")
+    got = ops.odometry_residual_histogram(*args, **kw, backend=backend)
+    assert got.shape == (2, ops.ODOMETRY_HISTOGRAM_BINS) and got.device == want.device and got.dtype == dtype
+    torch.testing.assert_close(got.sum(1), want.sum(1), rtol=0, atol=0)
+    # in fp32 a residual on a bin edge may land in the neighbouring bin (log2 rounding): measured 0 moved
+    moved = float((got - want).abs().sum()) / 2 if dtype == torch.float32 else 0.0
+    assert moved <= 2 and (dtype == torch.float32 or torch.equal(got, want))
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
@@ -133,7 +162,7 @@ def test_kernel_equals_reference(backend, device, dtype, seed):
     args = make_inputs(n=2000, dtype=dtype, seed=seed + 10, device=device)
     want = ops.odometry_normal_equations(*args, **KW, backend="torch", packed=True)
     got = ops.odometry_normal_equations(*args, **KW, backend=backend, packed=True)
-    assert got.shape == (32,) and got.device == want.device and got.dtype == dtype
+    assert got.shape == (29,) and got.device == want.device and got.dtype == dtype
     # summation order differs (per-thread partial sums): fp32 worst case measured 3e-7 relative
     tol = dict(rtol=2e-5, atol=2e-5 * float(want.abs().max())) if dtype == torch.float32 else {}
     torch.testing.assert_close(got, want, **tol)
@@ -144,7 +173,9 @@ def test_kernel_with_no_association_gives_zeros(backend, device):
     points, intensity, T, *rest = make_inputs(n=100, dtype=torch.float32, device=device)
     behind = points * points.new_tensor([1.0, 1.0, -1.0])
     sums = ops.odometry_normal_equations(behind, intensity, T, *rest, **KW, backend=backend, packed=True)
-    assert not sums.any()
+    hist = ops.odometry_residual_histogram(behind, intensity, T, *rest, KW["depth_noise"], KW["max_dist"],
+                                           backend=backend)
+    assert not sums.any() and not hist.any()
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
@@ -154,7 +185,9 @@ def test_a_non_finite_pose_associates_nothing(backend, device):
     T[0, 3] = float("nan")                      # unchecked inside trusted_inputs: must not index out of bounds
     with ops.trusted_inputs():
         sums = ops.odometry_normal_equations(points, intensity, T, *rest, **KW, backend=backend, packed=True)
-    assert not sums.any()
+        hist = ops.odometry_residual_histogram(points, intensity, T, *rest, KW["depth_noise"], KW["max_dist"],
+                                               backend=backend)
+    assert not sums.any() and not hist.any()
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)
@@ -211,10 +244,10 @@ def test_pose_update_keeps_the_pose_without_a_step(backend, device):
     (dict(packed=torch.zeros(28)), ValueError, "packed"),
     (dict(T=torch.eye(4)), TypeError, "T"),
     (dict(T=torch.eye(3, dtype=torch.float64)), ValueError, "T"),
-    (dict(packed=torch.full((32,), float("nan"))), ValueError, "packed"),
+    (dict(packed=torch.full((29,), float("nan"))), ValueError, "packed"),
 ])
 def test_pose_update_bad_input(bad, exc, words):
-    args = dict(packed=torch.zeros(32), T=torch.eye(4, dtype=torch.float64))
+    args = dict(packed=torch.zeros(29), T=torch.eye(4, dtype=torch.float64))
     args.update(bad)
     with pytest.raises(exc, match=words):
         ops.odometry_pose_update(**args)
@@ -241,6 +274,10 @@ def test_bad_input(bad, exc, words):
     args.update(bad)
     with pytest.raises(exc, match=words):
         ops.odometry_normal_equations(**args)
+    if not {"huber_k", "weight_geo", "weight_photo"} & set(bad):
+        args = {k: v for k, v in args.items() if k not in ("huber_k", "weight_geo", "weight_photo")}
+        with pytest.raises(exc, match=words):
+            ops.odometry_residual_histogram(**args)
 
 
 # ---- pyramids and alignment ------------------------------------------------------------------
@@ -320,8 +357,9 @@ def test_a_non_finite_guess_is_degenerate_not_a_pose(room, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_align_estimates_the_noise_of_each_residual(room, device):
     """Gaussian noise of 0.05 added to the current frame's intensity: the finest level's
-    photometric scale rises to it (measured 0.046, from 0.0015 without), halved per level by the
-    2x2 averaging, while the geometric scale (noise-free synthetic depth) stays tiny and the pose exact."""
+    photometric scale rises to it (measured 0.051, from the floor 1/255 without), halved per level
+    by the 2x2 averaging, while the geometric scale (noise-free synthetic depth) stays at its floor
+    and the pose exact (measured 0.09 mm clean, 0.04 mm noisy)."""
     ref_pyr, _, T_true = _pyramids(room, 0, 1, device=device)
     f = room[1]
     K = torch.tensor(room.intrinsics.K, dtype=torch.float32, device=device)
@@ -338,4 +376,5 @@ def test_align_estimates_the_noise_of_each_residual(room, device):
     clean, noisy = found
     assert float(clean[0, 1]) < 0.005 and 0.04 < float(noisy[0, 1]) < 0.055
     assert float(noisy[1, 1]) < float(noisy[0, 1]) and float(noisy[2, 1]) < float(noisy[1, 1])
-    assert float(noisy[0, 0]) < 1e-4
+    floor = OdometryParams().noise_floor[0]
+    assert float(noisy[0, 0]) == pytest.approx(floor) and float(noisy[2, 0]) == pytest.approx(floor / 4)

@@ -18,3 +18,9 @@ def odometry_normal_equations(*args) -> torch.Tensor:
 def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     """Same contract as :func:`plgslam.kernels.reference.odometry.odometry_pose_update`."""
     return K.pose_update(packed, T)
+
+
+@torch.no_grad()
+def odometry_residual_histogram(*args) -> torch.Tensor:
+    """Same contract as :func:`plgslam.kernels.reference.odometry.odometry_residual_histogram`."""
+    return K.residual_histogram(*args)

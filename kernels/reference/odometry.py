@@ -19,9 +19,9 @@ with J_u = J / (sigma s) the Jacobian of the scaled residual, Huber weights
 w(u) = min(1, k / |u|) and Huber cost rho. The residuals are divided by their noise scales
 sigma (``scales``), the geometric one also by the depth-noise profile s of the current point's
 depth (Kinect-type sensors: noise growing with the square of the range from z_0 = 0.4 m); the
-Huber threshold k is in units of the scales. Besides the sums the op returns, per term, the
-number of associated points and the sum of min(u^2, k^2): the statistics of a scale estimate
-(:func:`plgslam.odometry.scale_update`). A point is associated when
+Huber threshold k is in units of the scales. A second op counts the scaled residuals |u| of each
+term into log-spaced bins (:func:`odometry_residual_histogram`): the statistics of a median
+(MAD) scale estimate (:func:`plgslam.odometry.scale_from_histogram`). A point is associated when
 p_z > 0 (one at z <= 0, e.g. a pixel without depth, is skipped), q_z > 0, its nearest pixel
 lies in the image with depth > 0 and a unit normal, and |q - v| < max_dist; its photometric term also needs the four bilinear neighbours in the image.
 """
@@ -30,10 +30,14 @@ from __future__ import annotations
 import torch
 
 #: layout of the packed per-launch sums: 21 upper-triangular entries of H, 6 of b, cost, count
-#: (geometric inliers), then sum min(u_g^2, k^2), sum min(u_p^2, k^2), photometric count
+#: (geometric inliers)
 TRIU = torch.triu_indices(6, 6)
-PACKED = 21 + 6 + 2 + 3
+PACKED = 21 + 6 + 2
 NOISE_Z0 = 0.4       #: depth (m) from which the depth-noise profile grows
+#: bins of :func:`odometry_residual_histogram`: HIST_BINS per term, uniform in log2 |u| over
+#: [HIST_LOG2_LO, HIST_LOG2_HI]; smaller |u| count into the first bin, larger into the last
+HIST_BINS = 48
+HIST_LOG2_LO, HIST_LOG2_HI = -6.0, 6.0
 
 
 def noise_profile(z: torch.Tensor, depth_noise: float) -> torch.Tensor:
@@ -51,7 +55,7 @@ def huber(r: torch.Tensor, delta: float):
 
 
 def unpack(packed: torch.Tensor):
-    """(32,) packed sums -> H (6, 6), b (6,), cost (), count () (the geometric inliers)."""
+    """(29,) packed sums -> H (6, 6), b (6,), cost (), count () (the geometric inliers)."""
     H = packed.new_zeros(6, 6)
     H[TRIU[0], TRIU[1]] = packed[:21]
     H = H + H.triu(1).T
@@ -102,6 +106,40 @@ def terms(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gr
     return r_g, J_g, valid_g, r_p, J_p, valid_p
 
 
+def scaled_terms(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales,
+                 depth_noise: float, max_dist: float):
+    """:func:`terms` divided by the noise: (u_g, J_g, valid_g, u_p, J_p, valid_p), u = r / sigma."""
+    r_g, J_g, valid_g, r_p, J_p, valid_p = terms(points, intensity, T, K, ref_depth, ref_normals,
+                                                 ref_intensity, ref_gradient, max_dist)
+    sg = scales[0] * noise_profile(points[:, 2], depth_noise)
+    return r_g / sg, J_g / sg[:, None], valid_g, r_p / scales[1], J_p / scales[1], valid_p
+
+
+def histogram_bin(u: torch.Tensor) -> torch.Tensor:
+    """(N,) int64 bin of each |u| (see :data:`HIST_BINS`)."""
+    width = (HIST_LOG2_HI - HIST_LOG2_LO) / HIST_BINS
+    t = (torch.log2(u.abs().clamp_min(2.0 ** HIST_LOG2_LO)) - HIST_LOG2_LO) / width
+    return t.floor().clamp(0, HIST_BINS - 1).long()
+
+
+def odometry_residual_histogram(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
+                                scales, depth_noise: float, max_dist: float) -> torch.Tensor:
+    """Counts of the associated points' scaled residuals |u| (arguments as
+    :func:`odometry_normal_equations`).
+
+    Returns:
+        (2, HIST_BINS) of the points' dtype: row 0 the point-to-plane term, row 1 the
+        photometric one; bin j holds 2^(lo + j w) <= |u| < 2^(lo + (j + 1) w),
+        w = (HIST_LOG2_HI - HIST_LOG2_LO) / HIST_BINS (the first and last bins open-ended).
+    """
+    u_g, _, valid_g, u_p, _, valid_p = scaled_terms(points, intensity, T, K, ref_depth, ref_normals, ref_intensity,
+                                                   ref_gradient, scales, depth_noise, max_dist)
+    out = points.new_zeros(2, HIST_BINS)
+    for row, (u, valid) in enumerate(((u_g, valid_g), (u_p, valid_p))):
+        out[row].index_add_(0, histogram_bin(u), valid.to(points.dtype))
+    return out
+
+
 def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
                               scales, weight_geo: float, weight_photo: float, huber_k: float, depth_noise: float,
                               max_dist: float) -> torch.Tensor:
@@ -116,14 +154,11 @@ def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, r
         depth_noise: beta of the depth-noise profile (0: the same noise at every depth);
         max_dist: association distance (m).
     Returns:
-        (32,) packed sums: H's upper triangle (row-major), b, cost, inlier count, then the scale
-        statistics (see :data:`PACKED`, :func:`unpack`).
+        (29,) packed sums: H's upper triangle (row-major), b, cost, inlier count (see
+        :data:`PACKED`, :func:`unpack`).
     """
-    r_g, J_g, valid_g, r_p, J_p, valid_p = terms(points, intensity, T, K, ref_depth, ref_normals,
-                                                 ref_intensity, ref_gradient, max_dist)
-    sg = scales[0] * noise_profile(points[:, 2], depth_noise)
-    u_g, J_g = r_g / sg, J_g / sg[:, None]
-    u_p, J_p = r_p / scales[1], J_p / scales[1]
+    u_g, J_g, valid_g, u_p, J_p, valid_p = scaled_terms(points, intensity, T, K, ref_depth, ref_normals,
+                                                        ref_intensity, ref_gradient, scales, depth_noise, max_dist)
     wg, rho_g = huber(u_g, huber_k)
     wp, rho_p = huber(u_p, huber_k)
     wg = weight_geo * wg * valid_g
@@ -131,10 +166,7 @@ def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, r
     H = (J_g * wg[:, None]).T @ J_g + (J_p * wp[:, None]).T @ J_p
     b = (J_g * (wg * u_g)[:, None]).sum(0) + (J_p * (wp * u_p)[:, None]).sum(0)
     cost = weight_geo * (rho_g * valid_g).sum() + weight_photo * (rho_p * valid_p).sum()
-    k2 = huber_k * huber_k
-    stats = torch.stack([valid_g.sum().to(points.dtype), (u_g.square().clamp(max=k2) * valid_g).sum(),
-                         (u_p.square().clamp(max=k2) * valid_p).sum(), valid_p.sum().to(points.dtype)])
-    return torch.cat([H[TRIU[0], TRIU[1]], b, cost[None], stats])
+    return torch.cat([H[TRIU[0], TRIU[1]], b, cost[None], valid_g.sum().to(points.dtype)[None]])
 
 
 def _so3_exp(w: torch.Tensor) -> torch.Tensor:
@@ -154,7 +186,7 @@ def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     """One Gauss-Newton update of a pose from its normal equations, in float64.
 
     Args:
-        packed: (32,) sums of :func:`odometry_normal_equations`; T: (4, 4) float64 T_ref_cur.
+        packed: (29,) sums of :func:`odometry_normal_equations`; T: (4, 4) float64 T_ref_cur.
     Returns:
         (4, 4) float64 exp(xi) T with xi = [omega, upsilon] = -(H + eps I)^{-1} b (Cholesky;
         eps = 1e-9 max|diag H| + 1e-12), so R' = exp(omega) R, t' = exp(omega) t + upsilon.

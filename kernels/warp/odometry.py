@@ -2,9 +2,10 @@
 the pose update from them in one single-thread launch (6x6 Cholesky solve, SO(3) exponential).
 
 Thread t of P walks the points t, t + P, t + 2P, ... (coalesced on CUDA), accumulates its share
-of H (upper triangle), b, the cost, the inlier counts and the scale statistics in registers and
-writes them to row t of a (P, 32) buffer that torch sums: no atomics, the same result on every
-run. The terms are those of :mod:`plgslam.kernels.reference.odometry`.
+of H (upper triangle), b, the cost and the inlier count in registers and writes them to row t of
+a (P, 29) buffer that torch sums: no atomics, the same result on every run. The residual
+histogram counts into row t of a (P, 2 * HIST_BINS) buffer the same way. The terms are those of
+:mod:`plgslam.kernels.reference.odometry`.
 """
 
 import functools
@@ -12,34 +13,104 @@ import functools
 import torch
 import warp as wp
 
-from ..reference.odometry import NOISE_Z0, PACKED
+from ..reference.odometry import HIST_BINS, HIST_LOG2_HI, HIST_LOG2_LO, NOISE_Z0, PACKED
 from . import _runtime as R
+
+
+@functools.lru_cache(maxsize=None)
+def _terms(D):
+    """wp.funcs of dtype D: ``associate`` (one point's unscaled residuals and Jacobians) and ``profile``."""
+    vec6 = wp.types.vector(length=6, dtype=D)
+    vec3 = wp.types.vector(length=3, dtype=D)
+
+    @wp.func
+    def associate(points: wp.array2d(dtype=D), intensity: wp.array(dtype=D), T: wp.array2d(dtype=D),
+                  K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
+                  ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D), max_dist: D, i: int):
+        """Point i -> (terms: 0 none, 1 point-to-plane, 2 both; r_g, J_g, r_p, J_p) (unscaled)."""
+        h = ref_depth.shape[0]
+        w = ref_depth.shape[1]
+        fx = K[0, 0]
+        fy = K[1, 1]
+        cx = K[0, 2]
+        cy = K[1, 2]
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        q = vec3(T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3],
+                 T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3],
+                 T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3])
+        z = q[2]
+        n_terms = int(0)
+        r = D(0.0)
+        J = vec6()
+        rp = D(0.0)
+        Jp = vec6()
+        if pz > D(0.0) and z > D(0.0):              # written so that NaN fails every test
+            u = fx * q[0] / z + cx
+            v = fy * q[1] / z + cy
+            uf = wp.floor(u + D(0.5))
+            vf = wp.floor(v + D(0.5))
+            if uf >= D(0.0) and uf <= D(w - 1) and vf >= D(0.0) and vf <= D(h - 1):
+                xi = int(uf)
+                yi = int(vf)
+                d = ref_depth[yi, xi]
+                nrm = vec3(ref_normals[yi, xi, 0], ref_normals[yi, xi, 1], ref_normals[yi, xi, 2])
+                diff = q - vec3((uf - cx) / fx * d, (vf - cy) / fy * d, d)
+                if d > D(0.0) and wp.dot(nrm, nrm) > D(0.5) and wp.dot(diff, diff) < max_dist * max_dist:
+                    n_terms = 1
+                    r = wp.dot(nrm, diff)
+                    c = wp.cross(q, nrm)
+                    J = vec6(c[0], c[1], c[2], nrm[0], nrm[1], nrm[2])
+                    if u >= D(0.0) and u < D(w - 1) and v >= D(0.0) and v < D(h - 1):
+                        n_terms = 2
+                        u0 = wp.floor(u)
+                        v0 = wp.floor(v)
+                        a = u - u0
+                        e = v - v0
+                        x0 = int(u0)
+                        y0 = int(v0)
+                        k00 = (D(1.0) - a) * (D(1.0) - e)
+                        k01 = a * (D(1.0) - e)
+                        k10 = (D(1.0) - a) * e
+                        k11 = a * e
+                        s = (k00 * ref_intensity[y0, x0] + k01 * ref_intensity[y0, x0 + 1]
+                             + k10 * ref_intensity[y0 + 1, x0] + k11 * ref_intensity[y0 + 1, x0 + 1])
+                        gu = (k00 * ref_gradient[y0, x0, 0] + k01 * ref_gradient[y0, x0 + 1, 0]
+                              + k10 * ref_gradient[y0 + 1, x0, 0] + k11 * ref_gradient[y0 + 1, x0 + 1, 0])
+                        gv = (k00 * ref_gradient[y0, x0, 1] + k01 * ref_gradient[y0, x0 + 1, 1]
+                              + k10 * ref_gradient[y0 + 1, x0, 1] + k11 * ref_gradient[y0 + 1, x0 + 1, 1])
+                        rp = s - intensity[i]
+                        g = vec3(gu * fx / z, gv * fy / z, -(gu * fx * q[0] + gv * fy * q[1]) / (z * z))
+                        cg = wp.cross(q, g)
+                        Jp = vec6(cg[0], cg[1], cg[2], g[0], g[1], g[2])
+        return n_terms, r, J, rp, Jp
+
+    @wp.func
+    def profile(pz: D, depth_noise: D):
+        """The depth-noise profile s(p_z) of the reference."""
+        near = wp.max(pz - D(NOISE_Z0), D(0.0))
+        return D(1.0) + depth_noise * near * near
+
+    return associate, profile
 
 
 @functools.lru_cache(maxsize=None)
 def reduce_kernel(D):
     """Kernel (points (N,3), intensity (N,), T (4,4), K (3,3), ref_depth (H,W), ref_normals (H,W,3),
-    ref_intensity (H,W), ref_gradient (H,W,2), scales (2,), 5 scalars, n threads) -> partial (P, 32); dim P."""
+    ref_intensity (H,W), ref_gradient (H,W,2), scales (2,), 5 scalars, n threads) -> partial (P, 29); dim P."""
     vec6 = wp.types.vector(length=6, dtype=D)
     mat6 = wp.types.matrix(shape=(6, 6), dtype=D)
-    vec3 = wp.types.vector(length=3, dtype=D)
-
-    @wp.func
-    def huber_weight(r: D, delta: D):
-        a = wp.abs(r)
-        if a <= delta:
-            return D(1.0), D(0.5) * r * r
-        return delta / a, delta * (a - D(0.5) * delta)
+    associate, profile = _terms(D)
 
     @wp.func
     def accumulate(Hm: mat6, b: vec6, cost: D, J: vec6, r: D, weight: D, delta: D):
         """(H, b, cost) plus one robust scaled residual r of Jacobian J and term weight ``weight``."""
-        wr, rho = huber_weight(r, delta)
+        a = wp.abs(r)
+        wr = D(1.0)
+        rho = D(0.5) * r * r
+        if a > delta:
+            wr = delta / a
+            rho = delta * (a - D(0.5) * delta)
         return Hm + (weight * wr) * wp.outer(J, J), b + (weight * wr * r) * J, cost + weight * rho
-
-    @wp.func
-    def clipped_square(u: D, k: D):
-        return wp.min(u * u, k * k)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"odometry_reduce_{D.__name__}")
     def odometry_reduce(points: wp.array2d(dtype=D), intensity: wp.array(dtype=D), T: wp.array2d(dtype=D),
@@ -49,81 +120,21 @@ def reduce_kernel(D):
                         threads: int,
                         partial: wp.array2d(dtype=D)):
         t = wp.tid()
-        n_pts = points.shape[0]
-        h = ref_depth.shape[0]
-        w = ref_depth.shape[1]
-        fx = K[0, 0]
-        fy = K[1, 1]
-        cx = K[0, 2]
-        cy = K[1, 2]
         Hm = mat6()
         b = vec6()
         cost = D(0.0)
         count = D(0.0)
-        clip_g = D(0.0)
-        clip_p = D(0.0)
-        count_p = D(0.0)
-        s_photo = scales[1]
         i = t
-        while i < n_pts:
-            px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-            q = vec3(T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3],
-                     T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3],
-                     T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3])
+        while i < points.shape[0]:
+            n_terms, r, J, rp, Jp = associate(points, intensity, T, K, ref_depth, ref_normals, ref_intensity,
+                                              ref_gradient, max_dist, i)
+            if n_terms > 0:
+                count += D(1.0)
+                s_geo = scales[0] * profile(points[i, 2], depth_noise)
+                Hm, b, cost = accumulate(Hm, b, cost, J / s_geo, r / s_geo, w_geo, huber_k)
+            if n_terms > 1:
+                Hm, b, cost = accumulate(Hm, b, cost, Jp / scales[1], rp / scales[1], w_photo, huber_k)
             i += threads
-            z = q[2]
-            if not (pz > D(0.0) and z > D(0.0)):      # written so that NaN fails every test
-                continue
-            u = fx * q[0] / z + cx
-            v = fy * q[1] / z + cy
-            uf = wp.floor(u + D(0.5))
-            vf = wp.floor(v + D(0.5))
-            if not (uf >= D(0.0) and uf <= D(w - 1) and vf >= D(0.0) and vf <= D(h - 1)):
-                continue
-            xi = int(uf)
-            yi = int(vf)
-            d = ref_depth[yi, xi]
-            if not (d > D(0.0)):
-                continue
-            nrm = vec3(ref_normals[yi, xi, 0], ref_normals[yi, xi, 1], ref_normals[yi, xi, 2])
-            if wp.dot(nrm, nrm) <= D(0.5):
-                continue
-            diff = q - vec3((uf - cx) / fx * d, (vf - cy) / fy * d, d)
-            if not (wp.dot(diff, diff) < max_dist * max_dist):
-                continue
-            count += D(1.0)
-            near = wp.max(pz - D(NOISE_Z0), D(0.0))
-            s_geo = scales[0] * (D(1.0) + depth_noise * near * near)
-            r = wp.dot(nrm, diff) / s_geo
-            c = wp.cross(q, nrm) / s_geo
-            J = vec6(c[0], c[1], c[2], nrm[0] / s_geo, nrm[1] / s_geo, nrm[2] / s_geo)
-            Hm, b, cost = accumulate(Hm, b, cost, J, r, w_geo, huber_k)
-            clip_g += clipped_square(r, huber_k)
-            if not (u >= D(0.0) and u < D(w - 1) and v >= D(0.0) and v < D(h - 1)):
-                continue
-            u0 = wp.floor(u)
-            v0 = wp.floor(v)
-            a = u - u0
-            e = v - v0
-            x0 = int(u0)
-            y0 = int(v0)
-            k00 = (D(1.0) - a) * (D(1.0) - e)
-            k01 = a * (D(1.0) - e)
-            k10 = (D(1.0) - a) * e
-            k11 = a * e
-            s = (k00 * ref_intensity[y0, x0] + k01 * ref_intensity[y0, x0 + 1]
-                 + k10 * ref_intensity[y0 + 1, x0] + k11 * ref_intensity[y0 + 1, x0 + 1])
-            gu = (k00 * ref_gradient[y0, x0, 0] + k01 * ref_gradient[y0, x0 + 1, 0]
-                  + k10 * ref_gradient[y0 + 1, x0, 0] + k11 * ref_gradient[y0 + 1, x0 + 1, 0])
-            gv = (k00 * ref_gradient[y0, x0, 1] + k01 * ref_gradient[y0, x0 + 1, 1]
-                  + k10 * ref_gradient[y0 + 1, x0, 1] + k11 * ref_gradient[y0 + 1, x0 + 1, 1])
-            rp = (s - intensity[i - threads]) / s_photo
-            g = vec3(gu * fx / z, gv * fy / z, -(gu * fx * q[0] + gv * fy * q[1]) / (z * z)) / s_photo
-            cg = wp.cross(q, g)
-            Jp = vec6(cg[0], cg[1], cg[2], g[0], g[1], g[2])
-            Hm, b, cost = accumulate(Hm, b, cost, Jp, rp, w_photo, huber_k)
-            clip_p += clipped_square(rp, huber_k)
-            count_p += D(1.0)
         k = int(0)
         for r6 in range(6):
             for c6 in range(r6, 6):
@@ -133,11 +144,43 @@ def reduce_kernel(D):
             partial[t, 21 + r6] = b[r6]
         partial[t, 27] = cost
         partial[t, 28] = count
-        partial[t, 29] = clip_g
-        partial[t, 30] = clip_p
-        partial[t, 31] = count_p
 
     return odometry_reduce
+
+
+@functools.lru_cache(maxsize=None)
+def histogram_kernel(D):
+    """Kernel (the inputs of :func:`reduce_kernel` less the weights and huber_k) -> partial
+    (P, 2 * HIST_BINS) counts (thread t's own row: no atomics); dim P."""
+    associate, profile = _terms(D)
+    lo = D(HIST_LOG2_LO)
+    inv_width = D(HIST_BINS / (HIST_LOG2_HI - HIST_LOG2_LO))
+
+    @wp.func
+    def bin_of(u: D):
+        a = wp.max(wp.abs(u), D(2.0 ** HIST_LOG2_LO))
+        return wp.min(int((wp.log2(a) - lo) * inv_width), HIST_BINS - 1)
+
+    @wp.kernel(enable_backward=False, module="unique", name=f"odometry_histogram_{D.__name__}")
+    def odometry_histogram(points: wp.array2d(dtype=D), intensity: wp.array(dtype=D), T: wp.array2d(dtype=D),
+                           K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
+                           ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D),
+                           scales: wp.array(dtype=D), depth_noise: D, max_dist: D, threads: int,
+                           partial: wp.array2d(dtype=D)):
+        t = wp.tid()
+        i = t
+        while i < points.shape[0]:
+            n_terms, r, J, rp, Jp = associate(points, intensity, T, K, ref_depth, ref_normals, ref_intensity,
+                                              ref_gradient, max_dist, i)
+            if n_terms > 0:
+                j = bin_of(r / (scales[0] * profile(points[i, 2], depth_noise)))
+                partial[t, j] = partial[t, j] + D(1.0)
+            if n_terms > 1:
+                j = HIST_BINS + bin_of(rp / scales[1])
+                partial[t, j] = partial[t, j] + D(1.0)
+            i += threads
+
+    return odometry_histogram
 
 
 def threads_for(n: int, device: torch.device) -> int:
@@ -149,7 +192,7 @@ def threads_for(n: int, device: torch.device) -> int:
 
 def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
                      scales, weight_geo, weight_photo, huber_k, depth_noise, max_dist) -> torch.Tensor:
-    """(32,) packed sums, as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
+    """(29,) packed sums, as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
     D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales)
     dev = points.device
     threads = threads_for(points.shape[0], dev)
@@ -159,6 +202,20 @@ def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intens
               R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales),
               D(weight_geo), D(weight_photo), D(huber_k), D(depth_noise), D(max_dist), threads, R.arr(partial)], dev)
     return partial.sum(0)
+
+
+def residual_histogram(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
+                       scales, depth_noise, max_dist) -> torch.Tensor:
+    """(2, HIST_BINS) counts, as :func:`plgslam.kernels.reference.odometry.odometry_residual_histogram`."""
+    D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales)
+    dev = points.device
+    threads = threads_for(points.shape[0], dev)
+    partial = torch.zeros(threads, 2 * HIST_BINS, dtype=points.dtype, device=dev)
+    R.launch(histogram_kernel(D), threads,
+             [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
+              R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales), D(depth_noise), D(max_dist), threads,
+              R.arr(partial)], dev)
+    return partial.sum(0).reshape(2, HIST_BINS)
 
 
 mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)

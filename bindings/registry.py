@@ -21,6 +21,7 @@ OPS = {  # op function name -> module name (the same in kernels/*/ and bindings/
     "odometry_normal_equations": "odometry",
     "odometry_pose_update": "odometry",
     "odometry_residual_histogram": "odometry",
+    "odometry_noise_scales": "odometry",
 }
 _PACKAGE = __name__.rsplit(".", 1)[0]                     # plgslam.bindings
 _KERNELS = _PACKAGE.rsplit(".", 1)[0] + ".kernels"         # plgslam.kernels
@@ -35,7 +36,8 @@ AUTO_ORDER = {
     "cuda": {"triplane_sample": ("taichi", "warp", "torch"), "*": ("warp", "taichi", "torch")},
     "cpu": {"triplane_sample": ("warp", "torch"), "sample_along_rays": ("warp", "torch"),
             "odometry_normal_equations": ("warp", "torch"), "odometry_pose_update": ("warp", "torch"),
-            "odometry_residual_histogram": ("warp", "torch"), "*": ("torch",)},
+            "odometry_residual_histogram": ("warp", "torch"), "odometry_noise_scales": ("warp", "torch"),
+            "*": ("torch",)},
 }
 _cache: dict = {}
 

@@ -5,16 +5,19 @@ gradients, intrinsics, and the valid pixels as camera-frame points); :func:`alig
 T_ref_cur, the current camera in the reference camera, from a guess by Gauss-Newton steps on
 :func:`plgslam.ops.odometry_normal_equations` (projective point-to-plane ICP plus a photometric
 term), coarsest level first. The steps run on the frames' device without a host synchronisation
-(a fixed number per level, each three launches: :func:`plgslam.ops.odometry_residual_histogram`,
-:func:`plgslam.ops.odometry_normal_equations` and :func:`plgslam.ops.odometry_pose_update`); one read-back at the end gives the pose and the
+(a fixed number per level, each four launches: :func:`plgslam.ops.odometry_residual_histogram`,
+:func:`plgslam.ops.odometry_noise_scales`, :func:`plgslam.ops.odometry_normal_equations` and
+:func:`plgslam.ops.odometry_pose_update`); one read-back at the end gives the pose and the
 finest level's statistics.
 
 The two residuals are weighed by their noise: each is divided by its scale, the point-to-plane
 one also by a depth-noise profile that grows with the square of the range (the noise model of
 Kinect-type depth). Before every Gauss-Newton step the scales are estimated from the residuals
 at the current pose, as their median absolute value over 0.6745 (the MAD, which outliers up to
-half of the points do not move; :func:`scale_from_histogram` on
-:func:`plgslam.ops.odometry_residual_histogram`): a blurred or badly exposed sequence leans on
+half of the points do not move; :func:`plgslam.ops.odometry_noise_scales` on
+:func:`plgslam.ops.odometry_residual_histogram`; at least ``noise_floor``, the sensor's precision:
+noise-free depth, whose residuals are mostly zero, would otherwise weigh every other point
+down to nothing): a blurred or badly exposed sequence leans on
 its geometry, a flat but textured one on its intensity, and a frame far from its guess starts
 with scales wide enough to converge, with no weight set by hand. Each level's scales are carried
 from frame to frame (``scales`` of :func:`align_device`) only to centre the histogram's bins.
@@ -209,32 +212,6 @@ def residual_histogram(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParam
                                            backend=p.backend)
 
 
-#: the median of |u| for a standard normal u: MAD / MAD_NORMAL estimates the standard deviation
-MAD_NORMAL = 0.6744897501960817
-
-
-def scale_from_histogram(hist: torch.Tensor, scales: torch.Tensor, floor=(1e-6, 1e-6), min_count: int = 16) -> torch.Tensor:
-    """(2,) noise scales from the (2, bins) histogram of |u| = |r| / sigma computed at ``scales``
-    (2,): sigma median(|u|) / 0.6745, the median interpolated log-linearly inside its bin (a
-    normal residual of standard deviation s gives s), at least ``floor`` (2,) (the sensor's
-    precision: without it, noise-free depth whose residuals are mostly zero would weigh every
-    other point down to nothing). A term with fewer than ``min_count`` points keeps its scale.
-    Tensor ops only (no host synchronisation)."""
-    bins = hist.shape[1]
-    width = (ops.ODOMETRY_HISTOGRAM_LOG2_HI - ops.ODOMETRY_HISTOGRAM_LOG2_LO) / bins
-    h = hist.to(scales.dtype)
-    cum = h.cumsum(1)
-    n = cum[:, -1]
-    half = n[:, None] / 2
-    j = (cum < half).sum(1, keepdim=True).clamp(max=bins - 1)            # the bin holding the median
-    before = torch.where(j > 0, cum.gather(1, (j - 1).clamp_min(0)), torch.zeros_like(half))
-    frac = ((half - before) / h.gather(1, j).clamp_min(1)).clamp(0, 1)
-    log2_median = ops.ODOMETRY_HISTOGRAM_LOG2_LO + (j.to(scales.dtype) + frac) * width
-    new = scales * torch.exp2(log2_median[:, 0]) / MAD_NORMAL
-    new = torch.stack([new[0].clamp_min(floor[0]), new[1].clamp_min(floor[1])])    # no host copy: capture safe
-    return torch.where(n >= min_count, new, scales)
-
-
 def initial_scales(n_levels: int, device=None) -> torch.Tensor:
     """(n_levels, 2) float64 noise scales to start :func:`align_device` from: 2 mm point-to-plane
     at near range, 0.02 intensity (the first histogram re-estimates them)."""
@@ -261,7 +238,7 @@ def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryP
             floor = tuple(f / 2 ** lvl for f in params.noise_floor)   # 2x2 averaging halves the noise
             for _ in range(params.iters[n - 1 - lvl]):
                 hist = residual_histogram(c, r, T, params, scales[lvl])
-                scales[lvl].copy_(scale_from_histogram(hist, scales[lvl], floor))
+                scales[lvl].copy_(ops.odometry_noise_scales(hist, scales[lvl], floor, backend=params.backend))
                 T = ops.odometry_pose_update(normal_equations(c, r, T, params, scales[lvl]), T, backend=params.backend)
         sums = normal_equations(fine, ref.levels[0], T, params, scales[0])
     return torch.cat([T.reshape(-1), sums.double(), (fine.depth > 0).sum().double()[None]])

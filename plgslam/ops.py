@@ -35,7 +35,7 @@ __all__ = [
     "PlaneLayout", "PLANE_NAMES", "PLANE_AXES", "available_backends", "resolve_backend",
     "triplane_sample", "sample_along_rays", "composite", "smoothness_loss", "random_regions",
     "trusted_inputs", "upload", "odometry_normal_equations", "unpack_normal_equations",
-    "odometry_pose_update", "odometry_residual_histogram", "ODOMETRY_HISTOGRAM_BINS",
+    "odometry_pose_update", "odometry_residual_histogram", "odometry_noise_scales", "ODOMETRY_HISTOGRAM_BINS",
     "ODOMETRY_HISTOGRAM_LOG2_LO", "ODOMETRY_HISTOGRAM_LOG2_HI", "render_loss", "RENDER_LOSS_TERMS",
 ]
 _FLOATS = (torch.float32, torch.float64)
@@ -345,7 +345,7 @@ def odometry_residual_histogram(points: torch.Tensor, intensity: torch.Tensor, T
                                 max_dist: float = 0.1, backend: str = "auto") -> torch.Tensor:
     """Counts of the scaled residuals |u| of :func:`odometry_normal_equations` (same association,
     same arguments) in log-spaced bins, in one launch: the statistics of a median scale estimate
-    (:func:`plgslam.odometry.scale_from_histogram`). Not differentiable.
+    (:func:`odometry_noise_scales`). Not differentiable.
 
     Returns:
         (2, ODOMETRY_HISTOGRAM_BINS) of the points' dtype on their device: row 0 the point-to-plane
@@ -360,6 +360,36 @@ def odometry_residual_histogram(points: torch.Tensor, intensity: torch.Tensor, T
         return fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
                   ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), scales.detach(),
                   float(depth_noise), float(max_dist))
+
+
+def odometry_noise_scales(hist: torch.Tensor, scales: torch.Tensor, floor: tuple = (1e-6, 1e-6),
+                          min_count: int = 16, backend: str = "auto") -> torch.Tensor:
+    """The noise scales of the two odometry residuals from their histogram (one launch, on the
+    device, no host synchronisation): per term sigma median(|u|) / 0.6745, the median absolute
+    deviation of a normal residual, interpolated log-linearly inside its bin.
+
+    Args:
+        hist: (2, ODOMETRY_HISTOGRAM_BINS) counts of :func:`odometry_residual_histogram`, made
+            at ``scales`` (2,) (float64, same device).
+        floor: the smallest scales (point-to-plane, photometric), > 0.
+        min_count: a term with fewer counted points keeps its scale.
+    Returns:
+        (2,) float64.
+    """
+    _check_tensor("hist", hist, ndim=2)
+    if tuple(hist.shape) != (2, ODOMETRY_HISTOGRAM_BINS):
+        raise ValueError(f"hist must have shape (2, {ODOMETRY_HISTOGRAM_BINS}), got {tuple(hist.shape)}")
+    _check_tensor("scales", scales, ndim=1, dtypes=(torch.float64,))
+    if tuple(scales.shape) != (2,):
+        raise ValueError(f"scales must have shape (2,), got {tuple(scales.shape)}")
+    _check_same("scales", scales, "hist", hist, dtype=False)
+    if len(floor) != 2 or not all(isinstance(f, (int, float)) and math.isfinite(f) and f > 0 for f in floor):
+        raise ValueError(f"floor must be two finite numbers > 0, got {floor!r}")
+    if not (isinstance(min_count, int) and min_count >= 1):
+        raise ValueError(f"min_count must be an int >= 1, got {min_count!r}")
+    fn = get_op("odometry_noise_scales", backend, hist.device)
+    with torch.no_grad():
+        return fn(hist.detach(), scales.detach(), float(floor[0]), float(floor[1]), int(min_count))
 
 
 def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor, backend: str = "auto") -> torch.Tensor:

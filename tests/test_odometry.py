@@ -13,10 +13,11 @@ from plgslam.geometry import rotation_angle
 from plgslam.kernels.reference import odometry as ref
 from plgslam.odometry import (OdometryParams, Pyramid, align, half_intrinsics, initial_scales, normals_from_depth,
                               grey as to_grey,
-                              scale_from_histogram, update, vertex_map)
+                              update, vertex_map)
 
 PARAMS = backend_device_params("odometry_normal_equations")
 HIST_PARAMS = backend_device_params("odometry_residual_histogram")
+SCALE_PARAMS = backend_device_params("odometry_noise_scales")
 H, W, FX = 24, 32, 30.0
 
 
@@ -112,32 +113,69 @@ def test_reference_histogram_counts_each_scaled_residual_once():
     torch.testing.assert_close(hist, want, rtol=0, atol=0)
     assert hist[0].sum() == v_g.sum() and hist[1].sum() == v_p.sum() > 0
 
-def _estimate(r: torch.Tensor, start: float) -> float:
-    """One :func:`scale_from_histogram` of residuals r (both terms alike), binned at the scale ``start``."""
+def _estimate(r: torch.Tensor, start: float, backend: str = "torch", device: str = "cpu") -> float:
+    """One :func:`ops.odometry_noise_scales` of residuals r (both terms alike), binned at the scale ``start``."""
     j = ref.histogram_bin(r / start)
     row = torch.zeros(ref.HIST_BINS, dtype=torch.float64).index_add_(0, j, torch.ones_like(r))
-    est = scale_from_histogram(torch.stack([row, row]), torch.tensor([start, start], dtype=torch.float64))
+    est = ops.odometry_noise_scales(torch.stack([row, row]).to(device),
+                                    torch.tensor([start, start], dtype=torch.float64, device=device), backend=backend)
+    assert float(est[0]) == float(est[1])
     return float(est[0])
 
 
+@pytest.mark.parametrize("backend, device", SCALE_PARAMS)
 @pytest.mark.parametrize("sigma, start", [(0.01, 0.002), (0.01, 0.05), (0.3, 1.0), (0.3, 0.3)])
-def test_scale_from_histogram_is_the_mad_of_the_residuals(sigma, start):
+def test_noise_scales_are_the_mad_of_the_residuals(backend, device, sigma, start):
     """From any binning scale, one estimate on normal residuals is their standard deviation and
     equals the exact MAD / 0.6745; outliers (10 % here, 50 sigma away) move it by the MAD's +13 %."""
     r = sigma * torch.randn(20000, generator=seeded(7), dtype=torch.float64)
     clean = r[2000:]
-    assert abs(_estimate(clean, start) / float(clean.abs().median() / 0.6745) - 1) < 0.005
-    assert abs(_estimate(clean, start) / sigma - 1) < 0.02
+    assert abs(_estimate(clean, start, backend, device) / float(clean.abs().median() / 0.6745) - 1) < 0.005
+    assert abs(_estimate(clean, start, backend, device) / sigma - 1) < 0.02
     r[:2000] = 50 * sigma
-    assert 0.08 < _estimate(r, start) / sigma - 1 < 0.18
+    assert 0.08 < _estimate(r, start, backend, device) / sigma - 1 < 0.18
 
 
-def test_scale_from_histogram_keeps_a_scale_without_points():
-    est = torch.tensor([0.01, 0.05], dtype=torch.float64)
-    hist = torch.zeros(2, ref.HIST_BINS, dtype=torch.float64)
+@pytest.mark.parametrize("backend, device", SCALE_PARAMS)
+def test_noise_scales_keep_a_scale_without_points_and_respect_the_floor(backend, device):
+    est = torch.tensor([0.01, 0.05], dtype=torch.float64, device=device)
+    hist = torch.zeros(2, ref.HIST_BINS, dtype=torch.float64, device=device)
     hist[0, 30], hist[1, 30] = 1000, 5                          # photometric: 5 points only
-    new = scale_from_histogram(hist, est)
+    new = ops.odometry_noise_scales(hist, est, backend=backend)
     assert float(new[0]) != 0.01 and float(new[1]) == 0.05
+    hist[0] = 0
+    hist[0, 0] = 1000                                           # all residuals ~ 0: the floor
+    new = ops.odometry_noise_scales(hist, est, floor=(0.003, 0.001), min_count=5, backend=backend)
+    assert float(new[0]) == 0.003 and float(new[1]) != 0.05
+
+
+@pytest.mark.parametrize("backend, device", SCALE_PARAMS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noise_scales_kernel_equals_reference(backend, device, dtype, seed):
+    g = seeded(seed + 40)
+    hist = (torch.rand(2, ref.HIST_BINS, generator=g) < 0.4) * torch.randint(0, 50, (2, ref.HIST_BINS), generator=g)
+    hist[1, : 8 * seed] = 0                                     # medians in different bins
+    hist, scales = hist.to(dtype).to(device), (0.001 + torch.rand(2, generator=g, dtype=torch.float64)).to(device)
+    for floor, min_count in (((1e-6, 1e-6), 16), ((0.5, 0.002), 1), ((1e-6, 1e-6), 10 ** 6)):
+        want = ops.odometry_noise_scales(hist, scales, floor, min_count, backend="torch")
+        got = ops.odometry_noise_scales(hist, scales, floor, min_count, backend=backend)
+        assert got.dtype == torch.float64 and got.device == scales.device
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("bad, exc, words", [
+    (dict(hist=torch.zeros(2, 10, dtype=torch.float64)), ValueError, "hist"),
+    (dict(scales=torch.ones(2)), TypeError, "scales"),
+    (dict(scales=torch.ones(3, dtype=torch.float64)), ValueError, "scales"),
+    (dict(floor=(0.0, 1.0)), ValueError, "floor"),
+    (dict(min_count=0), ValueError, "min_count"),
+])
+def test_noise_scales_bad_input(bad, exc, words):
+    args = dict(hist=torch.zeros(2, ref.HIST_BINS, dtype=torch.float64), scales=torch.ones(2, dtype=torch.float64))
+    args.update(bad)
+    with pytest.raises(exc, match=words):
+        ops.odometry_noise_scales(**args)
 
 
 @pytest.mark.parametrize("backend, device", HIST_PARAMS)
@@ -153,6 +191,8 @@ def test_histogram_kernel_equals_reference(backend, device, dtype, seed):
     # in fp32 a residual on a bin edge may land in the neighbouring bin (log2 rounding): measured 0 moved
     moved = float((got - want).abs().sum()) / 2 if dtype == torch.float32 else 0.0
     assert moved <= 2 and (dtype == torch.float32 or torch.equal(got, want))
+    with ops.trusted_inputs():                  # counted atomically: the same counts on every run
+        assert torch.equal(ops.odometry_residual_histogram(*args, **kw, backend=backend), got)
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)

@@ -24,3 +24,9 @@ def odometry_pose_update(packed: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
 def odometry_residual_histogram(*args) -> torch.Tensor:
     """Same contract as :func:`plgslam.kernels.reference.odometry.odometry_residual_histogram`."""
     return K.residual_histogram(*args)
+
+
+@torch.no_grad()
+def odometry_noise_scales(*args) -> torch.Tensor:
+    """Same contract as :func:`plgslam.kernels.reference.odometry.odometry_noise_scales`."""
+    return K.noise_scales(*args)

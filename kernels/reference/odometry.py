@@ -20,8 +20,8 @@ w(u) = min(1, k / |u|) and Huber cost rho. The residuals are divided by their no
 sigma (``scales``), the geometric one also by the depth-noise profile s of the current point's
 depth (Kinect-type sensors: noise growing with the square of the range from z_0 = 0.4 m); the
 Huber threshold k is in units of the scales. A second op counts the scaled residuals |u| of each
-term into log-spaced bins (:func:`odometry_residual_histogram`): the statistics of a median
-(MAD) scale estimate (:func:`plgslam.odometry.scale_from_histogram`). A point is associated when
+term into log-spaced bins (:func:`odometry_residual_histogram`), a third turns the counts into
+the scales' median (MAD) estimate (:func:`odometry_noise_scales`). A point is associated when
 p_z > 0 (one at z <= 0, e.g. a pixel without depth, is skipped), q_z > 0, its nearest pixel
 lies in the image with depth > 0 and a unit normal, and |q - v| < max_dist; its photometric term also needs the four bilinear neighbours in the image.
 """
@@ -138,6 +138,36 @@ def odometry_residual_histogram(points, intensity, T, K, ref_depth, ref_normals,
     for row, (u, valid) in enumerate(((u_g, valid_g), (u_p, valid_p))):
         out[row].index_add_(0, histogram_bin(u), valid.to(points.dtype))
     return out
+
+
+#: the median of |u| for a standard normal u: MAD / MAD_NORMAL estimates the standard deviation
+MAD_NORMAL = 0.6744897501960817
+
+
+def odometry_noise_scales(hist: torch.Tensor, scales: torch.Tensor, floor_geo: float, floor_photo: float,
+                          min_count: int) -> torch.Tensor:
+    """Noise scales from the residual histogram: per term sigma median(|u|) / MAD_NORMAL.
+
+    Args:
+        hist: (2, HIST_BINS) counts of :func:`odometry_residual_histogram`, made at ``scales``.
+        scales: (2,) float64 sigma_g, sigma_p; floor_geo, floor_photo: the smallest results.
+        min_count: a term with fewer points keeps its scale.
+    Returns:
+        (2,) float64; the median is interpolated log-linearly inside its bin (the first bin
+        that holds half of the points)."""
+    bins = hist.shape[1]
+    width = (HIST_LOG2_HI - HIST_LOG2_LO) / bins
+    h = hist.to(scales.dtype)
+    cum = h.cumsum(1)
+    n = cum[:, -1]
+    half = n[:, None] / 2
+    j = (cum < half).sum(1, keepdim=True).clamp(max=bins - 1)
+    before = torch.where(j > 0, cum.gather(1, (j - 1).clamp_min(0)), torch.zeros_like(half))
+    frac = ((half - before) / h.gather(1, j).clamp_min(1)).clamp(0, 1)
+    log2_median = HIST_LOG2_LO + (j.to(scales.dtype) + frac) * width
+    new = scales * torch.exp2(log2_median[:, 0]) / MAD_NORMAL
+    new = torch.stack([new[0].clamp_min(floor_geo), new[1].clamp_min(floor_photo)])
+    return torch.where(n >= min_count, new, scales)
 
 
 def odometry_normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,

@@ -4,8 +4,8 @@ the pose update from them in one single-thread launch (6x6 Cholesky solve, SO(3)
 Thread t of P walks the points t, t + P, t + 2P, ... (coalesced on CUDA), accumulates its share
 of H (upper triangle), b, the cost and the inlier count in registers and writes them to row t of
 a (P, 29) buffer that torch sums: no atomics, the same result on every run. The residual
-histogram counts into row t of a (P, 2 * HIST_BINS) buffer the same way. The terms are those of
-:mod:`plgslam.kernels.reference.odometry`.
+histogram adds its counts atomically (whole numbers, so exact in any order); the noise scales
+from it are one thread per term. The terms are those of :mod:`plgslam.kernels.reference.odometry`.
 """
 
 import functools
@@ -13,7 +13,7 @@ import functools
 import torch
 import warp as wp
 
-from ..reference.odometry import HIST_BINS, HIST_LOG2_HI, HIST_LOG2_LO, NOISE_Z0, PACKED
+from ..reference.odometry import HIST_BINS, HIST_LOG2_HI, HIST_LOG2_LO, MAD_NORMAL, NOISE_Z0, PACKED
 from . import _runtime as R
 
 
@@ -150,8 +150,8 @@ def reduce_kernel(D):
 
 @functools.lru_cache(maxsize=None)
 def histogram_kernel(D):
-    """Kernel (the inputs of :func:`reduce_kernel` less the weights and huber_k) -> partial
-    (P, 2 * HIST_BINS) counts (thread t's own row: no atomics); dim P."""
+    """Kernel (the inputs of :func:`reduce_kernel` less the weights and huber_k) -> hist
+    (2, HIST_BINS) counts, added atomically (whole numbers: exact in any order); dim P."""
     associate, profile = _terms(D)
     lo = D(HIST_LOG2_LO)
     inv_width = D(HIST_BINS / (HIST_LOG2_HI - HIST_LOG2_LO))
@@ -166,21 +166,50 @@ def histogram_kernel(D):
                            K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
                            ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D),
                            scales: wp.array(dtype=D), depth_noise: D, max_dist: D, threads: int,
-                           partial: wp.array2d(dtype=D)):
-        t = wp.tid()
-        i = t
+                           hist: wp.array2d(dtype=D)):
+        i = wp.tid()
         while i < points.shape[0]:
             n_terms, r, J, rp, Jp = associate(points, intensity, T, K, ref_depth, ref_normals, ref_intensity,
                                               ref_gradient, max_dist, i)
             if n_terms > 0:
-                j = bin_of(r / (scales[0] * profile(points[i, 2], depth_noise)))
-                partial[t, j] = partial[t, j] + D(1.0)
+                wp.atomic_add(hist, 0, bin_of(r / (scales[0] * profile(points[i, 2], depth_noise))), D(1.0))
             if n_terms > 1:
-                j = HIST_BINS + bin_of(rp / scales[1])
-                partial[t, j] = partial[t, j] + D(1.0)
+                wp.atomic_add(hist, 1, bin_of(rp / scales[1]), D(1.0))
             i += threads
 
     return odometry_histogram
+
+
+@functools.lru_cache(maxsize=None)
+def noise_scales_kernel(D):
+    """Kernel (hist (2, B), scales (2,) float64, floor_geo, floor_photo, min_count) -> out (2,) float64; dim 2."""
+    width = wp.float64((HIST_LOG2_HI - HIST_LOG2_LO) / HIST_BINS)
+
+    @wp.kernel(enable_backward=False, module="unique", name=f"odometry_noise_scales_{D.__name__}")
+    def odometry_noise_scales(hist: wp.array2d(dtype=D), scales: wp.array(dtype=wp.float64),
+                              floor_geo: wp.float64, floor_photo: wp.float64, min_count: wp.float64,
+                              out: wp.array(dtype=wp.float64)):
+        t = wp.tid()
+        floor = floor_geo
+        if t == 1:
+            floor = floor_photo
+        n = wp.float64(0.0)
+        for j in range(HIST_BINS):
+            n += wp.float64(hist[t, j])
+        out[t] = scales[t]
+        if n >= min_count:
+            half = n / wp.float64(2.0)
+            before = wp.float64(0.0)
+            j = int(0)
+            while j < HIST_BINS - 1 and before + wp.float64(hist[t, j]) < half:   # the bin holding the median
+                before += wp.float64(hist[t, j])
+                j += 1
+            frac = wp.clamp((half - before) / wp.max(wp.float64(hist[t, j]), wp.float64(1.0)),
+                            wp.float64(0.0), wp.float64(1.0))
+            log2_median = wp.float64(HIST_LOG2_LO) + (wp.float64(j) + frac) * width
+            out[t] = wp.max(scales[t] * wp.pow(wp.float64(2.0), log2_median) / wp.float64(MAD_NORMAL), floor)
+
+    return odometry_noise_scales
 
 
 def threads_for(n: int, device: torch.device) -> int:
@@ -210,12 +239,23 @@ def residual_histogram(points, intensity, T, K, ref_depth, ref_normals, ref_inte
     D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales)
     dev = points.device
     threads = threads_for(points.shape[0], dev)
-    partial = torch.zeros(threads, 2 * HIST_BINS, dtype=points.dtype, device=dev)
+    hist = torch.zeros(2, HIST_BINS, dtype=points.dtype, device=dev)
     R.launch(histogram_kernel(D), threads,
              [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
               R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales), D(depth_noise), D(max_dist), threads,
-              R.arr(partial)], dev)
-    return partial.sum(0).reshape(2, HIST_BINS)
+              R.arr(hist)], dev)
+    return hist
+
+
+def noise_scales(hist, scales, floor_geo, floor_photo, min_count) -> torch.Tensor:
+    """(2,) float64, as :func:`plgslam.kernels.reference.odometry.odometry_noise_scales`."""
+    D = R.float_type(hist)
+    dev = hist.device
+    out = torch.empty(2, dtype=torch.float64, device=dev)
+    h, s64 = hist.contiguous(), scales.double().contiguous()      # alive until the launch is queued
+    R.launch(noise_scales_kernel(D), 2, [R.arr(h), R.arr(s64), wp.float64(floor_geo), wp.float64(floor_photo),
+                                         wp.float64(min_count), R.arr(out)], dev)
+    return out
 
 
 mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)

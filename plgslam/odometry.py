@@ -13,14 +13,14 @@ finest level's statistics.
 The two residuals are weighed by their noise: each is divided by its scale, the point-to-plane
 one also by a depth-noise profile that grows with the square of the range (the noise model of
 Kinect-type depth). Before every Gauss-Newton step the scales are estimated from the residuals
-at the current pose, as their median absolute value over 0.6745 (the MAD, which outliers up to
-half of the points do not move; :func:`plgslam.ops.odometry_noise_scales` on
-:func:`plgslam.ops.odometry_residual_histogram`; at least ``noise_floor``, the sensor's precision:
-noise-free depth, whose residuals are mostly zero, would otherwise weigh every other point
-down to nothing): a blurred or badly exposed sequence leans on
-its geometry, a flat but textured one on its intensity, and a frame far from its guess starts
-with scales wide enough to converge, with no weight set by hand. Each level's scales are carried
-from frame to frame (``scales`` of :func:`align_device`) only to centre the histogram's bins.
+at the current pose: their median absolute value over 0.6745, which outliers up to half of the
+points do not move (:func:`plgslam.ops.odometry_residual_histogram`, then
+:func:`plgslam.ops.odometry_noise_scales`), and at least ``noise_floor``, the sensor's precision
+(noise-free depth, whose residuals are mostly zero, would otherwise weigh every other point down
+to nothing). So a blurred or badly exposed sequence leans on its geometry, a flat but textured
+one on its intensity, and a frame far from its guess starts with scales wide enough to converge,
+with no weight set by hand. Each level's scales are carried from frame to frame (``scales`` of
+:func:`align_device`) to centre the histogram's bins.
 
 Example::
 

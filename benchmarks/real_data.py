@@ -173,7 +173,7 @@ def odometry_front_end(rgb, depth, K, config, sets) -> np.ndarray:
     from plgslam.tracker import Tracker, predict_pose
     cfg = load_config(config, sets)
     Kt = torch.tensor(K, dtype=torch.float32)
-    tracker = Tracker(cfg.tracking, cfg.loss, cfg.render, cfg.field.truncation, Kt)
+    tracker = Tracker(cfg.tracking, cfg.loss, cfg.render, cfg.field.truncation, Kt, backend=cfg.backend)
     poses = []
     for i in range(len(rgb)):
         T_pred = predict_pose(poses[-2:], cfg.tracking.const_velocity) if poses else torch.eye(4)

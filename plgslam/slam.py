@@ -93,7 +93,8 @@ class SLAM:
         self.stage = MappingStage(c, self.K, h, w, self.device, self.gen, self.submaps, self.events, self.timings,
                                   self.phases)
         self.keyframes, self.mapper = self.stage.keyframes, self.stage.mapper
-        self.tracker = Tracker(c.tracking, c.loss, c.render, c.field.truncation, self.K, seed=c.seed)
+        self.tracker = Tracker(c.tracking, c.loss, c.render, c.field.truncation, self.K, seed=c.seed,
+                               backend=c.backend)
         self.frames = FrameCheck(h, w, self.device)
 
     @property

@@ -72,9 +72,10 @@ def sample_pixels(depth: torch.Tensor, n: int, border: int, generator: torch.Gen
 
 class Tracker:
     def __init__(self, cfg: TrackingConfig, loss_cfg: LossConfig, render_cfg: RenderConfig,
-                 truncation: float, K: torch.Tensor, seed: int = 0):
+                 truncation: float, K: torch.Tensor, seed: int = 0, backend: str = "auto"):
         self.cfg, self.loss_cfg, self.render_cfg = cfg, loss_cfg, render_cfg
         self.truncation, self.K = truncation, K
+        self.backend = backend                   #: kernel backend of the odometry (the field's ops carry their own)
         self.gen = torch.Generator().manual_seed(seed)
         self.step = 0
         self.graphs: dict = {}                   #: input shapes -> TrackingGraph (CUDA only)
@@ -184,7 +185,7 @@ class Tracker:
         return OdometryParams(iters=tuple(int(n) for n in c.odometry_iters), weight_photo=c.odometry_weight_photo,
                               huber_k=c.odometry_huber_k, depth_noise=c.odometry_depth_noise,
                               noise_floor=tuple(float(f) for f in c.odometry_noise_floor), max_dist=c.odometry_max_dist,
-                              min_eig_ratio=c.odometry_min_eig_ratio)
+                              min_eig_ratio=c.odometry_min_eig_ratio, backend=self.backend)
 
     def _odometry(self, rgb: torch.Tensor, depth: torch.Tensor, T_pred: torch.Tensor):
         """(the frame's pyramid, T_wc (4, 4) by dense odometry from the prediction against the last

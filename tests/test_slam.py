@@ -121,6 +121,13 @@ def test_mesh_space_is_where_a_surface_was_seen_not_free_space_rays_crossed(run1
         load_config(None, ["mesh.surface_share=1.5"])
 
 
+@pytest.mark.parametrize("backend", ["torch", "auto"])
+def test_the_odometry_runs_on_the_configured_backend(scene, backend):
+    intr = scene.intrinsics
+    slam = SLAM(_cfg(f"backend={backend}"), (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height))
+    assert slam.tracker.odometry_params().backend == backend
+
+
 def test_streaming_track_returns_poses(scene):
     intr = scene.intrinsics
     slam = SLAM(_cfg(), (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height))

@@ -206,10 +206,17 @@ def normal_equations(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams,
                                          p.depth_noise, p.max_dist, backend=p.backend, packed=True)
 
 
+#: the residual histogram counts about this many of a level's pixels at the most (a stride over
+#: them): the median's relative standard error is then about 1 %
+HIST_POINTS = 16384
+
+
 def residual_histogram(cur: Level, ref: Level, T: torch.Tensor, p: OdometryParams, scales: torch.Tensor) -> torch.Tensor:
-    """(2, bins) counts of the scaled residuals |u| (see :func:`plgslam.ops.odometry_residual_histogram`)."""
+    """(2, bins) counts of the scaled residuals |u| of at most about HIST_POINTS pixels (see
+    :func:`plgslam.ops.odometry_residual_histogram`)."""
+    stride = -(-cur.points.shape[0] // HIST_POINTS)
     return ops.odometry_residual_histogram(*_op_args(cur, ref, T, scales), p.depth_noise, p.max_dist,
-                                           backend=p.backend)
+                                           stride=stride, backend=p.backend)
 
 
 def initial_scales(n_levels: int, device=None) -> torch.Tensor:

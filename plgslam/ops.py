@@ -342,10 +342,11 @@ def odometry_normal_equations(points: torch.Tensor, intensity: torch.Tensor, T: 
 def odometry_residual_histogram(points: torch.Tensor, intensity: torch.Tensor, T: torch.Tensor, K: torch.Tensor,
                                 ref_depth: torch.Tensor, ref_normals: torch.Tensor, ref_intensity: torch.Tensor,
                                 ref_gradient: torch.Tensor, scales: torch.Tensor, depth_noise: float = 0.0,
-                                max_dist: float = 0.1, backend: str = "auto") -> torch.Tensor:
+                                max_dist: float = 0.1, stride: int = 1, backend: str = "auto") -> torch.Tensor:
     """Counts of the scaled residuals |u| of :func:`odometry_normal_equations` (same association,
     same arguments) in log-spaced bins, in one launch: the statistics of a median scale estimate
-    (:func:`odometry_noise_scales`). Not differentiable.
+    (:func:`odometry_noise_scales`). Not differentiable. ``stride``: count only the points
+    0, stride, 2 stride, ... (a median needs far fewer points than a frame has).
 
     Returns:
         (2, ODOMETRY_HISTOGRAM_BINS) of the points' dtype on their device: row 0 the point-to-plane
@@ -355,11 +356,13 @@ def odometry_residual_histogram(points: torch.Tensor, intensity: torch.Tensor, T
     """
     _check_odometry_inputs(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales,
                            depth_noise=depth_noise, max_dist=max_dist)
+    if not (isinstance(stride, int) and stride >= 1):
+        raise ValueError(f"stride must be an int >= 1, got {stride!r}")
     fn = get_op("odometry_residual_histogram", backend, points.device)
     with torch.no_grad():
         return fn(points.detach(), intensity.detach(), T.detach(), K.detach(), ref_depth.detach(),
                   ref_normals.detach(), ref_intensity.detach(), ref_gradient.detach(), scales.detach(),
-                  float(depth_noise), float(max_dist))
+                  float(depth_noise), float(max_dist), stride)
 
 
 def odometry_noise_scales(hist: torch.Tensor, scales: torch.Tensor, floor: tuple = (1e-6, 1e-6),

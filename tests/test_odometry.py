@@ -112,6 +112,9 @@ def test_reference_histogram_counts_each_scaled_residual_once():
                 want[row, min(max(j, 0), ref.HIST_BINS - 1)] += 1
     torch.testing.assert_close(hist, want, rtol=0, atol=0)
     assert hist[0].sum() == v_g.sum() and hist[1].sum() == v_p.sum() > 0
+    every_third = ref.odometry_residual_histogram(*args, depth_noise=KW["depth_noise"], max_dist=KW["max_dist"],
+                                                  stride=3)
+    assert every_third[0].sum() == v_g[::3].sum() and every_third[1].sum() == v_p[::3].sum()
 
 def _estimate(r: torch.Tensor, start: float, backend: str = "torch", device: str = "cpu") -> float:
     """One :func:`ops.odometry_noise_scales` of residuals r (both terms alike), binned at the scale ``start``."""
@@ -180,10 +183,10 @@ def test_noise_scales_bad_input(bad, exc, words):
 
 @pytest.mark.parametrize("backend, device", HIST_PARAMS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_histogram_kernel_equals_reference(backend, device, dtype, seed):
+@pytest.mark.parametrize("seed, stride", [(0, 1), (1, 1), (2, 3)])
+def test_histogram_kernel_equals_reference(backend, device, dtype, seed, stride):
     args = make_inputs(n=2000, dtype=dtype, seed=seed + 10, device=device)
-    kw = dict(depth_noise=KW["depth_noise"], max_dist=KW["max_dist"])
+    kw = dict(depth_noise=KW["depth_noise"], max_dist=KW["max_dist"], stride=stride)
     want = ops.odometry_residual_histogram(*args, **kw, backend="torch")
     got = ops.odometry_residual_histogram(*args, **kw, backend=backend)
     assert got.shape == (2, ops.ODOMETRY_HISTOGRAM_BINS) and got.device == want.device and got.dtype == dtype
@@ -318,6 +321,13 @@ def test_bad_input(bad, exc, words):
         args = {k: v for k, v in args.items() if k not in ("huber_k", "weight_geo", "weight_photo")}
         with pytest.raises(exc, match=words):
             ops.odometry_residual_histogram(**args)
+
+
+@pytest.mark.parametrize("stride", [0, 1.5])
+def test_histogram_bad_stride(stride):
+    args = make_inputs(n=50, dtype=torch.float32)
+    with pytest.raises(ValueError, match="stride"):
+        ops.odometry_residual_histogram(*args, stride=stride)
 
 
 # ---- pyramids and alignment ------------------------------------------------------------------

@@ -123,17 +123,18 @@ def histogram_bin(u: torch.Tensor) -> torch.Tensor:
 
 
 def odometry_residual_histogram(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
-                                scales, depth_noise: float, max_dist: float) -> torch.Tensor:
+                                scales, depth_noise: float, max_dist: float, stride: int = 1) -> torch.Tensor:
     """Counts of the associated points' scaled residuals |u| (arguments as
-    :func:`odometry_normal_equations`).
+    :func:`odometry_normal_equations`), of every ``stride``-th point (0, stride, 2 stride, ...).
 
     Returns:
         (2, HIST_BINS) of the points' dtype: row 0 the point-to-plane term, row 1 the
         photometric one; bin j holds 2^(lo + j w) <= |u| < 2^(lo + (j + 1) w),
         w = (HIST_LOG2_HI - HIST_LOG2_LO) / HIST_BINS (the first and last bins open-ended).
     """
-    u_g, _, valid_g, u_p, _, valid_p = scaled_terms(points, intensity, T, K, ref_depth, ref_normals, ref_intensity,
-                                                   ref_gradient, scales, depth_noise, max_dist)
+    u_g, _, valid_g, u_p, _, valid_p = scaled_terms(points[::stride], intensity[::stride], T, K, ref_depth,
+                                                   ref_normals, ref_intensity, ref_gradient, scales, depth_noise,
+                                                   max_dist)
     out = points.new_zeros(2, HIST_BINS)
     for row, (u, valid) in enumerate(((u_g, valid_g), (u_p, valid_p))):
         out[row].index_add_(0, histogram_bin(u), valid.to(points.dtype))

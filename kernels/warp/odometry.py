@@ -150,8 +150,8 @@ def reduce_kernel(D):
 
 @functools.lru_cache(maxsize=None)
 def histogram_kernel(D):
-    """Kernel (the inputs of :func:`reduce_kernel` less the weights and huber_k) -> hist
-    (2, HIST_BINS) counts, added atomically (whole numbers: exact in any order); dim P."""
+    """Kernel (the inputs of :func:`reduce_kernel` less the weights and huber_k, a point stride) ->
+    hist (2, HIST_BINS) counts, added atomically (whole numbers: exact in any order); dim P."""
     associate, profile = _terms(D)
     lo = D(HIST_LOG2_LO)
     inv_width = D(HIST_BINS / (HIST_LOG2_HI - HIST_LOG2_LO))
@@ -165,9 +165,9 @@ def histogram_kernel(D):
     def odometry_histogram(points: wp.array2d(dtype=D), intensity: wp.array(dtype=D), T: wp.array2d(dtype=D),
                            K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
                            ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D),
-                           scales: wp.array(dtype=D), depth_noise: D, max_dist: D, threads: int,
+                           scales: wp.array(dtype=D), depth_noise: D, max_dist: D, threads: int, stride: int,
                            hist: wp.array2d(dtype=D)):
-        i = wp.tid()
+        i = wp.tid() * stride
         while i < points.shape[0]:
             n_terms, r, J, rp, Jp = associate(points, intensity, T, K, ref_depth, ref_normals, ref_intensity,
                                               ref_gradient, max_dist, i)
@@ -175,7 +175,7 @@ def histogram_kernel(D):
                 wp.atomic_add(hist, 0, bin_of(r / (scales[0] * profile(points[i, 2], depth_noise))), D(1.0))
             if n_terms > 1:
                 wp.atomic_add(hist, 1, bin_of(rp / scales[1]), D(1.0))
-            i += threads
+            i += threads * stride
 
     return odometry_histogram
 
@@ -234,16 +234,16 @@ def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intens
 
 
 def residual_histogram(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
-                       scales, depth_noise, max_dist) -> torch.Tensor:
+                       scales, depth_noise, max_dist, stride) -> torch.Tensor:
     """(2, HIST_BINS) counts, as :func:`plgslam.kernels.reference.odometry.odometry_residual_histogram`."""
     D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales)
     dev = points.device
-    threads = threads_for(points.shape[0], dev)
+    threads = threads_for(-(-points.shape[0] // stride), dev)
     hist = torch.zeros(2, HIST_BINS, dtype=points.dtype, device=dev)
     R.launch(histogram_kernel(D), threads,
              [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
               R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales), D(depth_noise), D(max_dist), threads,
-              R.arr(hist)], dev)
+              int(stride), R.arr(hist)], dev)
     return hist
 
 

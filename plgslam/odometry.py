@@ -5,16 +5,17 @@ gradients, intrinsics, and the valid pixels as camera-frame points); :func:`alig
 T_ref_cur, the current camera in the reference camera, from a guess by Gauss-Newton steps on
 :func:`plgslam.ops.odometry_normal_equations` (projective point-to-plane ICP plus a photometric
 term), coarsest level first. The steps run on the frames' device without a host synchronisation
-(a fixed number per level, each four launches: :func:`plgslam.ops.odometry_residual_histogram`,
-:func:`plgslam.ops.odometry_noise_scales`, :func:`plgslam.ops.odometry_normal_equations` and
-:func:`plgslam.ops.odometry_pose_update`); one read-back at the end gives the pose and the
-finest level's statistics.
+(per level two launches for the noise scales, :func:`plgslam.ops.odometry_residual_histogram` and
+:func:`plgslam.ops.odometry_noise_scales`, then a fixed number of steps, each two launches:
+:func:`plgslam.ops.odometry_normal_equations` and :func:`plgslam.ops.odometry_pose_update`); one
+read-back at the end gives the pose and the finest level's statistics.
 
 The two residuals are weighed by their noise: each is divided by its scale, the point-to-plane
 one also by a depth-noise profile that grows with the square of the range (the noise model of
-Kinect-type depth). Before every Gauss-Newton step the scales are estimated from the residuals
-at the current pose: their median absolute value over 0.6745, which outliers up to half of the
-points do not move (:func:`plgslam.ops.odometry_residual_histogram`, then
+Kinect-type depth). At the start of each pyramid level the scales are estimated from the
+residuals at the pose the level starts from, and held for its steps (a fixed objective that the
+Gauss-Newton steps converge on): their median absolute value over 0.6745, which outliers up to
+half of the points do not move (:func:`plgslam.ops.odometry_residual_histogram`, then
 :func:`plgslam.ops.odometry_noise_scales`), and at least ``noise_floor``, the sensor's precision
 (noise-free depth, whose residuals are mostly zero, would otherwise weigh every other point down
 to nothing). So a blurred or badly exposed sequence leans on its geometry, a flat but textured
@@ -232,8 +233,8 @@ def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryP
     (:func:`plgslam.ops.unpack_normal_equations`) and the number of its pixels with depth.
 
     ``scales`` ((levels, 2) float64 on the frames' device, :func:`initial_scales`): each level's
-    noise scales, re-estimated in place before every step (pass the same tensor frame after frame
-    to carry them); None starts from :func:`initial_scales`."""
+    noise scales, re-estimated in place when the level starts (pass the same tensor frame after
+    frame to carry them); None starts from :func:`initial_scales`."""
     fine = cur.levels[0]
     T = T0.detach().to(device=fine.points.device, dtype=torch.float64)
     n = len(params.iters)
@@ -243,9 +244,10 @@ def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryP
         for lvl in reversed(range(n)):
             c, r = cur.levels[lvl], ref.levels[lvl]
             floor = tuple(f / 2 ** lvl for f in params.noise_floor)   # 2x2 averaging halves the noise
-            for _ in range(params.iters[n - 1 - lvl]):
+            if params.iters[n - 1 - lvl] > 0:           # the scales at the pose the level starts from, held for it
                 hist = residual_histogram(c, r, T, params, scales[lvl])
                 scales[lvl].copy_(ops.odometry_noise_scales(hist, scales[lvl], floor, backend=params.backend))
+            for _ in range(params.iters[n - 1 - lvl]):
                 T = ops.odometry_pose_update(normal_equations(c, r, T, params, scales[lvl]), T, backend=params.backend)
         sums = normal_equations(fine, ref.levels[0], T, params, scales[0])
     return torch.cat([T.reshape(-1), sums.double(), (fine.depth > 0).sum().double()[None]])

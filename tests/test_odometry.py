@@ -407,9 +407,10 @@ def test_a_non_finite_guess_is_degenerate_not_a_pose(room, device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_align_estimates_the_noise_of_each_residual(room, device):
     """Gaussian noise of 0.05 added to the current frame's intensity: the finest level's
-    photometric scale rises to it (measured 0.051, from the floor 1/255 without), halved per level
-    by the 2x2 averaging, while the geometric scale (noise-free synthetic depth) stays at its floor
-    and the pose exact (measured 0.09 mm clean, 0.04 mm noisy)."""
+    photometric scale rises to it (measured 0.051, from the floor 1/255 without), the middle
+    level's is about halved by the 2x2 averaging (0.026; the coarsest level's is estimated at the
+    guess, before the alignment), while the geometric scale (noise-free synthetic depth) stays at
+    its floor and the pose exact."""
     ref_pyr, _, T_true = _pyramids(room, 0, 1, device=device)
     f = room[1]
     K = torch.tensor(room.intrinsics.K, dtype=torch.float32, device=device)
@@ -425,6 +426,6 @@ def test_align_estimates_the_noise_of_each_residual(room, device):
         found.append(scales.cpu())
     clean, noisy = found
     assert float(clean[0, 1]) < 0.005 and 0.04 < float(noisy[0, 1]) < 0.055
-    assert float(noisy[1, 1]) < float(noisy[0, 1]) and float(noisy[2, 1]) < float(noisy[1, 1])
+    assert 0.4 < float(noisy[1, 1]) / float(noisy[0, 1]) < 0.6
     floor = OdometryParams().noise_floor[0]
-    assert float(noisy[0, 0]) == pytest.approx(floor) and float(noisy[2, 0]) == pytest.approx(floor / 4)
+    assert float(noisy[0, 0]) == pytest.approx(floor) and float(noisy[1, 0]) == pytest.approx(floor / 2)

@@ -56,6 +56,10 @@ class OdometryParams:
     min_eig_ratio: float = 1e-4        #: smaller lambda_min / lambda_max of the finest H: degenerate
     backend: str = "auto"
 
+    def __post_init__(self):
+        if self.scales_every not in ("step", "level"):
+            raise ValueError(f"OdometryParams.scales_every must be 'step' or 'level', got {self.scales_every!r}")
+
 
 @dataclass
 class Level:

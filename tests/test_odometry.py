@@ -323,6 +323,11 @@ def test_bad_input(bad, exc, words):
             ops.odometry_residual_histogram(**args)
 
 
+def test_odometry_params_name_a_known_schedule():
+    with pytest.raises(ValueError, match="scales_every"):
+        OdometryParams(scales_every="levels")
+
+
 @pytest.mark.parametrize("stride", [0, 1.5])
 def test_histogram_bad_stride(stride):
     args = make_inputs(n=50, dtype=torch.float32)

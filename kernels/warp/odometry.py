@@ -252,8 +252,8 @@ def noise_scales(hist, scales, floor_geo, floor_photo, min_count) -> torch.Tenso
     D = R.float_type(hist)
     dev = hist.device
     out = torch.empty(2, dtype=torch.float64, device=dev)
-    h, s64 = hist.contiguous(), scales.double().contiguous()      # alive until the launch is queued
-    R.launch(noise_scales_kernel(D), 2, [R.arr(h), R.arr(s64), wp.float64(floor_geo), wp.float64(floor_photo),
+    h, s = hist.contiguous(), scales.contiguous()      # float64 (the op checks it); alive until the launch is queued
+    R.launch(noise_scales_kernel(D), 2, [R.arr(h), R.arr(s), wp.float64(floor_geo), wp.float64(floor_photo),
                                          wp.float64(min_count), R.arr(out)], dev)
     return out
 

@@ -73,7 +73,6 @@ class TrackingConfig:
     odometry_huber_k: float = 1.345       #: Huber threshold of both odometry residuals, in units of their noise
     odometry_depth_noise: float = 1.58    #: depth noise growth: 1 + this x (z - 0.4 m)^2 (Kinect-type sensors; 0: flat)
     odometry_noise_floor: tuple = (0.0005, 0.0039)  #: smallest estimated noise (m near range, intensity): the sensor's precision
-    odometry_scales_every: str = "step"   #: re-estimate the odometry's noise scales every Gauss-Newton "step" or once per pyramid "level"
     odometry_max_dist: float = 0.07       #: odometry association distance (m)
     odometry_min_eig_ratio: float = 1e-4  #: smaller lambda_min / lambda_max of the normal equations: degenerate view
     odometry_min_inliers: float = 0.3     #: a smaller share of the frame's points associated: odometry failure
@@ -93,8 +92,6 @@ class TrackingConfig:
         if not self.odometry_huber_k > 0 or not self.odometry_depth_noise >= 0:
             raise ConfigError(f"tracking.odometry_huber_k must be > 0 and tracking.odometry_depth_noise >= 0, "
                               f"got {self.odometry_huber_k} and {self.odometry_depth_noise}")
-        if self.odometry_scales_every not in ("step", "level"):
-            raise ConfigError(f"tracking.odometry_scales_every must be step or level, got {self.odometry_scales_every!r}")
         if len(self.odometry_noise_floor) != 2 or not all(float(f) > 0 for f in self.odometry_noise_floor):
             raise ConfigError(f"tracking.odometry_noise_floor must be two numbers > 0 (m, intensity), "
                               f"got {list(self.odometry_noise_floor)}")

@@ -6,16 +6,15 @@ T_ref_cur, the current camera in the reference camera, from a guess by Gauss-New
 :func:`plgslam.ops.odometry_normal_equations` (projective point-to-plane ICP plus a photometric
 term), coarsest level first. The steps run on the frames' device without a host synchronisation
 (a fixed number per level, each two launches, :func:`plgslam.ops.odometry_normal_equations` and
-:func:`plgslam.ops.odometry_pose_update`, and two for the noise scales before it or before the
-level's first, :func:`plgslam.ops.odometry_residual_histogram` and
+:func:`plgslam.ops.odometry_pose_update`, and two for the noise scales before it,
+:func:`plgslam.ops.odometry_residual_histogram` and
 :func:`plgslam.ops.odometry_noise_scales`); one read-back at the end gives the pose and the
 finest level's statistics.
 
 The two residuals are weighed by their noise: each is divided by its scale, the point-to-plane
 one also by a depth-noise profile that grows with the square of the range (the noise model of
 Kinect-type depth). The scales are estimated from the residuals at the current pose, before
-every Gauss-Newton step or (``scales_every="level"``, better on real sequences) once where each
-pyramid level starts, held for its steps: their median absolute value over 0.6745, which
+every Gauss-Newton step: their median absolute value over 0.6745, which
 outliers up to half of the points do not move (:func:`plgslam.ops.odometry_residual_histogram`, then
 :func:`plgslam.ops.odometry_noise_scales`), and at least ``noise_floor``, the sensor's precision
 (noise-free depth, whose residuals are mostly zero, would otherwise weigh every other point down
@@ -51,14 +50,9 @@ class OdometryParams:
     huber_k: float = 1.345             #: Huber threshold, in units of the estimated noise scales
     depth_noise: float = 1.58          #: beta of the depth-noise profile 1 + beta max(z - 0.4 m, 0)^2 (0: flat)
     noise_floor: tuple = (0.0005, 0.0039)  #: smallest scales at the finest level (m, intensity), halved per level
-    scales_every: str = "step"         #: re-estimate the noise scales before every "step" or once per "level"
     max_dist: float = 0.07             #: association distance (m)
     min_eig_ratio: float = 1e-4        #: smaller lambda_min / lambda_max of the finest H: degenerate
     backend: str = "auto"
-
-    def __post_init__(self):
-        if self.scales_every not in ("step", "level"):
-            raise ValueError(f"OdometryParams.scales_every must be 'step' or 'level', got {self.scales_every!r}")
 
 
 @dataclass
@@ -239,7 +233,7 @@ def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryP
     (:func:`plgslam.ops.unpack_normal_equations`) and the number of its pixels with depth.
 
     ``scales`` ((levels, 2) float64 on the frames' device, :func:`initial_scales`): each level's
-    noise scales, re-estimated in place (``params.scales_every``; pass the same tensor frame after
+    noise scales, re-estimated in place before every step (pass the same tensor frame after
     frame to carry them); None starts from :func:`initial_scales`."""
     fine = cur.levels[0]
     T = T0.detach().to(device=fine.points.device, dtype=torch.float64)
@@ -250,10 +244,9 @@ def align_device(cur: Pyramid, ref: Pyramid, T0: torch.Tensor, params: OdometryP
         for lvl in reversed(range(n)):
             c, r = cur.levels[lvl], ref.levels[lvl]
             floor = tuple(f / 2 ** lvl for f in params.noise_floor)   # 2x2 averaging halves the noise
-            for it in range(params.iters[n - 1 - lvl]):
-                if it == 0 or params.scales_every == "step":
-                    hist = residual_histogram(c, r, T, params, scales[lvl])
-                    scales[lvl].copy_(ops.odometry_noise_scales(hist, scales[lvl], floor, backend=params.backend))
+            for _ in range(params.iters[n - 1 - lvl]):
+                hist = residual_histogram(c, r, T, params, scales[lvl])
+                scales[lvl].copy_(ops.odometry_noise_scales(hist, scales[lvl], floor, backend=params.backend))
                 T = ops.odometry_pose_update(normal_equations(c, r, T, params, scales[lvl]), T, backend=params.backend)
         sums = normal_equations(fine, ref.levels[0], T, params, scales[0])
     return torch.cat([T.reshape(-1), sums.double(), (fine.depth > 0).sum().double()[None]])

@@ -185,8 +185,7 @@ class Tracker:
         return OdometryParams(iters=tuple(int(n) for n in c.odometry_iters), weight_photo=c.odometry_weight_photo,
                               huber_k=c.odometry_huber_k, depth_noise=c.odometry_depth_noise,
                               noise_floor=tuple(float(f) for f in c.odometry_noise_floor), max_dist=c.odometry_max_dist,
-                              min_eig_ratio=c.odometry_min_eig_ratio, scales_every=c.odometry_scales_every,
-                              backend=self.backend)
+                              min_eig_ratio=c.odometry_min_eig_ratio, backend=self.backend)
 
     def _odometry(self, rgb: torch.Tensor, depth: torch.Tensor, T_pred: torch.Tensor):
         """(the frame's pyramid, T_wc (4, 4) by dense odometry from the prediction against the last

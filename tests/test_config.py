@@ -97,7 +97,6 @@ def test_unknown_key_in_yaml(tmp_path):
     ("backend=3", "must be a string"),
     ("tracking=5", "must be a mapping"),
     ("tracking.iters=", "must be a number"),               # empty value -> None
-    ("tracking.odometry_scales_every=frame", "must be step or level"),
     ("tracking.odometry_noise_floor=[0.001,0]", "must be two numbers > 0"),
 ])
 def test_wrong_types_rejected(override, msg):

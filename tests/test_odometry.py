@@ -323,11 +323,6 @@ def test_bad_input(bad, exc, words):
             ops.odometry_residual_histogram(**args)
 
 
-def test_odometry_params_name_a_known_schedule():
-    with pytest.raises(ValueError, match="scales_every"):
-        OdometryParams(scales_every="levels")
-
-
 @pytest.mark.parametrize("stride", [0, 1.5])
 def test_histogram_bad_stride(stride):
     args = make_inputs(n=50, dtype=torch.float32)
@@ -375,14 +370,13 @@ def room():
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("weight_photo, every", [(0.0, "step"), (0.1, "step"), (0.1, "level")])
-def test_align_recovers_a_known_motion(room, device, weight_photo, every):
-    """From the identity, 7.6 cm / 3.6 deg away, with the photometric term off and light, the
-    noise scales estimated before every step or once per level."""
+@pytest.mark.parametrize("weight_photo", [0.0, 0.1])
+def test_align_recovers_a_known_motion(room, device, weight_photo):
+    """From the identity, 7.6 cm / 3.6 deg away, with the photometric term off and light."""
     ref_pyr, cur_pyr, T_true = _pyramids(room, 0, 3, device=device)
     angle = float(rotation_angle(T_true[:3, :3]))
     assert float(T_true[:3, 3].norm()) > 0.05 and angle > math.radians(3)    # a real motion: 7.6 cm, 3.6 deg
-    res = align(cur_pyr, ref_pyr, torch.eye(4), OdometryParams(weight_photo=weight_photo, scales_every=every))
+    res = align(cur_pyr, ref_pyr, torch.eye(4), OdometryParams(weight_photo=weight_photo))
     E = torch.linalg.inv(T_true) @ res.T
     assert not res.degenerate and res.inlier_fraction > 0.8
     assert float(E[:3, 3].norm()) < 1e-3                                   # < 1 mm

@@ -153,6 +153,7 @@ def _compare(backend, device, pts, feats, layout, atol, rtol):
 @pytest.mark.parametrize("n, res, channels", [
     (1, ((2, 2, 2),), 1), (300, ((5, 4, 3), (9, 7, 6)), 4),
     (2000, ((31, 31, 16), (61, 61, 31), (31, 31, 16), (121, 121, 61)), 32),
+    (333, ((31, 31, 16), (61, 61, 31)), 64),       # two warps a point where CUDA sums over warps
 ])
 def test_backend_matches_reference(backend, device, n, res, channels):
     pts, feats, layout = make_inputs(n=n, res=res, channels=channels, dtype=torch.float32, seed=n)
@@ -160,7 +161,7 @@ def test_backend_matches_reference(backend, device, n, res, channels):
     # outputs sum 12 unit-scale bilinear samples that can cancel to ~1e-4: fp32 summation order
     # then decides the last digits; Taichi on CUDA (H200) was measured 2.3e-5 off at 4 levels x 32
     # channels, Warp bit-equal
-    atol = 5e-5 if channels == 32 else 1e-5
+    atol = 5e-5 if channels >= 32 else 1e-5
     _compare(backend, device, pts, feats, layout, atol=atol, rtol=1e-5)
 
 
@@ -196,6 +197,22 @@ def test_backend_feature_gradient_alone(backend, device):
         ops.triplane_sample(pts.to(device), f, layout, backend=b).backward(gout.to(device))
         grads.append(f.grad)
     torch.testing.assert_close(grads[1], grads[0], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("backend, device", PARAMS)
+def test_backend_point_gradient_alone(backend, device):
+    """Tracking's case: features frozen, d/dpoints only; some points outside the box."""
+    pts, feats, layout = make_inputs(n=1000, res=((31, 31, 16), (61, 61, 31)), channels=32, dtype=torch.float32)
+    pts = pts * 1.1 - 0.05
+    gout = torch.randn(pts.shape[0], layout.out_channels, generator=seeded(9))
+    grads = []
+    for b in ("torch", backend):
+        p = pts.clone().to(device).requires_grad_()
+        ops.triplane_sample(p, feats.to(device), layout, backend=b).backward(gout.to(device))
+        grads.append(p.grad.cpu())
+    assert (grads[0] == 0).all(-1).any() and (grads[0] != 0).any()     # outside points and inside ones
+    scale = float(grads[0].abs().max())       # the d/dpoints round-off bound of _compare
+    torch.testing.assert_close(grads[1], grads[0], atol=4e-6 * scale, rtol=1e-5)
 
 
 @pytest.mark.parametrize("backend, device", PARAMS)

@@ -92,10 +92,12 @@ def forward(dtype, levels: int, channels: int, per_point: bool, serial: bool) ->
     return rt.Launcher(triplane_fwd)
 
 
-def _bwd_point(D, L: int, C: int, need_points: bool, need_features: bool, private: bool):
+def _bwd_point(D, L: int, C: int, need_points: bool, need_features: bool, private: bool, warp_sum: bool = False):
     """The backward of one point over channels c_lo <= c < c_hi, as a ti.func. ``private``: the
     feature gradient is block ``blk``'s own slice gfeat[blk] (plain loads and stores) and the
-    point's row is written; else both scatter with atomics (``blk`` unused)."""
+    point's row is written; else both scatter with atomics (``blk`` unused). ``warp_sum`` (CUDA,
+    fp32, a thread per channel, C a multiple of 32): the 32 lanes of a warp, channels of one
+    point, sum the point gradient by shuffles and one lane adds it (3 atomics a warp, not 96)."""
     corner, point, _fwd = _helpers(D, L, C)
 
     @ti.func
@@ -109,8 +111,8 @@ def _bwd_point(D, L: int, C: int, need_points: bool, need_features: bool, privat
     def bwd_point(pts: ti.template(), feat: ti.template(), meta: ti.template(), gout: ti.template(),
                   gfeat: ti.template(), gpts: ti.template(), n, c_lo, c_hi, blk):
         u, ok = point(pts, n)
+        du = ti.Vector.zero(D, 3)
         if ok:
-            du = ti.Vector.zero(D, 3)
             for l in range(L):
                 for p in ti.static(range(3)):
                     a, b = ti.static(AXES[p][0], AXES[p][1])
@@ -130,7 +132,15 @@ def _bwd_point(D, L: int, C: int, need_points: bool, need_features: bool, privat
                             db += g * ((v10 - v00) * (1 - fc) + (v11 - v01) * fc)
                     du[a] += da * (w - 1)
                     du[b] += db * (h - 1)
-            if ti.static(need_points):
+        if ti.static(need_points and warp_sum):     # every lane shuffles, whatever its point
+            for k in ti.static(range(3)):
+                v = du[k]
+                for off in ti.static((16, 8, 4, 2, 1)):
+                    v += ti.simt.warp.shfl_down_f32(ti.u32(0xFFFFFFFF), v, off)
+                if ok and c_lo % 32 == 0:
+                    ti.atomic_add(gpts[n, k], v)
+        elif ti.static(need_points):
+            if ok:
                 for k in ti.static(range(3)):
                     if ti.static(private):
                         gpts[n, k] = du[k]
@@ -140,20 +150,29 @@ def _bwd_point(D, L: int, C: int, need_points: bool, need_features: bool, privat
     return bwd_point
 
 
+def warp_sums(dtype, channels: int, per_point: bool) -> bool:
+    """Whether the backward sums point gradients over a warp's lanes: a thread per (point,
+    channel) on CUDA, fp32 (Taichi shuffles 32-bit values) and whole warps per point."""
+    return not per_point and rt.ti_dtype(dtype) == ti.f32 and channels % 32 == 0
+
+
 @functools.lru_cache(maxsize=None)
 def backward(dtype, levels: int, channels: int, per_point: bool, serial: bool,
              need_points: bool, need_features: bool) -> rt.Launcher:
     """Launcher(points, features, meta, grad_out (N, L*C), grad_features (T, C) zeros,
     grad_points (N, 3) zeros); a gradient not needed may be any (1, 1) tensor of the dtype.
-    Feature gradients scatter with atomics; point gradients reduce over channels."""
+    Feature gradients scatter with atomics; point gradients reduce over channels (on CUDA in
+    fp32 with C a multiple of 32, over each warp first: :func:`warp_sums`)."""
     D, C = rt.ti_dtype(dtype), channels
-    bwd_point = _bwd_point(D, levels, C, need_points, need_features, private=False)
+    shuffle = warp_sums(dtype, channels, per_point)
+    bwd_point = _bwd_point(D, levels, C, need_points, need_features, private=False, warp_sum=shuffle)
+    block = 128 if shuffle else None                    # whole warps: lane = channel mod 32
 
     @ti.kernel
     def triplane_bwd(pts: _nd(dtype=D, ndim=2), feat: _nd(dtype=D, ndim=2),
                      meta: _nd(dtype=ti.i32, ndim=2), gout: _nd(dtype=D, ndim=2),
                      gfeat: _nd(dtype=D, ndim=2), gpts: _nd(dtype=D, ndim=2)):
-        ti.loop_config(serialize=serial)
+        ti.loop_config(serialize=serial, block_dim=block)
         if ti.static(per_point):
             for n in range(pts.shape[0]):
                 bwd_point(pts, feat, meta, gout, gfeat, gpts, n, 0, C, 0)

@@ -88,14 +88,18 @@ def test_gradients_do_not_alias_the_upstream_gradient():
     assert (gout == 1).all()
 
 
-@pytest.mark.parametrize("lanes", [3, 4, 32])
-def test_triplane_multi_lane_path_on_cpu(monkeypatch, lanes):
-    """The CUDA thread layout (several lanes per point and level) run on the CPU."""
+@pytest.mark.parametrize("lanes, channels", [(3, 4), (4, 4), (32, 4), (4, 40)])
+def test_triplane_cuda_thread_layout_on_cpu(monkeypatch, lanes, channels):
+    """The CUDA thread layouts run on the CPU: several forward lanes per point and level, and
+    the backward's blocks of 32 lanes (Warp's CPU blocks), 40 channels looping past a block."""
+    import warp as wp
+
     from plgslam.kernels.warp import triplane as K
-    monkeypatch.setattr(K, "lanes_for", lambda channels, device, direction: min(lanes, channels))
-    layout = ops.PlaneLayout(((5, 4, 3), (9, 7, 6)), 4)
+    monkeypatch.setattr(K, "lanes_for", lambda channels, device: min(lanes, channels))
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    layout = ops.PlaneLayout(((5, 4, 3), (9, 7, 6)), channels)
     g = seeded(2)
-    feats = torch.randn(layout.num_texels, 4, generator=g)
+    feats = torch.randn(layout.num_texels, channels, generator=g)
     pts = torch.rand(64, 3, generator=g) * 1.2 - 0.1
     gout = torch.randn(64, layout.out_channels, generator=g)
     res = {}
@@ -104,5 +108,10 @@ def test_triplane_multi_lane_path_on_cpu(monkeypatch, lanes):
         out = ops.triplane_sample(p, f, layout, backend=b)
         out.backward(gout)
         res[b] = (out.detach(), p.grad, f.grad)
+    p = pts.clone().requires_grad_()                           # the backward to the points alone
+    ops.triplane_sample(p, feats, layout, backend="warp").backward(gout)
+    res["warp"] += (p.grad,)
+    res["torch"] += (res["torch"][1],)
+    assert (res["torch"][1] == 0).all(-1).any()                 # points outside the box too
     for a, r in zip(res["warp"], res["torch"]):
         torch.testing.assert_close(a, r, atol=1e-4, rtol=1e-5)

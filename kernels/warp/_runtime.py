@@ -115,8 +115,9 @@ def _wp_device(device: torch.device):
     raise ValueError(f"Warp kernels run on cpu or cuda tensors, got device {device}")
 
 
-def launch(kernel, dim, args: list, device: torch.device) -> None:
-    """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA).
+def launch(kernel, dim, args: list, device: torch.device, block_dim: int | None = None) -> None:
+    """Launch ``kernel`` over ``dim`` threads on ``device`` (torch's current stream on CUDA), in
+    blocks of ``block_dim`` threads where given (Warp's default otherwise).
 
     A launch with zero threads is skipped. The first launch of each kernel per device is timed
     into :data:`COMPILE_SECONDS`.
@@ -129,9 +130,9 @@ def launch(kernel, dim, args: list, device: torch.device) -> None:
     stream = _stream(device) if device.type == "cuda" else None
     key = (kernel.key, wdev.alias)
     if key in _launched:
-        wp.launch(kernel, dims, inputs=args, device=wdev, stream=stream)
+        wp.launch(kernel, dims, inputs=args, device=wdev, stream=stream, block_dim=block_dim)
         return
     t0 = time.perf_counter()
-    wp.launch(kernel, dims, inputs=args, device=wdev, stream=stream)
+    wp.launch(kernel, dims, inputs=args, device=wdev, stream=stream, block_dim=block_dim)
     COMPILE_SECONDS[key] = time.perf_counter() - t0
     _launched.add(key)

@@ -7,9 +7,11 @@ lattice coordinate s = u (n - 1) is ``i0 = clamp(floor(s), 0, n - 2)`` with ``fr
 and a point with any coordinate outside [0, 1] gives zero features and zero gradients.
 
 Threads: one per (point, level, lane); lane j handles channels j, j + lanes, j + 2 lanes, ...
-so neighbouring threads read neighbouring channels (coalesced on CUDA). ``lanes = C`` is a
-thread per point-channel; ``lanes = 1`` (the CPU default, where Warp runs one thread) loops
-over the channels of a point and level and reuses its cell arithmetic.
+so neighbouring threads read neighbouring channels (coalesced on CUDA). ``lanes = 1`` (the CPU,
+where Warp runs one thread) loops over the channels of a point and level and reuses its cell
+arithmetic. The CUDA backward with feature gradients runs a block of 32 lanes per (point,
+level), which sums its lanes' point gradients before one atomic add per coordinate
+(:func:`backward_block_kernel`).
 """
 
 import functools
@@ -21,20 +23,20 @@ import warp as wp
 from . import _runtime as R
 
 
-#: threads per (point, level) on CUDA, capped at C; tunable (env PLGSLAM_WARP_LANES[_BACKWARD]).
-#: Fewer backward lanes mean fewer atomics into grad_points (3 per thread). 4 was the fastest, or
-#: within 6 % of 8, in every column of benchmarks/warp_lanes.py on an H200
-#: (results/cuda-h200-warp-lanes.json): at 2000 x 40 the backward to the points took 0.26 ms
-#: against 1.89 ms with 32 lanes.
-CUDA_LANES = {"forward": int(os.environ.get("PLGSLAM_WARP_LANES", "4")),
-              "backward": int(os.environ.get("PLGSLAM_WARP_LANES_BACKWARD", os.environ.get("PLGSLAM_WARP_LANES", "4")))}
+#: threads per (point, level) on CUDA of the forward and of the backward to the points alone,
+#: capped at C; tunable (env PLGSLAM_WARP_LANES). 4 was the fastest, or within 6 % of 8, in every
+#: column of benchmarks/warp_lanes.py on an H200. With feature gradients the CUDA backward takes
+#: blocks of BLOCK lanes instead: on an H100 at 80k points, 0.56 ms for both gradients and 0.42
+#: for the features alone against 0.74 and 0.65 with 4 lanes, but 0.46 for the points alone
+#: against 0.22 (scratch measurement, see docs/benchmarks.md).
+CUDA_LANES = int(os.environ.get("PLGSLAM_WARP_LANES", "4"))
 
 
-def lanes_for(channels: int, device: torch.device, direction: str) -> int:
+def lanes_for(channels: int, device: torch.device) -> int:
     """Threads per (point, level): 1 on CPU (Warp runs one CPU thread), else CUDA_LANES capped at C."""
     if device.type != "cuda":
         return 1
-    return max(1, min(channels, CUDA_LANES[direction]))
+    return max(1, min(channels, CUDA_LANES))
 
 
 @functools.lru_cache(maxsize=None)
@@ -98,9 +100,9 @@ def forward_kernel(D):
 
 
 @functools.lru_cache(maxsize=None)
-def backward_kernel(D):
-    """Kernel adding d/dfeatures (atomics into (T,C)) and d/dpoints (atomics into (N,3))."""
-    _, inside, plane_cell, _ = _funcs(D)
+def _grad_funcs(D):
+    """The backward's device function for scalar type D: ``level_grad``."""
+    _, _, plane_cell, _ = _funcs(D)
 
     @wp.func
     def scatter(gf: wp.array2d(dtype=D), base: int, w: int, c: int, fc: D, fr: D, g: D):
@@ -118,16 +120,14 @@ def backward_kernel(D):
         f10, f11 = f[base + w, c], f[base + w + 1, c]
         return (f01 - f00) * (one - fr) + (f11 - f10) * fr, (f10 - f00) * (one - fc) + (f11 - f01) * fc
 
-    @wp.kernel(enable_backward=False, module="unique", name=f"triplane_backward_{D.__name__}")
-    def triplane_backward(points: wp.array2d(dtype=D), features: wp.array2d(dtype=D),
-                          meta: wp.array2d(dtype=wp.int32), grad_out: wp.array2d(dtype=D), lanes: int,
-                          want_features: int, want_points: int,
-                          grad_features: wp.array2d(dtype=D), grad_points: wp.array2d(dtype=D)):
-        n, l, c = wp.tid()
+    @wp.func
+    def level_grad(points: wp.array2d(dtype=D), features: wp.array2d(dtype=D), meta: wp.array2d(dtype=wp.int32),
+                   grad_out: wp.array2d(dtype=D), n: int, l: int, c: int, lanes: int,
+                   want_features: int, want_points: int, grad_features: wp.array2d(dtype=D)):
+        """Level l of point n over channels c, c + lanes, ...: adds the feature gradients and
+        returns this thread's share of d/dpoints (the channel sums of g * slope * (size - 1))."""
         C = features.shape[1]
         x, y, z = points[n, 0], points[n, 1], points[n, 2]
-        if not inside(x, y, z):
-            return
         b0, w0, fc0, fr0 = plane_cell(meta, 3 * l + 0, x, y)
         b1, w1, fc1, fr1 = plane_cell(meta, 3 * l + 1, x, z)
         b2, w2, fc2, fr2 = plane_cell(meta, 3 * l + 2, y, z)
@@ -150,13 +150,74 @@ def backward_kernel(D):
                 ac2 += g * dc2
                 ar2 += g * dr2
             c += lanes
+        # d(fc)/du = W - 1 (the column axis), d(fr)/du = H - 1 (the row axis)
+        return (ac0 * D(w0 - 1) + ac1 * D(w1 - 1), ar0 * D(meta[3 * l + 0, 1] - 1) + ac2 * D(w2 - 1),
+                ar1 * D(meta[3 * l + 1, 1] - 1) + ar2 * D(meta[3 * l + 2, 1] - 1))
+
+    return level_grad
+
+
+@functools.lru_cache(maxsize=None)
+def backward_kernel(D):
+    """Kernel adding d/dfeatures (atomics into (T,C)) and d/dpoints (atomics into (N,3)),
+    dim (N, L, lanes)."""
+    _, inside, _, _ = _funcs(D)
+    level_grad = _grad_funcs(D)
+
+    @wp.kernel(enable_backward=False, module="unique", name=f"triplane_backward_{D.__name__}")
+    def triplane_backward(points: wp.array2d(dtype=D), features: wp.array2d(dtype=D),
+                          meta: wp.array2d(dtype=wp.int32), grad_out: wp.array2d(dtype=D), lanes: int,
+                          want_features: int, want_points: int,
+                          grad_features: wp.array2d(dtype=D), grad_points: wp.array2d(dtype=D)):
+        n, l, c = wp.tid()
+        if not inside(points[n, 0], points[n, 1], points[n, 2]):
+            return
+        gx, gy, gz = level_grad(points, features, meta, grad_out, n, l, c, lanes, want_features, want_points,
+                                grad_features)
         if want_points != 0:
-            # d(fc)/du = W - 1 (the column axis), d(fr)/du = H - 1 (the row axis)
-            wp.atomic_add(grad_points, n, 0, ac0 * D(w0 - 1) + ac1 * D(w1 - 1))
-            wp.atomic_add(grad_points, n, 1, ar0 * D(meta[3 * l + 0, 1] - 1) + ac2 * D(w2 - 1))
-            wp.atomic_add(grad_points, n, 2, ar1 * D(meta[3 * l + 1, 1] - 1) + ar2 * D(meta[3 * l + 2, 1] - 1))
+            wp.atomic_add(grad_points, n, 0, gx)
+            wp.atomic_add(grad_points, n, 1, gy)
+            wp.atomic_add(grad_points, n, 2, gz)
 
     return triplane_backward
+
+
+#: threads of a block of the CUDA backward: one block per (point, level), a lane per channel
+BLOCK = 32
+
+
+@functools.lru_cache(maxsize=None)
+def backward_block_kernel(D):
+    """CUDA backward, dim (N L, BLOCK) in blocks of BLOCK: block n L + l is level l of point n,
+    lane j takes channels j, j + BLOCK, ... (coalesced feature atomics); the block sums its
+    lanes' d/dpoints (``wp.tile_sum``) and one lane adds it: 3 atomics per (point, level)."""
+    _, inside, _, _ = _funcs(D)
+    level_grad = _grad_funcs(D)
+    V3 = wp.types.vector(length=3, dtype=D)
+    lanes = BLOCK
+
+    @wp.kernel(enable_backward=False, module="unique", name=f"triplane_backward_block_{D.__name__}")
+    def triplane_backward_block(points: wp.array2d(dtype=D), features: wp.array2d(dtype=D),
+                                meta: wp.array2d(dtype=wp.int32), grad_out: wp.array2d(dtype=D),
+                                want_features: int, want_points: int,
+                                grad_features: wp.array2d(dtype=D), grad_points: wp.array2d(dtype=D)):
+        b, lane = wp.tid()
+        levels = meta.shape[0] // 3
+        n = b // levels
+        ok = inside(points[n, 0], points[n, 1], points[n, 2])
+        g = V3(D(0.0), D(0.0), D(0.0))
+        if ok:
+            gx, gy, gz = level_grad(points, features, meta, grad_out, n, b - n * levels, lane, lanes,
+                                    want_features, want_points, grad_features)
+            g = V3(gx, gy, gz)
+        if want_points != 0:                    # every lane of the block reaches the sum
+            s = wp.tile_sum(wp.tile(g), axis=1)
+            if ok and lane == 0:
+                wp.atomic_add(grad_points, n, 0, s[0])
+                wp.atomic_add(grad_points, n, 1, s[1])
+                wp.atomic_add(grad_points, n, 2, s[2])
+
+    return triplane_backward_block
 
 
 def forward(points: torch.Tensor, features: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
@@ -164,7 +225,7 @@ def forward(points: torch.Tensor, features: torch.Tensor, meta: torch.Tensor) ->
     D = R.float_type(points, features)
     levels, channels = meta.shape[0] // 3, features.shape[1]
     out = torch.empty(points.shape[0], levels * channels, dtype=points.dtype, device=points.device)
-    lanes = lanes_for(channels, points.device, "forward")
+    lanes = lanes_for(channels, points.device)
     R.launch(forward_kernel(D), (points.shape[0], levels, lanes),
              [R.arr(points), R.arr(features), R.arr(meta), lanes, R.arr(out)], points.device)
     return out
@@ -176,10 +237,15 @@ def backward(points, features, meta, grad_out, want_points: bool, want_features:
     levels, channels = meta.shape[0] // 3, features.shape[1]
     grad_points = torch.zeros_like(points) if want_points else None
     grad_features = torch.zeros_like(features) if want_features else None
-    lanes = lanes_for(channels, points.device, "backward")
-    R.launch(backward_kernel(D), (points.shape[0], levels, lanes),
-             [R.arr(points), R.arr(features), R.arr(meta), R.arr(grad_out), lanes,
-              int(want_features), int(want_points),
-              None if grad_features is None else R.arr(grad_features),
-              None if grad_points is None else R.arr(grad_points)], points.device)
+    grads = [None if grad_features is None else R.arr(grad_features),
+             None if grad_points is None else R.arr(grad_points)]
+    head = [R.arr(points), R.arr(features), R.arr(meta), R.arr(grad_out)]
+    flags = [int(want_features), int(want_points)]
+    blocks = points.device.type == "cuda" or getattr(wp.config, "enable_cpu_blocks", False)
+    if want_features and blocks:
+        R.launch(backward_block_kernel(D), (points.shape[0] * levels, BLOCK), head + flags + grads, points.device,
+                 block_dim=BLOCK)
+    else:
+        lanes = lanes_for(channels, points.device)
+        R.launch(backward_kernel(D), (points.shape[0], levels, lanes), head + [lanes] + flags + grads, points.device)
     return grad_points, grad_features

@@ -24,8 +24,8 @@ from . import _runtime as R
 
 
 #: threads per (point, level) on CUDA of the forward and of the backward to the points alone,
-#: capped at C; tunable (env PLGSLAM_WARP_LANES). 4 was the fastest, or within 6 % of 8, in every
-#: column of benchmarks/warp_lanes.py on an H200. With feature gradients the CUDA backward takes
+#: capped at C; tunable (env PLGSLAM_WARP_LANES). 4 was the fastest, or within 6 % of 8, in an
+#: earlier sweep of 1 to 32 lanes on an H200. With feature gradients the CUDA backward takes
 #: blocks of BLOCK lanes instead: on an H100 at 80k points, 0.56 ms for both gradients and 0.42
 #: for the features alone against 0.74 and 0.65 with 4 lanes, but 0.46 for the points alone
 #: against 0.22 (scratch measurement, see docs/benchmarks.md).

@@ -95,6 +95,7 @@ def test_triplane_cuda_thread_layout_on_cpu(monkeypatch, lanes, channels):
     import warp as wp
 
     from plgslam.kernels.warp import triplane as K
+    monkeypatch.setattr(K, "vector_path", lambda device: False)
     monkeypatch.setattr(K, "lanes_for", lambda channels, device: min(lanes, channels))
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     layout = ops.PlaneLayout(((5, 4, 3), (9, 7, 6)), channels)
@@ -113,5 +114,38 @@ def test_triplane_cuda_thread_layout_on_cpu(monkeypatch, lanes, channels):
     res["warp"] += (p.grad,)
     res["torch"] += (res["torch"][1],)
     assert (res["torch"][1] == 0).all(-1).any()                 # points outside the box too
+    for a, r in zip(res["warp"], res["torch"]):
+        torch.testing.assert_close(a, r, atol=1e-4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("threads, private_bytes", [(3, None), (2, 1)])
+def test_triplane_cpu_ranges_in_parallel(monkeypatch, threads, private_bytes):
+    """The CPU kernels over channel vectors split the points into ranges launched from host
+    threads, each range with its own feature-gradient copy (one range where the copies would
+    pass PRIVATE_BYTES); 37 channels (no SIMD-width multiple), points outside the box too."""
+    from plgslam.kernels.warp import _runtime as R
+    from plgslam.kernels.warp import triplane as K
+    monkeypatch.setattr(R, "MIN_RANGE", 16)
+    if private_bytes is not None:
+        monkeypatch.setattr(K, "PRIVATE_BYTES", private_bytes)
+    layout = ops.PlaneLayout(((5, 4, 3), (9, 7, 6)), 37)
+    g = seeded(4)
+    feats = torch.randn(layout.num_texels, 37, generator=g)
+    pts = torch.rand(301, 3, generator=g) * 1.2 - 0.1
+    gout = torch.randn(301, layout.out_channels, generator=g)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        spans = R.ranges(301, most=1 + K.PRIVATE_BYTES // (feats.numel() * 4))
+        assert len(spans) == (threads if private_bytes is None else 1)
+        res = {}
+        for b in ("torch", "warp"):
+            p, f = pts.clone().requires_grad_(), feats.clone().requires_grad_()
+            out = ops.triplane_sample(p, f, layout, backend=b)
+            out.backward(gout)
+            res[b] = (out.detach(), p.grad, f.grad)
+    finally:
+        torch.set_num_threads(before)
+    assert (res["torch"][1] == 0).all(-1).any()
     for a, r in zip(res["warp"], res["torch"]):
         torch.testing.assert_close(a, r, atol=1e-4, rtol=1e-5)

@@ -18,6 +18,7 @@ import os
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import warp as wp
@@ -93,6 +94,50 @@ def arr(t: torch.Tensor):
         return wp.from_torch(t, requires_grad=False, return_ctype=True)
     size = t.element_size()
     return _array_t(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
+
+
+def arr_vectors(t: torch.Tensor):
+    """Like :func:`arr`, with the last (contiguous) dimension as one vector element: the
+    descriptor of an array of ``t.shape[-1]``-vectors over ``t.shape[:-1]``."""
+    if t.stride(-1) != 1:
+        raise ValueError(f"arr_vectors: the last dimension must be contiguous, got strides {t.stride()}")
+    if _array_t is None:
+        return wp.array(ptr=t.data_ptr(), dtype=wp.types.vector(t.shape[-1], _WP_FLOAT[t.dtype]),
+                        shape=tuple(t.shape[:-1]), strides=tuple(s * t.element_size() for s in t.stride()[:-1]),
+                        device="cpu")
+    size = t.element_size()
+    return _array_t(t.data_ptr(), 0, t.dim() - 1, t.shape[:-1], [s * size for s in t.stride()[:-1]])
+
+
+#: a CPU launch splits its points into ranges of at least this many (fewer ranges below)
+MIN_RANGE = int(os.environ.get("PLGSLAM_WARP_MIN_RANGE", "2048"))
+_pool: ThreadPoolExecutor | None = None
+
+
+def ranges(n: int, most: int | None = None) -> list[tuple[int, int]]:
+    """Split ``range(n)`` into contiguous (start, stop) ranges, one per torch CPU thread, each
+    of at least :data:`MIN_RANGE` items, and at most ``most`` of them."""
+    k = max(1, min(torch.get_num_threads(), n // MIN_RANGE, most or n))
+    return [(i * n // k, (i + 1) * n // k) for i in range(k)]
+
+
+def launch_ranges(kernel, spans: list[tuple[int, int]], args_of) -> None:
+    """Launch CPU ``kernel`` once per (start, stop) of ``spans`` over stop - start threads, with
+    arguments ``args_of(i, start)``, the launches in parallel host threads (a Warp CPU launch
+    runs on one thread and releases the GIL). Returns when all are done."""
+    global _pool
+    cpu = torch.device("cpu")
+    jobs = [(kernel, stop - start, args_of(i, start), cpu) for i, (start, stop) in enumerate(spans)]
+    if (kernel.key, "cpu") not in _launched or len(jobs) == 1:     # compile once, on this thread
+        launch(*jobs.pop(0))
+    if not jobs:
+        return
+    if _pool is None:
+        _pool = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="plgslam-warp")
+    futures = [_pool.submit(launch, *job) for job in jobs[1:]]
+    launch(*jobs[0])
+    for f in futures:
+        f.result()
 
 
 def _stream(device: torch.device):

@@ -6,12 +6,15 @@ Layout and conventions are those of :mod:`plgslam.kernels.layout` and the torch 
 lattice coordinate s = u (n - 1) is ``i0 = clamp(floor(s), 0, n - 2)`` with ``frac = s - i0``,
 and a point with any coordinate outside [0, 1] gives zero features and zero gradients.
 
-Threads: one per (point, level, lane); lane j handles channels j, j + lanes, j + 2 lanes, ...
-so neighbouring threads read neighbouring channels (coalesced on CUDA). ``lanes = 1`` (the CPU,
-where Warp runs one thread) loops over the channels of a point and level and reuses its cell
-arithmetic. The CUDA backward with feature gradients runs a block of 32 lanes per (point,
-level), which sums its lanes' point gradients before one atomic add per coordinate
-(:func:`backward_block_kernel`).
+CUDA threads: one per (point, level, lane); lane j handles channels j, j + lanes, j + 2 lanes,
+... so neighbouring threads read neighbouring channels (coalesced). The CUDA backward with
+feature gradients runs a block of 32 lanes per (point, level), which sums its lanes' point
+gradients before one atomic add per coordinate (:func:`backward_block_kernel`).
+
+CPU (:func:`vector_path`): a thread per point holds the C channels of a texel as one Warp
+vector, which the compiler turns into SIMD loads and arithmetic, and the points are split into
+ranges launched from several host threads (:func:`plgslam.kernels.warp._runtime.launch_ranges`;
+a Warp CPU launch runs on one thread); each range adds its feature gradients into its own copy.
 """
 
 import functools
@@ -30,10 +33,17 @@ from . import _runtime as R
 #: for the features alone against 0.74 and 0.65 with 4 lanes, but 0.46 for the points alone
 #: against 0.22 (scratch measurement, see docs/benchmarks.md).
 CUDA_LANES = int(os.environ.get("PLGSLAM_WARP_LANES", "4"))
+#: at most this many bytes of per-range feature-gradient copies in the CPU backward
+PRIVATE_BYTES = 256 * 2 ** 20
+
+
+def vector_path(device: torch.device) -> bool:
+    """Whether the kernels over channel vectors serve ``device`` (the CPU)."""
+    return device.type == "cpu"
 
 
 def lanes_for(channels: int, device: torch.device) -> int:
-    """Threads per (point, level): 1 on CPU (Warp runs one CPU thread), else CUDA_LANES capped at C."""
+    """Threads per (point, level) of the lane kernels: 1 on CPU, else CUDA_LANES capped at C."""
     if device.type != "cuda":
         return 1
     return max(1, min(channels, CUDA_LANES))
@@ -220,11 +230,157 @@ def backward_block_kernel(D):
     return triplane_backward_block
 
 
+
+@functools.lru_cache(maxsize=None)
+def _vector_funcs(D, C: int):
+    """Device functions over (C,) channel vectors V of scalar type D."""
+    V = wp.types.vector(length=C, dtype=D)
+    cell, _, _, _ = _funcs(D)
+
+    @wp.func
+    def corner(meta: wp.array2d(dtype=wp.int32), p: int, ua: D, ub: D):
+        """Row of the lower-left texel of plane p, its width and height, the two fractions."""
+        h = meta[p, 1]
+        w = meta[p, 2]
+        c0, fc = cell(ua * D(w - 1), w)
+        r0, fr = cell(ub * D(h - 1), h)
+        return meta[p, 0] + r0 * w + c0, w, h, fc, fr
+
+    @wp.func
+    def bilerp(f: wp.array(dtype=V), base: int, w: int, fc: D, fr: D):
+        one = D(1.0)
+        return (f[base] * ((one - fc) * (one - fr)) + f[base + 1] * (fc * (one - fr))
+                + f[base + w] * ((one - fc) * fr) + f[base + w + 1] * (fc * fr))
+
+    @wp.func
+    def scatter(gf: wp.array(dtype=V), base: int, w: int, fc: D, fr: D, g: V):
+        """Add g times each corner's weight to the corner (plain adds: one thread per copy)."""
+        one = D(1.0)
+        gf[base] += g * ((one - fc) * (one - fr))
+        gf[base + 1] += g * (fc * (one - fr))
+        gf[base + w] += g * ((one - fc) * fr)
+        gf[base + w + 1] += g * (fc * fr)
+
+    @wp.func
+    def slopes(f: wp.array(dtype=V), base: int, w: int, h: int, fc: D, fr: D, g: V):
+        """Per channel, g times d(bilerp)/d(u_a) and d(bilerp)/d(u_b); channels are summed once
+        per point (a reduction per plane would not vectorise)."""
+        one = D(1.0)
+        f00, f01, f10, f11 = f[base], f[base + 1], f[base + w], f[base + w + 1]
+        sa, sb = D(w - 1), D(h - 1)
+        da = (f01 - f00) * ((one - fr) * sa) + (f11 - f10) * (fr * sa)
+        db = (f10 - f00) * ((one - fc) * sb) + (f11 - f01) * (fc * sb)
+        return wp.cw_mul(g, da), wp.cw_mul(g, db)
+
+    return V, corner, bilerp, scatter, slopes
+
+
+@functools.lru_cache(maxsize=None)
+def vector_forward_kernel(D, C: int):
+    """CPU kernel (points (N,3), features (T,) of V, meta, start, out (N, L) of V), dim = a range
+    of points from ``start``."""
+    _, inside, _, _ = _funcs(D)
+    V, corner, bilerp, _, _ = _vector_funcs(D, C)
+
+    @wp.kernel(enable_backward=False, module="unique", name=f"triplane_forward_vector_{D.__name__}_{C}")
+    def triplane_forward_vector(points: wp.array2d(dtype=D), features: wp.array(dtype=V),
+                                meta: wp.array2d(dtype=wp.int32), start: int, out: wp.array2d(dtype=V)):
+        n = start + wp.tid()
+        x, y, z = points[n, 0], points[n, 1], points[n, 2]
+        levels = meta.shape[0] // 3
+        if not inside(x, y, z):
+            for l in range(levels):
+                out[n, l] = V()
+            return
+        for l in range(levels):
+            b0, w0, _h0, fc0, fr0 = corner(meta, 3 * l + 0, x, y)
+            b1, w1, _h1, fc1, fr1 = corner(meta, 3 * l + 1, x, z)
+            b2, w2, _h2, fc2, fr2 = corner(meta, 3 * l + 2, y, z)
+            acc = bilerp(features, b0, w0, fc0, fr0)
+            acc += bilerp(features, b1, w1, fc1, fr1)
+            acc += bilerp(features, b2, w2, fc2, fr2)
+            out[n, l] = acc
+
+    return triplane_forward_vector
+
+
+@functools.lru_cache(maxsize=None)
+def vector_backward_kernel(D, C: int, want_points: bool, want_features: bool):
+    """CPU kernel (points, features (T,) of V, meta, grad_out (N, L) of V, start, grad_features
+    (T,) of V: this range's copy, grad_points (N, 3)), dim = a range of points from ``start``."""
+    _, inside, _, _ = _funcs(D)
+    V, corner, _, scatter, slopes = _vector_funcs(D, C)
+    name = f"triplane_backward_vector_{D.__name__}_{C}_{int(want_points)}{int(want_features)}"
+
+    @wp.kernel(enable_backward=False, module="unique", name=name)
+    def triplane_backward_vector(points: wp.array2d(dtype=D), features: wp.array(dtype=V),
+                                 meta: wp.array2d(dtype=wp.int32), grad_out: wp.array2d(dtype=V), start: int,
+                                 grad_features: wp.array(dtype=V), grad_points: wp.array2d(dtype=D)):
+        n = start + wp.tid()
+        x, y, z = points[n, 0], points[n, 1], points[n, 2]
+        if not inside(x, y, z):
+            return
+        gx, gy, gz = V(), V(), V()
+        for l in range(meta.shape[0] // 3):
+            g = grad_out[n, l]
+            b0, w0, h0, fc0, fr0 = corner(meta, 3 * l + 0, x, y)
+            b1, w1, h1, fc1, fr1 = corner(meta, 3 * l + 1, x, z)
+            b2, w2, h2, fc2, fr2 = corner(meta, 3 * l + 2, y, z)
+            if wp.static(want_features):
+                scatter(grad_features, b0, w0, fc0, fr0, g)
+                scatter(grad_features, b1, w1, fc1, fr1, g)
+                scatter(grad_features, b2, w2, fc2, fr2, g)
+            if wp.static(want_points):
+                a0, r0 = slopes(features, b0, w0, h0, fc0, fr0, g)      # plane xy: (x, y)
+                a1, r1 = slopes(features, b1, w1, h1, fc1, fr1, g)      # xz: (x, z)
+                a2, r2 = slopes(features, b2, w2, h2, fc2, fr2, g)      # yz: (y, z)
+                gx += a0 + a1
+                gy += r0 + a2
+                gz += r1 + r2
+        if wp.static(want_points):
+            ones = V(D(1.0))
+            grad_points[n, 0] = wp.dot(gx, ones)
+            grad_points[n, 1] = wp.dot(gy, ones)
+            grad_points[n, 2] = wp.dot(gz, ones)
+
+    return triplane_backward_vector
+
+
+def _vector_forward(points, features, meta, out):
+    D, C = R.float_type(points, features), features.shape[1]
+    feats = features.contiguous()
+    head = [R.arr(points), R.arr_vectors(feats), R.arr(meta)]
+    view = out.view(points.shape[0], meta.shape[0] // 3, C)
+    R.launch_ranges(vector_forward_kernel(D, C), R.ranges(points.shape[0]),
+                    lambda i, start: head + [start, R.arr_vectors(view)])
+
+
+def _vector_backward(points, features, meta, grad_out, grad_points, grad_features):
+    D, C = R.float_type(points, features, grad_out), features.shape[1]
+    feats = features.contiguous()
+    gout = grad_out.contiguous().view(points.shape[0], meta.shape[0] // 3, C)
+    copy_bytes = feats.numel() * feats.element_size() if grad_features is not None else 0
+    spans = R.ranges(points.shape[0], most=1 + PRIVATE_BYTES // max(1, copy_bytes))
+    if grad_features is not None:               # one feature-gradient copy per range
+        copies = [grad_features] + [torch.zeros_like(grad_features) for _ in spans[1:]]
+    dummy_f = R.arr_vectors(feats[:1]) if grad_features is None else None
+    gp = R.arr(grad_points if grad_points is not None else points[:1])
+    head = [R.arr(points), R.arr_vectors(feats), R.arr(meta), R.arr_vectors(gout)]
+    kernel = vector_backward_kernel(D, C, grad_points is not None, grad_features is not None)
+    R.launch_ranges(kernel, spans, lambda i, start: head + [
+        start, dummy_f if grad_features is None else R.arr_vectors(copies[i]), gp])
+    if grad_features is not None:
+        for c in copies[1:]:
+            grad_features += c
+
 def forward(points: torch.Tensor, features: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
     """(N, 3) points, (T, C) features, (P, 3) int32 meta on one device -> (N, L*C) samples."""
     D = R.float_type(points, features)
     levels, channels = meta.shape[0] // 3, features.shape[1]
     out = torch.empty(points.shape[0], levels * channels, dtype=points.dtype, device=points.device)
+    if vector_path(points.device):
+        _vector_forward(points, features, meta, out)
+        return out
     lanes = lanes_for(channels, points.device)
     R.launch(forward_kernel(D), (points.shape[0], levels, lanes),
              [R.arr(points), R.arr(features), R.arr(meta), lanes, R.arr(out)], points.device)
@@ -237,6 +393,9 @@ def backward(points, features, meta, grad_out, want_points: bool, want_features:
     levels, channels = meta.shape[0] // 3, features.shape[1]
     grad_points = torch.zeros_like(points) if want_points else None
     grad_features = torch.zeros_like(features) if want_features else None
+    if vector_path(points.device):
+        _vector_backward(points, features, meta, grad_out, grad_points, grad_features)
+        return grad_points, grad_features
     grads = [None if grad_features is None else R.arr(grad_features),
              None if grad_points is None else R.arr(grad_points)]
     head = [R.arr(points), R.arr(features), R.arr(meta), R.arr(grad_out)]

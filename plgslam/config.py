@@ -191,6 +191,7 @@ class SLAMConfig:
     mode: str = "auto"                    #: auto (threaded on CUDA, else sequential) | sequential | threaded
     mapping_queue: int = 8                #: threaded mode: frames tracking may run ahead of mapping
     seed: int = 0                         #: random seed of sampling and initialisation
+    reuse_host_memory: bool = True        #: glibc keeps freed host memory for torch's large CPU tensors (no page faults)
 
     def __post_init__(self):
         if self.mode not in MODES:

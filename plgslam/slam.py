@@ -25,6 +25,7 @@ from .datasets.base import intrinsics_tuple
 from .field import TriplaneField
 from .frames import Frame, FrameCheck
 from .geometry import invert, orthonormalize
+from .host_memory import reuse_freed_memory
 from .mapping import MappingStage
 from .mesh import mesh_submaps
 from .submaps import SubmapManager
@@ -62,6 +63,7 @@ class SLAM:
             config = load_config(None, overrides, base=config)
         self.cfg: SLAMConfig = config
         self.device = resolve_device(config.device)
+        self.host_memory = reuse_freed_memory() if config.reuse_host_memory else "host memory: allocator left as it is"
         torch.manual_seed(config.seed)
         self.gen = torch.Generator().manual_seed(config.seed)
         self.submaps = SubmapManager(config.submaps, config.field, config.backend, self.device, self.gen,

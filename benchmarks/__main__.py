@@ -14,6 +14,8 @@ import sys
 
 import torch
 
+from plgslam.host_memory import reuse_freed_memory
+
 from . import harness as H
 
 OPS = ("triplane", "raysample", "composite", "render_loss", "smoothness")
@@ -104,9 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     s = settings(args)
+    host_memory = reuse_freed_memory()   # as inside plgslam.SLAM: large CPU tensors reuse freed memory
     if args.wait_quiet:  # then again before each measurement
         H.wait_quiet(args.wait_quiet)
     info = H.machine(s.device)
+    info["host_memory"] = host_memory
     s.bandwidth = H.measure_bandwidth(s.device, 16 if s.tiny else 256)
     info["measured_bandwidth_gbs"] = s.bandwidth / 1e9
     if info.get("nominal_bandwidth_gbs"):

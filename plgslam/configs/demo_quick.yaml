@@ -1,12 +1,15 @@
-# A first look in a few minutes on a laptop CPU (make demo: 40 frames at 160x120): fewer rays,
-# samples and iterations than the defaults, a coarser mesh, 3 short final global BA rounds.
+# A first look in a few minutes on a laptop CPU (make demo: 40 frames at 160x120): fewer rays
+# and samples than the defaults, a coarser mesh, 3 short final global BA rounds, and twice the
+# default mapping iterations: the map is limited by its optimisation, and 30 iterations a mapped
+# frame instead of 10 take a quarter off the mesh accuracy and the ATE (docs/benchmarks.md,
+# "What limits mesh accuracy").
 render:
   n_stratified: 16
   n_surface: 6
 tracking:
   pixels: 300
 mapping:
-  iters: 10
+  iters: 30
   pixels: 600
   first_iters: 30
 submaps:

@@ -132,8 +132,9 @@ def launch_ranges(kernel, spans: list[tuple[int, int]], args_of) -> None:
         launch(*jobs.pop(0))
     if not jobs:
         return
-    if _pool is None:
-        _pool = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="plgslam-warp")
+    with _init_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1), thread_name_prefix="plgslam-warp")
     futures = [_pool.submit(launch, *job) for job in jobs[1:]]
     launch(*jobs[0])
     for f in futures:

@@ -347,6 +347,7 @@ def vector_backward_kernel(D, C: int, want_points: bool, want_features: bool):
 
 
 def _vector_forward(points, features, meta, out):
+    """CPU forward into ``out`` (N, L*C), the points split into ranges over host threads."""
     D, C = R.float_type(points, features), features.shape[1]
     feats = features.contiguous()
     head = [R.arr(points), R.arr_vectors(feats), R.arr(meta)]
@@ -356,6 +357,8 @@ def _vector_forward(points, features, meta, out):
 
 
 def _vector_backward(points, features, meta, grad_out, grad_points, grad_features):
+    """CPU backward into the zeroed ``grad_points`` (N, 3) and ``grad_features`` (T, C), either
+    None when not wanted; a range but the first adds into its own copy, summed at the end."""
     D, C = R.float_type(points, features, grad_out), features.shape[1]
     feats = features.contiguous()
     gout = grad_out.contiguous().view(points.shape[0], meta.shape[0] // 3, C)

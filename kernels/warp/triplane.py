@@ -262,15 +262,15 @@ def _vector_funcs(D, C: int):
         gf[base + w + 1] += g * (fc * fr)
 
     @wp.func
-    def slopes(f: wp.array(dtype=V), base: int, w: int, h: int, fc: D, fr: D, g: V):
-        """Per channel, g times d(bilerp)/d(u_a) and d(bilerp)/d(u_b); channels are summed once
-        per point (a reduction per plane would not vectorise)."""
+    def slopes(f: wp.array(dtype=V), base: int, w: int, h: int, fc: D, fr: D):
+        """Per channel, d(bilerp)/d(u_a) and d(bilerp)/d(u_b); the caller sums the planes'
+        slopes along each coordinate before weighing them by the level's gradient."""
         one = D(1.0)
         f00, f01, f10, f11 = f[base], f[base + 1], f[base + w], f[base + w + 1]
         sa, sb = D(w - 1), D(h - 1)
         da = (f01 - f00) * ((one - fr) * sa) + (f11 - f10) * (fr * sa)
         db = (f10 - f00) * ((one - fc) * sb) + (f11 - f01) * (fc * sb)
-        return wp.cw_mul(g, da), wp.cw_mul(g, db)
+        return da, db
 
     return V, corner, bilerp, scatter, slopes
 
@@ -331,12 +331,12 @@ def vector_backward_kernel(D, C: int, want_points: bool, want_features: bool):
                 scatter(grad_features, b1, w1, fc1, fr1, g)
                 scatter(grad_features, b2, w2, fc2, fr2, g)
             if wp.static(want_points):
-                a0, r0 = slopes(features, b0, w0, h0, fc0, fr0, g)      # plane xy: (x, y)
-                a1, r1 = slopes(features, b1, w1, h1, fc1, fr1, g)      # xz: (x, z)
-                a2, r2 = slopes(features, b2, w2, h2, fc2, fr2, g)      # yz: (y, z)
-                gx += a0 + a1
-                gy += r0 + a2
-                gz += r1 + r2
+                a0, r0 = slopes(features, b0, w0, h0, fc0, fr0)      # plane xy: (x, y)
+                a1, r1 = slopes(features, b1, w1, h1, fc1, fr1)      # xz: (x, z)
+                a2, r2 = slopes(features, b2, w2, h2, fc2, fr2)      # yz: (y, z)
+                gx += wp.cw_mul(g, a0 + a1)
+                gy += wp.cw_mul(g, r0 + a2)
+                gz += wp.cw_mul(g, r1 + r2)
         if wp.static(want_points):
             ones = V(D(1.0))
             grad_points[n, 0] = wp.dot(gx, ones)

@@ -15,6 +15,7 @@ import sys
 import torch
 
 from plgslam.host_memory import reuse_freed_memory
+from plgslam.host_threads import describe as describe_host_threads
 
 from . import harness as H
 
@@ -111,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         H.wait_quiet(args.wait_quiet)
     info = H.machine(s.device)
     info["host_memory"] = host_memory
+    info["host_threads"] = describe_host_threads()
     s.bandwidth = H.measure_bandwidth(s.device, 16 if s.tiny else 256)
     info["measured_bandwidth_gbs"] = s.bandwidth / 1e9
     if info.get("nominal_bandwidth_gbs"):

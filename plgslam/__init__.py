@@ -1,10 +1,15 @@
 """plgslam: neural RGB-D SLAM with progressive local tri-planes (PLGSLAM, CVPR 2024).
 
 Importing is cheap: torch, Warp and Taichi load only when something that needs them is used.
+Imported before torch, it has torch's OpenMP workers wait passively (see :mod:`plgslam.host_threads`).
 """
 from __future__ import annotations
 
 import importlib
+
+from .host_threads import wait_passively
+
+wait_passively()
 
 __version__ = "0.1.0"
 _LAZY = {

@@ -265,7 +265,7 @@ def _run(slam, dataset, out, log, file_log, quiet, max_frames, checkpoint_every,
     cfg = slam.cfg
     n = len(dataset) if max_frames is None else min(len(dataset), max_frames)
     log.info(f"plgslam: {dataset!r}, {n} frames -> {out}")
-    log.info(f"device {slam.device}, backend {cfg.backend}; {slam.host_memory}")
+    log.info(f"device {slam.device}, backend {cfg.backend}; {slam.host_memory}; {slam.host_threads}")
     t0, start = time.perf_counter(), len(slam.refs)
     saved = {"frames": start if (out / CHECKPOINT).is_file() else None}
 

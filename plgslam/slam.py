@@ -26,6 +26,7 @@ from .field import TriplaneField
 from .frames import Frame, FrameCheck
 from .geometry import invert, orthonormalize
 from .host_memory import reuse_freed_memory
+from .host_threads import describe as describe_host_threads
 from .mapping import MappingStage
 from .mesh import mesh_submaps
 from .submaps import SubmapManager
@@ -64,6 +65,7 @@ class SLAM:
         self.cfg: SLAMConfig = config
         self.device = resolve_device(config.device)
         self.host_memory = reuse_freed_memory() if config.reuse_host_memory else "host memory: allocator left as it is"
+        self.host_threads = describe_host_threads()
         torch.manual_seed(config.seed)
         self.gen = torch.Generator().manual_seed(config.seed)
         self.submaps = SubmapManager(config.submaps, config.field, config.backend, self.device, self.gen,

@@ -222,7 +222,9 @@ class TriplaneField(nn.Module):
     def _encode(self, x):
         feats = ops.triplane_sample(self.normalise(x), self.features, self.layout, backend=self.backend)
         c = self.cfg.channels
-        geo, app = feats[:, : self.n_geo * c], feats[:, self.n_geo * c:]
+        # one split, not two slices: its backward writes the (N, L*C) gradient once, where each
+        # slice's would fill a zero tensor of that size and the two be added
+        geo, app = feats.split([self.n_geo * c, feats.shape[1] - self.n_geo * c], dim=1)
         if not self.cfg.joint_encoding:
             return geo, app, None
         return geo, app, one_blob((x - self.enc_lo) / (self.enc_hi - self.enc_lo), self.cfg.oneblob_bins)
@@ -239,7 +241,8 @@ class TriplaneField(nn.Module):
         geo, app, blob = self._encode(x)
         g_in = geo if blob is None else torch.cat([geo, blob], -1)
         h = self.geo_decoder(g_in)
-        sdf, latent = h[:, 0], h[:, 1:]
+        sdf, latent = h.split([1, h.shape[1] - 1], dim=1)
+        sdf = sdf[:, 0]
         c_in = [latent, app] if blob is None else [blob, latent, app]
         rgb = torch.sigmoid(self.color_decoder(torch.cat(c_in, -1)))
         inside = self.contains(x)

@@ -428,3 +428,25 @@ def test_align_estimates_the_noise_of_each_residual(room, device):
     assert float(noisy[1, 1]) < float(noisy[0, 1]) and float(noisy[2, 1]) < float(noisy[1, 1])
     floor = OdometryParams().noise_floor[0]
     assert float(noisy[0, 0]) == pytest.approx(floor) and float(noisy[2, 0]) == pytest.approx(floor / 4)
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_cpu_ranges_over_host_threads_give_the_one_launch_result(monkeypatch, threads):
+    """On the CPU the rows of the normal equations and of the histogram are split into ranges
+    launched from host threads (a histogram per range): the same rows, so the same sums."""
+    from plgslam.kernels.warp import odometry as K
+    args = make_inputs(n=2000, dtype=torch.float32, seed=21)
+    hist_kw = dict(depth_noise=KW["depth_noise"], max_dist=KW["max_dist"], stride=1)
+    one = (ops.odometry_normal_equations(*args, **KW, backend="warp", packed=True),
+           ops.odometry_residual_histogram(*args, **hist_kw, backend="warp"))
+    monkeypatch.setattr(K, "MIN_POINTS_PER_JOB", 16)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        assert K.row_jobs(K.threads_for(2000, torch.device("cpu")), 2000, torch.device("cpu")) == threads
+        split = (ops.odometry_normal_equations(*args, **KW, backend="warp", packed=True),
+                 ops.odometry_residual_histogram(*args, **hist_kw, backend="warp"))
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(split[0], one[0]) and torch.equal(split[1], one[1])
+    assert one[1].sum() > 0

@@ -5,7 +5,9 @@ Thread t of P walks the points t, t + P, t + 2P, ... (coalesced on CUDA), accumu
 of H (upper triangle), b, the cost and the inlier count in registers and writes them to row t of
 a (P, 29) buffer that torch sums: no atomics, the same result on every run. The residual
 histogram adds its counts atomically (whole numbers, so exact in any order); the noise scales
-from it are one thread per term. The terms are those of :mod:`plgslam.kernels.reference.odometry`.
+from it are one thread per term. On the CPU the rows are split into ranges launched from host
+threads (:func:`row_jobs`), each range with its own histogram, summed after. The terms are those of
+:mod:`plgslam.kernels.reference.odometry`.
 """
 
 import functools
@@ -96,7 +98,8 @@ def _terms(D):
 @functools.lru_cache(maxsize=None)
 def reduce_kernel(D):
     """Kernel (points (N,3), intensity (N,), T (4,4), K (3,3), ref_depth (H,W), ref_normals (H,W,3),
-    ref_intensity (H,W), ref_gradient (H,W,2), scales (2,), 5 scalars, n threads) -> partial (P, 29); dim P."""
+    ref_intensity (H,W), ref_gradient (H,W,2), scales (2,), 5 scalars, P threads, start) -> partial
+    (P, 29): row t sums points t, t + P, ...; dim: rows start, start + 1, ..."""
     vec6 = wp.types.vector(length=6, dtype=D)
     mat6 = wp.types.matrix(shape=(6, 6), dtype=D)
     associate, profile = _terms(D)
@@ -117,9 +120,9 @@ def reduce_kernel(D):
                         K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
                         ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D),
                         scales: wp.array(dtype=D), w_geo: D, w_photo: D, huber_k: D, depth_noise: D, max_dist: D,
-                        threads: int,
+                        threads: int, start: int,
                         partial: wp.array2d(dtype=D)):
-        t = wp.tid()
+        t = start + wp.tid()
         Hm = mat6()
         b = vec6()
         cost = D(0.0)
@@ -151,7 +154,8 @@ def reduce_kernel(D):
 @functools.lru_cache(maxsize=None)
 def histogram_kernel(D):
     """Kernel (the inputs of :func:`reduce_kernel` less the weights and huber_k, a point stride) ->
-    hist (2, HIST_BINS) counts, added atomically (whole numbers: exact in any order); dim P."""
+    hist (2, HIST_BINS) counts, added atomically (whole numbers: exact in any order); dim: threads
+    start, start + 1, ... of P."""
     associate, profile = _terms(D)
     lo = D(HIST_LOG2_LO)
     inv_width = D(HIST_BINS / (HIST_LOG2_HI - HIST_LOG2_LO))
@@ -166,8 +170,8 @@ def histogram_kernel(D):
                            K: wp.array2d(dtype=D), ref_depth: wp.array2d(dtype=D), ref_normals: wp.array3d(dtype=D),
                            ref_intensity: wp.array2d(dtype=D), ref_gradient: wp.array3d(dtype=D),
                            scales: wp.array(dtype=D), depth_noise: D, max_dist: D, threads: int, stride: int,
-                           hist: wp.array2d(dtype=D)):
-        i = wp.tid() * stride
+                           start: int, hist: wp.array2d(dtype=D)):
+        i = (start + wp.tid()) * stride
         while i < points.shape[0]:
             n_terms, r, J, rp, Jp = associate(points, intensity, T, K, ref_depth, ref_normals, ref_intensity,
                                               ref_gradient, max_dist, i)
@@ -219,6 +223,29 @@ def threads_for(n: int, device: torch.device) -> int:
     return max(1, min(n, 64))
 
 
+#: a CPU range of the normal equations or the histogram covers at least this many points: handing
+#: a range to a host thread costs about 0.07 ms, a point about 67 ns (2 cores: 4800 points took
+#: 0.41 ms in one launch and 0.48 in two, 76800 points 5.2 ms and 2.8)
+MIN_POINTS_PER_JOB = 8192
+
+
+def row_jobs(threads: int, points: int, device: torch.device) -> int:
+    """Launches that share the ``threads`` rows: 1 on CUDA; on the CPU one per torch thread, each
+    covering at least :data:`MIN_POINTS_PER_JOB` of the ``points`` (host threads, as in the
+    tri-plane kernels)."""
+    if device.type != "cpu":
+        return 1
+    return max(1, min(torch.get_num_threads(), points // MIN_POINTS_PER_JOB, threads))
+
+
+def _launch_rows(kernel, threads: int, jobs: int, args_of, device: torch.device) -> None:
+    """Launch ``kernel`` over ``threads`` rows split into ``jobs`` ranges, ``args_of(i, start)``."""
+    if jobs == 1:
+        R.launch(kernel, threads, args_of(0, 0), device)
+        return
+    R.launch_ranges(kernel, [(i * threads // jobs, (i + 1) * threads // jobs) for i in range(jobs)], args_of)
+
+
 def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
                      scales, weight_geo, weight_photo, huber_k, depth_noise, max_dist) -> torch.Tensor:
     """(29,) packed sums, as :func:`plgslam.kernels.reference.odometry.odometry_normal_equations`."""
@@ -226,10 +253,11 @@ def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intens
     dev = points.device
     threads = threads_for(points.shape[0], dev)
     partial = torch.zeros(threads, PACKED, dtype=points.dtype, device=dev)
-    R.launch(reduce_kernel(D), threads,
-             [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
-              R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales),
-              D(weight_geo), D(weight_photo), D(huber_k), D(depth_noise), D(max_dist), threads, R.arr(partial)], dev)
+    head = [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
+            R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales),
+            D(weight_geo), D(weight_photo), D(huber_k), D(depth_noise), D(max_dist), threads]
+    _launch_rows(reduce_kernel(D), threads, row_jobs(threads, points.shape[0], dev),
+                 lambda i, start: head + [start, R.arr(partial)], dev)
     return partial.sum(0)
 
 
@@ -238,13 +266,15 @@ def residual_histogram(points, intensity, T, K, ref_depth, ref_normals, ref_inte
     """(2, HIST_BINS) counts, as :func:`plgslam.kernels.reference.odometry.odometry_residual_histogram`."""
     D = R.float_type(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient, scales)
     dev = points.device
-    threads = threads_for(-(-points.shape[0] // stride), dev)
-    hist = torch.zeros(2, HIST_BINS, dtype=points.dtype, device=dev)
-    R.launch(histogram_kernel(D), threads,
-             [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
-              R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales), D(depth_noise), D(max_dist), threads,
-              int(stride), R.arr(hist)], dev)
-    return hist
+    counted = -(-points.shape[0] // stride)
+    threads = threads_for(counted, dev)
+    jobs = row_jobs(threads, counted, dev)
+    hist = torch.zeros(jobs, 2, HIST_BINS, dtype=points.dtype, device=dev)    # a copy per CPU range
+    head = [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
+            R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales), D(depth_noise), D(max_dist), threads,
+            int(stride)]
+    _launch_rows(histogram_kernel(D), threads, jobs, lambda i, start: head + [start, R.arr(hist[i])], dev)
+    return hist[0] if jobs == 1 else hist.sum(0)
 
 
 def noise_scales(hist, scales, floor_geo, floor_photo, min_count) -> torch.Tensor:

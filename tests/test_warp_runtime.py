@@ -88,6 +88,17 @@ def test_gradients_do_not_alias_the_upstream_gradient():
     assert (gout == 1).all()
 
 
+def _sample_both(layout, pts, feats, gout) -> dict:
+    """Per backend (torch, warp): the tri-plane samples and the gradients to points and features."""
+    res = {}
+    for b in ("torch", "warp"):
+        p, f = pts.clone().requires_grad_(), feats.clone().requires_grad_()
+        out = ops.triplane_sample(p, f, layout, backend=b)
+        out.backward(gout)
+        res[b] = (out.detach(), p.grad, f.grad)
+    return res
+
+
 @pytest.mark.parametrize("lanes, channels", [(3, 4), (4, 4), (32, 4), (4, 40)])
 def test_triplane_cuda_thread_layout_on_cpu(monkeypatch, lanes, channels):
     """The CUDA thread layouts run on the CPU: several forward lanes per point and level, and
@@ -103,12 +114,7 @@ def test_triplane_cuda_thread_layout_on_cpu(monkeypatch, lanes, channels):
     feats = torch.randn(layout.num_texels, channels, generator=g)
     pts = torch.rand(64, 3, generator=g) * 1.2 - 0.1
     gout = torch.randn(64, layout.out_channels, generator=g)
-    res = {}
-    for b in ("torch", "warp"):
-        p, f = pts.clone().requires_grad_(), feats.clone().requires_grad_()
-        out = ops.triplane_sample(p, f, layout, backend=b)
-        out.backward(gout)
-        res[b] = (out.detach(), p.grad, f.grad)
+    res = _sample_both(layout, pts, feats, gout)
     p = pts.clone().requires_grad_()                           # the backward to the points alone
     ops.triplane_sample(p, feats, layout, backend="warp").backward(gout)
     res["warp"] += (p.grad,)
@@ -138,12 +144,7 @@ def test_triplane_cpu_ranges_in_parallel(monkeypatch, threads, private_bytes):
     try:
         spans = R.ranges(301, most=1 + K.PRIVATE_BYTES // (feats.numel() * 4))
         assert len(spans) == (threads if private_bytes is None else 1)
-        res = {}
-        for b in ("torch", "warp"):
-            p, f = pts.clone().requires_grad_(), feats.clone().requires_grad_()
-            out = ops.triplane_sample(p, f, layout, backend=b)
-            out.backward(gout)
-            res[b] = (out.detach(), p.grad, f.grad)
+        res = _sample_both(layout, pts, feats, gout)
     finally:
         torch.set_num_threads(before)
     assert (res["torch"][1] == 0).all(-1).any()

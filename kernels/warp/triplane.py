@@ -65,13 +65,19 @@ def _funcs(D):
         return x >= lo and x <= hi and y >= lo and y <= hi and z >= lo and z <= hi
 
     @wp.func
-    def plane_cell(meta: wp.array2d(dtype=wp.int32), p: int, ua: D, ub: D):
-        """Row of the lower-left texel, the plane width and the two fractions of a point."""
+    def corner(meta: wp.array2d(dtype=wp.int32), p: int, ua: D, ub: D):
+        """Row of the lower-left texel of plane p, its width and height, the two fractions."""
         h = meta[p, 1]
         w = meta[p, 2]
         c0, fc = cell(ua * D(w - 1), w)
         r0, fr = cell(ub * D(h - 1), h)
-        return meta[p, 0] + r0 * w + c0, w, fc, fr
+        return meta[p, 0] + r0 * w + c0, w, h, fc, fr
+
+    @wp.func
+    def plane_cell(meta: wp.array2d(dtype=wp.int32), p: int, ua: D, ub: D):
+        """Row of the lower-left texel, the plane width and the two fractions of a point."""
+        base, w, _h, fc, fr = corner(meta, p, ua, ub)
+        return base, w, fc, fr
 
     @wp.func
     def bilerp(f: wp.array2d(dtype=D), base: int, w: int, c: int, fc: D, fr: D):
@@ -79,13 +85,13 @@ def _funcs(D):
         return (f[base, c] * (one - fc) * (one - fr) + f[base + 1, c] * fc * (one - fr)
                 + f[base + w, c] * (one - fc) * fr + f[base + w + 1, c] * fc * fr)
 
-    return cell, inside, plane_cell, bilerp
+    return cell, inside, plane_cell, bilerp, corner
 
 
 @functools.lru_cache(maxsize=None)
 def forward_kernel(D):
     """Kernel (points (N,3), features (T,C), meta (P,3) int32, lanes, out (N, L*C)), dim (N, L, lanes)."""
-    _, inside, plane_cell, bilerp = _funcs(D)
+    _, inside, plane_cell, bilerp, _ = _funcs(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"triplane_forward_{D.__name__}")
     def triplane_forward(points: wp.array2d(dtype=D), features: wp.array2d(dtype=D),
@@ -112,7 +118,7 @@ def forward_kernel(D):
 @functools.lru_cache(maxsize=None)
 def _grad_funcs(D):
     """The backward's device function for scalar type D: ``level_grad``."""
-    _, _, plane_cell, _ = _funcs(D)
+    _, _, plane_cell, _, _ = _funcs(D)
 
     @wp.func
     def scatter(gf: wp.array2d(dtype=D), base: int, w: int, c: int, fc: D, fr: D, g: D):
@@ -171,7 +177,7 @@ def _grad_funcs(D):
 def backward_kernel(D):
     """Kernel adding d/dfeatures (atomics into (T,C)) and d/dpoints (atomics into (N,3)),
     dim (N, L, lanes)."""
-    _, inside, _, _ = _funcs(D)
+    _, inside, _, _, _ = _funcs(D)
     level_grad = _grad_funcs(D)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"triplane_backward_{D.__name__}")
@@ -201,7 +207,7 @@ def backward_block_kernel(D):
     """CUDA backward, dim (N L, BLOCK) in blocks of BLOCK: block n L + l is level l of point n,
     lane j takes channels j, j + BLOCK, ... (coalesced feature atomics); the block sums its
     lanes' d/dpoints (``wp.tile_sum``) and one lane adds it: 3 atomics per (point, level)."""
-    _, inside, _, _ = _funcs(D)
+    _, inside, _, _, _ = _funcs(D)
     level_grad = _grad_funcs(D)
     V3 = wp.types.vector(length=3, dtype=D)
     lanes = BLOCK
@@ -235,16 +241,7 @@ def backward_block_kernel(D):
 def _vector_funcs(D, C: int):
     """Device functions over (C,) channel vectors V of scalar type D."""
     V = wp.types.vector(length=C, dtype=D)
-    cell, _, _, _ = _funcs(D)
-
-    @wp.func
-    def corner(meta: wp.array2d(dtype=wp.int32), p: int, ua: D, ub: D):
-        """Row of the lower-left texel of plane p, its width and height, the two fractions."""
-        h = meta[p, 1]
-        w = meta[p, 2]
-        c0, fc = cell(ua * D(w - 1), w)
-        r0, fr = cell(ub * D(h - 1), h)
-        return meta[p, 0] + r0 * w + c0, w, h, fc, fr
+    corner = _funcs(D)[4]
 
     @wp.func
     def bilerp(f: wp.array(dtype=V), base: int, w: int, fc: D, fr: D):
@@ -279,7 +276,7 @@ def _vector_funcs(D, C: int):
 def vector_forward_kernel(D, C: int):
     """CPU kernel (points (N,3), features (T,) of V, meta, start, out (N, L) of V), dim = a range
     of points from ``start``."""
-    _, inside, _, _ = _funcs(D)
+    _, inside, _, _, _ = _funcs(D)
     V, corner, bilerp, _, _ = _vector_funcs(D, C)
 
     @wp.kernel(enable_backward=False, module="unique", name=f"triplane_forward_vector_{D.__name__}_{C}")
@@ -308,7 +305,7 @@ def vector_forward_kernel(D, C: int):
 def vector_backward_kernel(D, C: int, want_points: bool, want_features: bool):
     """CPU kernel (points, features (T,) of V, meta, grad_out (N, L) of V, start, grad_features
     (T,) of V: this range's copy, grad_points (N, 3)), dim = a range of points from ``start``."""
-    _, inside, _, _ = _funcs(D)
+    _, inside, _, _, _ = _funcs(D)
     V, corner, _, scatter, slopes = _vector_funcs(D, C)
     name = f"triplane_backward_vector_{D.__name__}_{C}_{int(want_points)}{int(want_features)}"
 

@@ -12,6 +12,7 @@ from typing import Protocol
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from . import ops
 from .config import FieldConfig
@@ -48,6 +49,16 @@ def one_blob(u: torch.Tensor, bins: int) -> torch.Tensor:
     centres = (torch.arange(bins, device=u.device, dtype=u.dtype) + 0.5) / bins
     d = (u.clamp(0, 1)[..., None] - centres) * bins
     return torch.exp(-0.5 * d * d).flatten(-2)
+
+
+def decode(decoder: nn.Sequential, parts: list[torch.Tensor]) -> torch.Tensor:
+    """``decoder`` (from :func:`mlp`) on the concatenation of ``parts`` (N, d_i), without making
+    it: the first layer's weight is applied part by part over its columns and the sums added."""
+    first, col, h = decoder[0], 0, None
+    for x in parts:
+        y = F.linear(x, first.weight[:, col:col + x.shape[1]])
+        h, col = (y if h is None else h + y), col + x.shape[1]
+    return decoder[1:](h + first.bias)
 
 
 def mlp(inp: int, hidden: int, layers: int, out: int) -> nn.Sequential:
@@ -232,19 +243,16 @@ class TriplaneField(nn.Module):
     def sdf(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3) world points -> (N,) SDF in truncation units (1 outside the box)."""
         geo, _, blob = self._encode(x)
-        inp = geo if blob is None else torch.cat([geo, blob], -1)
-        s = self.geo_decoder(inp)[:, 0]
+        s = decode(self.geo_decoder, [geo] if blob is None else [geo, blob])[:, 0]
         return torch.where(self.contains(x), s, torch.ones_like(s))
 
     def forward(self, x: torch.Tensor):
         """(N, 3) world points -> sdf (N,), rgb (N, 3); outside the box sdf = 1."""
         geo, app, blob = self._encode(x)
-        g_in = geo if blob is None else torch.cat([geo, blob], -1)
-        h = self.geo_decoder(g_in)
+        h = decode(self.geo_decoder, [geo] if blob is None else [geo, blob])
         sdf, latent = h.split([1, h.shape[1] - 1], dim=1)
         sdf = sdf[:, 0]
-        c_in = [latent, app] if blob is None else [blob, latent, app]
-        rgb = torch.sigmoid(self.color_decoder(torch.cat(c_in, -1)))
+        rgb = torch.sigmoid(decode(self.color_decoder, [latent, app] if blob is None else [blob, latent, app]))
         inside = self.contains(x)
         return torch.where(inside, sdf, torch.ones_like(sdf)), rgb
 

@@ -95,8 +95,9 @@ def test_non_finite_mapping_loss_restores_the_map_and_poses(setup, monkeypatch):
     mapper.run(field, rgb, depth, T, 3, [0], max_depth)                 # a finite call moves the map
     before = [p.detach().clone() for p in field.parameters()]
     poses = kfs.poses.clone()
-    real = field.geo_decoder.forward
-    monkeypatch.setattr(field.geo_decoder, "forward", lambda x: real(x) * float("nan"))
+    import plgslam.field as field_module
+    real = field_module.decode
+    monkeypatch.setattr(field_module, "decode", lambda decoder, parts: real(decoder, parts) * float("nan"))
     out = mapper.run(field, rgb, depth, T, 3, [0], max_depth)
     monkeypatch.undo()
     assert mapper.recoveries == 1

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from plgslam.config import FieldConfig
-from plgslam.field import TriplaneField, one_blob, snap_box
+from plgslam.field import TriplaneField, decode, mlp, one_blob, snap_box
 
 from _common import seeded
 
@@ -254,3 +254,20 @@ def test_joint_encoding_false_path():
 def test_normalise_maps_box_to_unit_cube():
     f = _field()
     torch.testing.assert_close(f.normalise(torch.stack([f.lo, f.hi])), torch.tensor([[0.0] * 3, [1.0] * 3]))
+
+
+def test_decode_equals_the_decoder_on_the_concatenated_parts():
+    """field.decode applies the first layer part by part: the values and the gradients of the
+    decoder on the concatenation, in fp64 to rounding."""
+    g = torch.Generator().manual_seed(5)
+    torch.manual_seed(5)
+    net = mlp(112, 32, 2, 32).double()
+    parts = [torch.randn(300, d, generator=g, dtype=torch.float64, requires_grad=True) for d in (64, 16, 32)]
+    got = decode(net, parts)
+    want = net(torch.cat(parts, -1))
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    w = torch.randn(got.shape, generator=g, dtype=torch.float64)
+    g_got = torch.autograd.grad(got, parts + list(net.parameters()), w)
+    g_want = torch.autograd.grad(want, parts + list(net.parameters()), w)
+    for a, b in zip(g_got, g_want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

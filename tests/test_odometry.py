@@ -443,7 +443,7 @@ def test_cpu_ranges_over_host_threads_give_the_one_launch_result(monkeypatch, th
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        assert K.row_jobs(K.threads_for(2000, torch.device("cpu")), 2000, torch.device("cpu")) == threads
+        assert len(K.row_spans(K.threads_for(2000, torch.device("cpu")), 2000, torch.device("cpu"))) == threads
         split = (ops.odometry_normal_equations(*args, **KW, backend="warp", packed=True),
                  ops.odometry_residual_histogram(*args, **hist_kw, backend="warp"))
     finally:

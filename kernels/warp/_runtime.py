@@ -114,10 +114,12 @@ MIN_RANGE = int(os.environ.get("PLGSLAM_WARP_MIN_RANGE", "2048"))
 _pool: ThreadPoolExecutor | None = None
 
 
-def ranges(n: int, most: int | None = None) -> list[tuple[int, int]]:
-    """Split ``range(n)`` into contiguous (start, stop) ranges, one per torch CPU thread, each
-    of at least :data:`MIN_RANGE` items, and at most ``most`` of them."""
-    k = max(1, min(torch.get_num_threads(), n // MIN_RANGE, most or n))
+def ranges(n: int, most: int | None = None, work: int | None = None,
+           min_work: int | None = None) -> list[tuple[int, int]]:
+    """Split ``range(n)`` into contiguous (start, stop) ranges, one per torch CPU thread, at most
+    ``most`` and ``n`` of them, each with at least ``min_work`` (default :data:`MIN_RANGE`) of
+    the ``work`` (default ``n``: the items themselves)."""
+    k = max(1, min(torch.get_num_threads(), (n if work is None else work) // (min_work or MIN_RANGE), most or n, n))
     return [(i * n // k, (i + 1) * n // k) for i in range(k)]
 
 

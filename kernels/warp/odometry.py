@@ -6,7 +6,7 @@ of H (upper triangle), b, the cost and the inlier count in registers and writes 
 a (P, 29) buffer that torch sums: no atomics, the same result on every run. The residual
 histogram adds its counts atomically (whole numbers, so exact in any order); the noise scales
 from it are one thread per term. On the CPU the rows are split into ranges launched from host
-threads (:func:`row_jobs`), each range with its own histogram, summed after. The terms are those of
+threads (:func:`row_spans`), each range with its own histogram, summed after. The terms are those of
 :mod:`plgslam.kernels.reference.odometry`.
 """
 
@@ -229,21 +229,21 @@ def threads_for(n: int, device: torch.device) -> int:
 MIN_POINTS_PER_JOB = 8192
 
 
-def row_jobs(threads: int, points: int, device: torch.device) -> int:
-    """Launches that share the ``threads`` rows: 1 on CUDA; on the CPU one per torch thread, each
-    covering at least :data:`MIN_POINTS_PER_JOB` of the ``points`` (host threads, as in the
-    tri-plane kernels)."""
+def row_spans(threads: int, points: int, device: torch.device) -> list[tuple[int, int]]:
+    """(start, stop) ranges of the ``threads`` rows: one on CUDA; on the CPU one per torch thread,
+    each covering at least :data:`MIN_POINTS_PER_JOB` of the ``points``."""
     if device.type != "cpu":
-        return 1
-    return max(1, min(torch.get_num_threads(), points // MIN_POINTS_PER_JOB, threads))
+        return [(0, threads)]
+    return R.ranges(threads, work=points, min_work=MIN_POINTS_PER_JOB)
 
 
-def _launch_rows(kernel, threads: int, jobs: int, args_of, device: torch.device) -> None:
-    """Launch ``kernel`` over ``threads`` rows split into ``jobs`` ranges, ``args_of(i, start)``."""
-    if jobs == 1:
-        R.launch(kernel, threads, args_of(0, 0), device)
+def _launch_rows(kernel, spans: list[tuple[int, int]], args_of, device: torch.device) -> None:
+    """Launch ``kernel`` over the rows of ``spans`` with ``args_of(i, start)``: on CUDA once, on
+    the CPU a range per host thread."""
+    if device.type != "cpu":
+        R.launch(kernel, spans[0][1], args_of(0, 0), device)
         return
-    R.launch_ranges(kernel, [(i * threads // jobs, (i + 1) * threads // jobs) for i in range(jobs)], args_of)
+    R.launch_ranges(kernel, spans, args_of)
 
 
 def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intensity, ref_gradient,
@@ -256,7 +256,7 @@ def normal_equations(points, intensity, T, K, ref_depth, ref_normals, ref_intens
     head = [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
             R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales),
             D(weight_geo), D(weight_photo), D(huber_k), D(depth_noise), D(max_dist), threads]
-    _launch_rows(reduce_kernel(D), threads, row_jobs(threads, points.shape[0], dev),
+    _launch_rows(reduce_kernel(D), row_spans(threads, points.shape[0], dev),
                  lambda i, start: head + [start, R.arr(partial)], dev)
     return partial.sum(0)
 
@@ -268,13 +268,13 @@ def residual_histogram(points, intensity, T, K, ref_depth, ref_normals, ref_inte
     dev = points.device
     counted = -(-points.shape[0] // stride)
     threads = threads_for(counted, dev)
-    jobs = row_jobs(threads, counted, dev)
-    hist = torch.zeros(jobs, 2, HIST_BINS, dtype=points.dtype, device=dev)    # a copy per CPU range
+    spans = row_spans(threads, counted, dev)
+    hist = torch.zeros(len(spans), 2, HIST_BINS, dtype=points.dtype, device=dev)    # a copy per CPU range
     head = [R.arr(points), R.arr(intensity), R.arr(T), R.arr(K), R.arr(ref_depth), R.arr(ref_normals),
             R.arr(ref_intensity), R.arr(ref_gradient), R.arr(scales), D(depth_noise), D(max_dist), threads,
             int(stride)]
-    _launch_rows(histogram_kernel(D), threads, jobs, lambda i, start: head + [start, R.arr(hist[i])], dev)
-    return hist[0] if jobs == 1 else hist.sum(0)
+    _launch_rows(histogram_kernel(D), spans, lambda i, start: head + [start, R.arr(hist[i])], dev)
+    return hist[0] if len(spans) == 1 else hist.sum(0)
 
 
 def noise_scales(hist, scales, floor_geo, floor_photo, min_count) -> torch.Tensor:

@@ -139,11 +139,18 @@ class SLAM:
         if len(self.submaps) == 0:
             frame.pose, frame.starts_map = torch.eye(4, device=self.device), True
             self.stage.start(frame.index, frame.depth, frame.pose)
-            self.tracker.observe(frame.rgb, frame.depth, frame.pose)
+            self.tracker.observe(frame.rgb, frame.depth, frame.pose, frame.index)
         else:
+            self._rebase_odometry()
             self.tracker.track_frame(frame, self.field, self.trajectory_tensors(last=2))
         self.timings["track"] += time.perf_counter() - t0
         return self._map_frame(frame).detach().cpu().numpy().astype(np.float64)
+
+    def _rebase_odometry(self) -> None:
+        """The odometry's reference frame at its pose as the bundle adjustments refined it."""
+        f = self.tracker.reference_frame
+        if f is not None and f < self.frames_in():
+            self.tracker.rebase(self.view.pose(f, self.refs, self.keyframes.poses))
 
     def _new_frame(self, rgb, depth, timestamp) -> Frame:
         """The next frame on the device (checked); updates the running maximum depth."""
@@ -186,6 +193,7 @@ class SLAM:
             self.view.start(self, self._map_queued, self.cfg.mapping_queue, self.field, self.keyframes.poses, self.refs)
         t0 = time.perf_counter()
         field, poses = self.view.snapshot(frame.index)
+        self._rebase_odometry()
         self.tracker.track_frame(frame, field, poses)
         self.timings["track"] += time.perf_counter() - t0
         T = orthonormalize(frame.pose)

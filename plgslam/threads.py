@@ -175,6 +175,15 @@ class TrackingView:
             field, known = self.field, {**self.tail, **self.pending}
         return field, [known[j] for j in range(max(0, index - 2), index)]
 
+    def pose(self, index: int, refs, kf_poses: torch.Tensor) -> torch.Tensor:
+        """T_wc (4, 4) of frame ``index`` as known now: over its keyframe's pose once mapped (``refs``
+        and ``kf_poses`` as in :meth:`trajectory`), as tracked while queued."""
+        with self.lock:
+            if index in self.pending:
+                return self.pending[index]
+            k, rel = refs[index]
+            return (kf_poses if self.worker is None else self.kf_poses)[k] @ rel
+
     def queue(self, index: int, frame, T: torch.Tensor) -> None:
         """Hand ``frame`` (tracked pose T) to the mapping thread (blocks while its queue is full)."""
         with self.lock:

@@ -86,6 +86,7 @@ class Tracker:
         self.blocks = 0                          #: blocks of ``iters`` iterations run so far (see max_iters)
         self.frames = 0                          #: frames given to :meth:`track`
         self.reference = None                    #: (Pyramid, T_wc (4, 4)): what the odometry aligns to
+        self.reference_frame: int | None = None  #: the index of the frame that is the reference
         self.odometry_result: OdometryResult | None = None   #: the last frame's alignment (None: not run)
         self.odometry_graph: OdometryGraph | None = None     #: the captured odometry (CUDA only)
         self.odometry_graph_checked = False                  #: its replay has matched eager execution
@@ -101,7 +102,8 @@ class Tracker:
             ref = ([[getattr(lv, f.name).cpu() for f in fields(Level)] for lv in pyr.levels], T.cpu())
         scales = None if self.odometry_scales is None else self.odometry_scales.cpu()
         return {"gen": self.gen.get_state(), "step": self.step, "frames": self.frames,
-                "fallbacks": list(self.fallbacks), "reference": ref, "odometry_scales": scales}
+                "fallbacks": list(self.fallbacks), "reference": ref, "reference_frame": self.reference_frame,
+                "odometry_scales": scales}
 
     def load_state_dict(self, st: dict) -> None:
         self.gen.set_state(st["gen"])
@@ -111,6 +113,7 @@ class Tracker:
             levels, T = st["reference"]
             dev = self.K.device
             self.reference = (Pyramid([Level(*[t.to(dev) for t in lv]) for lv in levels]), T.to(dev))
+        self.reference_frame = st.get("reference_frame")
         scales = st.get("odometry_scales")
         self.odometry_scales = None if scales is None else scales.to(self.K.device)
 
@@ -152,10 +155,13 @@ class Tracker:
         T_init = predict_pose(poses, cfg.const_velocity)
         if frame.index < cfg.warmup_frames:
             self.cfg = replace(cfg, iters=cfg.warmup_iters, use_sdf_losses=False)
+        reference = self.reference
         try:
             res = self.track(field, frame.rgb, frame.depth, T_init, frame.max_depth)
         finally:
             self.cfg = cfg
+        if self.reference is not reference:
+            self.reference_frame = frame.index
         frame.pose = res.pose
         if res.failed:
             frame.failure = res.reason
@@ -175,10 +181,17 @@ class Tracker:
         self._update_reference(pyr, res.pose, T is None)
         return res
 
-    def observe(self, rgb: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor) -> None:
-        """Make a frame of known pose (e.g. the first) the odometry's reference."""
+    def observe(self, rgb: torch.Tensor, depth: torch.Tensor, T_wc: torch.Tensor, index: int = 0) -> None:
+        """Make frame ``index`` of known pose (e.g. the first) the odometry's reference."""
         if self.cfg.odometry:
             self.reference = (Pyramid.build(rgb, depth, self.K, len(self.cfg.odometry_iters)), T_wc.detach().clone())
+            self.reference_frame = index
+
+    def rebase(self, T_wc: torch.Tensor) -> None:
+        """Move the odometry's reference frame to ``T_wc`` (4, 4), its pose as the bundle
+        adjustments have refined it since it was tracked: later frames are aligned to it there."""
+        if self.reference is not None:
+            self.reference = (self.reference[0], T_wc.detach().to(self.reference[1]).clone())
 
     def odometry_params(self) -> OdometryParams:
         c = self.cfg

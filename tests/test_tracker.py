@@ -287,6 +287,44 @@ def test_the_odometry_front_end_tracks_without_a_map():
     assert res.failed and "degenerate" in res.reason and torch.equal(res.pose, guess)
 
 
+def test_a_rebased_reference_moves_the_frames_aligned_to_it():
+    """Tracker.rebase: the reference frame moved by C (its pose refined) moves what the odometry
+    finds for a frame against it by the same C (to 1e-5 in fp32, measured 2e-6)."""
+    from plgslam.datasets import SyntheticScene
+    from plgslam.geometry import apply_delta
+    scene = SyntheticScene(width=80, height=60, n_frames=4)
+    K = torch.tensor(scene.intrinsics.K, dtype=torch.float32)
+    tracker = T.Tracker(TrackingConfig(odometry_keyframe_trans=1.0, odometry_keyframe_rot=1.0), LossConfig(),
+                        RenderConfig(), 0.06, K)
+    frame = lambda i: (torch.from_numpy(scene[i].rgb).float() / 255, torch.from_numpy(scene[i].depth).float())  # noqa: E731
+    tracker.track_odometry(*frame(0), torch.eye(4))
+    before = tracker.track_odometry(*frame(2), torch.eye(4)).pose
+    C = apply_delta(torch.eye(4), torch.tensor([0.02, -0.01, 0.03, 0.05, 0.02, -0.04]))
+    tracker.rebase(C)
+    assert torch.allclose(tracker.reference[1], C)
+    after = tracker.track_odometry(*frame(2), C).pose
+    assert torch.allclose(after, C @ before, atol=1e-5), (after - C @ before).abs().max()
+
+
+def test_slam_aligns_frames_to_the_refined_pose_of_the_odometry_reference():
+    """Sequential SLAM: before each frame the odometry's reference takes the pose that the bundle
+    adjustments gave its frame (the trajectory's), not the pose it was tracked at."""
+    slam, scene = _slam_after_frame0("mapping.every=1", "mapping.iters=3", "tracking.odometry_keyframe_trans=0.001")
+    track_frame, seen = slam.tracker.track_frame, []
+
+    def spy(frame, field, poses):
+        f = slam.tracker.reference_frame
+        seen.append((f, slam.tracker.reference[1].clone(), slam.trajectory_tensors()[f].clone()))
+        return track_frame(frame, field, poses)
+
+    slam.tracker.track_frame = spy
+    for i in range(1, 4):
+        slam.track(scene[i].rgb, scene[i].depth)
+    assert len(seen) == 3 and any(f > 0 for f, _, _ in seen)
+    for f, ref, refined in seen:
+        assert torch.equal(ref, refined), f
+
+
 def _odometry_frames(device: str, n: int = 6):
     """The K (3, 3) of a small synthetic scene and its first n frames as (rgb, depth) on ``device``."""
     from plgslam.datasets import SyntheticScene

@@ -19,7 +19,9 @@ map, left out of the median).
     python -m benchmarks.real_data --device cuda --sequences teddy fr1_rpy --out benchmarks/results/real-data-h100.json
 
 Data: the teddy clip (``../shared/data/tum_fr3_teddy``) and TUM fr1/rpy (``data/tum_fr1_rpy``; see
-``benchmarks/data.md``); ``--data NAME=PATH`` names another folder. Open3D is a benchmark-only
+``benchmarks/data.md``); ``--data NAME=PATH`` names another folder, for one of these or for a
+sequence of your own (then list NAME in ``--sequences``; ``--data demo=demo`` is the synthetic
+scene, rendered without sensor noise). Open3D is a benchmark-only
 dependency (``pip install open3d``); without it the peers are reported as not run.
 """
 from __future__ import annotations
@@ -42,7 +44,8 @@ KEYFRAME_MOVE = (0.1, np.deg2rad(10.0))     #: o3d_f2kf: metres / radians from t
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sequences", nargs="+", default=list(SEQUENCES), choices=list(SEQUENCES))
+    p.add_argument("--sequences", nargs="+", default=list(SEQUENCES), metavar="NAME",
+                   help=f"{' '.join(SEQUENCES)}, or a NAME given by --data")
     p.add_argument("--data", nargs="*", default=[], metavar="NAME=PATH", help="folder of a sequence")
     p.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
     p.add_argument("--size", default="640x480", help="WxH the frames are resized to")
@@ -68,10 +71,11 @@ def size_of(text: str) -> tuple[int, int]:
     return w, h
 
 
-def folder_of(name: str, given: dict) -> pathlib.Path | None:
+def folder_of(name: str, given: dict) -> pathlib.Path | str | None:
+    """The folder of sequence ``name`` (``demo``: the synthetic scene), None if not found."""
     if name in given:
-        return pathlib.Path(given[name])
-    return next((p for p in SEQUENCES[name] if p.is_dir()), None)
+        return given[name] if given[name] == "demo" else pathlib.Path(given[name])
+    return next((p for p in SEQUENCES.get(name, ()) if p.is_dir()), None)
 
 
 def ate_row(poses: np.ndarray, gt: np.ndarray, seconds: float) -> dict:
@@ -271,9 +275,11 @@ def main(argv=None) -> int:
     for name in args.sequences:
         folder = folder_of(name, given)
         if folder is None:
-            print(f"{name}: not found ({', '.join(map(str, SEQUENCES[name]))}); see benchmarks/data.md", file=sys.stderr)
+            where = ", ".join(map(str, SEQUENCES[name])) if name in SEQUENCES else "name its folder with --data NAME=PATH"
+            print(f"{name}: not found ({where}); see benchmarks/data.md", file=sys.stderr)
             continue
-        dataset = open_dataset(folder, resize=size)
+        dataset = open_dataset(folder, **({"width": size[0], "height": size[1], "n_frames": args.frames or 100}
+                                          if folder == "demo" else {"resize": size}))
         frames = load_frames(dataset, args.frames)
         rows = [run_plgslam(frames, dataset, args, s) for s in args.seeds]
         results[name] = {"folder": str(folder), "plgslam": {"rows": rows, "summary": summary(rows)}}

@@ -15,6 +15,7 @@ if str(ROOT) not in sys.path:
 from benchmarks.long_sequence import build_parser, segment_ends, table  # noqa: E402
 from benchmarks.quality import check_targets, teddy_folder  # noqa: E402
 from benchmarks.slam_runs import paper_table  # noqa: E402
+from _common import FAST_SLAM  # noqa: E402
 
 
 def test_segment_ends_at_quarter_half_and_end():
@@ -205,3 +206,20 @@ def test_seed_ranking_pairs_the_systems_by_machine_and_seeds_and_counts_the_wins
     bad.write_text("{")
     with pytest.raises(SystemExit):
         main([str(bad)])
+
+
+def test_real_data_runs_a_sequence_named_by_data(tmp_path):
+    """`--sequences NAME --data NAME=demo`: the synthetic scene at --size, scored like a real one;
+    a name with no folder is reported, not a traceback."""
+    from benchmarks import real_data
+    out = tmp_path / "r.json"
+    assert real_data.main(["--sequences", "synth", "--data", "synth=demo", "--device", "cpu", "--size", "32x24",
+                           "--frames", "3", "--peers", "--set", *[o for o in FAST_SLAM if not o.startswith("device=")],
+                           "--out", str(out)]) == 0
+    import json
+    res = json.loads(out.read_text())["results"]["synth"]
+    row = res["plgslam"]["rows"][0]
+    assert row["frames"] == 3 and row["ate_rmse_cm"] >= 0 and row["fps"] > 0
+    assert res["folder"] == "demo"
+    assert real_data.main(["--sequences", "nowhere", "--device", "cpu", "--peers", "--out", str(out)]) == 0
+    assert "nowhere" not in json.loads(out.read_text())["results"]

@@ -152,6 +152,7 @@ class GlobalBAConfig:
     keyframes: int = 12                   #: keyframes drawn at random from the whole database
     max_submaps: int = 3                  #: submaps one call may touch (on the device together)
     pixels: int = 2000                    #: rays sampled per iteration
+    optimize_poses: bool = True           #: False: keyframe poses stay as tracked (the maps alone optimised)
     lr_pose: float = 5e-4                 #: keyframe pose learning rate
     lr_map_scale: float = 0.5             #: map learning rates times this during global BA
     warp_color: float = 0.5               #: neural warping colour loss weight
@@ -350,14 +351,15 @@ def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESETS.glob("*.yaml"))
 
 
-#: dataset formats (keys of ``plgslam.datasets.LOADERS``) recorded by real depth sensors, and the
-#: preset a run on them gets when no config is given
-SENSOR_PRESETS = {"tum": "real_depth", "scannet": "real_depth", "7scenes": "real_depth", "azure": "real_depth"}
+#: dataset formats (keys of ``plgslam.datasets.LOADERS``) and the preset a run on them gets when no
+#: config is given: real depth sensors' and rendered (noise-free) depth's
+DATA_PRESETS = {"tum": "real_depth", "scannet": "real_depth", "7scenes": "real_depth", "azure": "real_depth",
+                "replica": "rendered_depth", "synthetic": "rendered_depth"}
 
 
-def sensor_preset(fmt: str | None) -> str | None:
+def data_preset(fmt: str | None) -> str | None:
     """The preset for data of format ``fmt`` (None: the defaults)."""
-    return SENSOR_PRESETS.get(fmt)
+    return DATA_PRESETS.get(fmt)
 
 
 def config_path(path) -> pathlib.Path:

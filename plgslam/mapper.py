@@ -196,8 +196,8 @@ class Mapper:
     def global_ba(self, fields: dict, max_depth: float, matches: dict | None = None,
                   ids: list[int] | None = None) -> list[int]:
         """Global BA: keyframes ``ids`` (default :meth:`global_keyframes`); their poses and the
-        submaps they were mapped into (``fields``: submap index -> field) optimised jointly;
-        keyframe 0 fixed. Each keyframe's rays render in its own submap; each keyframe warps into
+        submaps they were mapped into (``fields``: submap index -> field) optimised jointly (the
+        submaps alone without ``optimize_poses``); keyframe 0 fixed. Each keyframe's rays render in its own submap; each keyframe warps into
         the next. Returns the refined keyframe ids."""
         if len(self.kfs) < 2:
             return []
@@ -207,16 +207,16 @@ class Mapper:
         subs = [self.kfs.frames[i].submap for i in ids]
         free = ops.upload([[0.0 if i == 0 else 1.0] for i in ids], torch.float32, dev)
         base = self.kfs.poses[ids].clone()
-        delta = torch.zeros(len(ids), 6, device=dev, requires_grad=True)
-        pose_opt = torch.optim.Adam([delta], lr=self.ba.lr_pose, fused=delta.is_cuda)
+        delta = torch.zeros(len(ids), 6, device=dev, requires_grad=self.ba.optimize_poses)
+        pose_opt = torch.optim.Adam([delta], lr=self.ba.lr_pose, fused=delta.is_cuda) if delta.requires_grad else None
         batch = self.kfs.batch(ids)
         starts = batch.slot_starts(self.ba.pixels)
         spans = {s: (starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)}
         slot_of = {i: j for j, i in enumerate(ids)}
-        packed = pack_matches(matches, slot_of, dev) if self.ba.reprojection > 0 else None
+        packed = pack_matches(matches, slot_of, dev) if pose_opt is not None and self.ba.reprojection > 0 else None
         trained = list(spans)                                             # the maps the rays see
         opts = [self.optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
-        with _guarded(self, [fields[s] for s in trained], opts + [pose_opt]) as finite:
+        with _guarded(self, [fields[s] for s in trained], opts + ([pose_opt] if pose_opt else [])) as finite:
             for _ in range(self.ba.iters):
                 poses = apply_delta(base, delta * free)
                 which, uv, col, dep = batch.sample(self.ba.pixels, self.dgen)
@@ -230,9 +230,11 @@ class Mapper:
                     loss = loss + l * ((b - a) / len(dep))
                     renders.append(r)
                 self.step += 1
-                r_all = {key: torch.cat([r[key] for r in renders]) for key in ("depth", "color")}
-                finite.step(loss + self._ba_terms(r_all, o, d, which, poses, batch, packed))
-        if finite.ok:
+                if pose_opt is not None:
+                    r_all = {key: torch.cat([r[key] for r in renders]) for key in ("depth", "color")}
+                    loss = loss + self._ba_terms(r_all, o, d, which, poses, batch, packed)
+                finite.step(loss)
+        if finite.ok and pose_opt is not None:
             with torch.no_grad():
                 self.kfs.poses[ids] = apply_delta(base, delta * free)
         return ids

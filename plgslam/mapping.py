@@ -135,8 +135,9 @@ class MappingStage:
 
     def _add_keyframe(self, i, rgb_u8, depth, T) -> int:
         g = self.cfg.global_ba
+        moves_poses = g.optimize_poses or self.cfg.mapping.optimize_poses     # SIFT matches serve only them
         kf = self.keyframes.add(i, rgb_u8, depth, T, submap=self.submaps.active,
-                                features=g.sift_features if g.reprojection > 0 else 0)
+                                features=g.sift_features if g.reprojection > 0 and moves_poses else 0)
         self.kf_since_gba += 1
         return kf
 

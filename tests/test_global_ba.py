@@ -103,3 +103,15 @@ def _line_of_keyframes(xs, submaps, cfg_extra=()):
         kfs.add(i, torch.zeros(h, w, 3, dtype=torch.uint8), torch.full((h, w), 2.0), T, submap=s)
     return kfs, Mapper(cfg.mapping, cfg.loss, cfg.render, cfg.field.truncation, kfs, cfg.global_ba)
 
+
+
+def test_global_ba_without_pose_updates_trains_the_map_and_keeps_the_poses(one_thread):
+    """global_ba.optimize_poses=false: the keyframe poses stay exactly as given, the map still learns."""
+    from dataclasses import replace
+    field, mapper, kfs, gt, max_depth, matches = trained_setup(train_rounds=1)
+    mapper.ba = replace(mapper.ba, optimize_poses=False, iters=5)
+    kfs.poses = apply_delta(gt, perturbations(N_KF, 1))
+    poses, features = kfs.poses.clone(), field.features.detach().clone()
+    assert mapper.global_ba({0: field}, max_depth, matches) == list(range(N_KF))
+    assert torch.equal(kfs.poses, poses)
+    assert not torch.equal(field.features, features)

@@ -263,7 +263,7 @@ def main(argv=None) -> int:
     if args.peer:
         return peer_main(args)
     from benchmarks.slam_runs import write_json
-    from plgslam.config import sensor_preset
+    from plgslam.config import data_preset
     from plgslam.datasets import format_of, open_dataset
     given = dict(item.split("=", 1) for item in args.data)
     size, results = size_of(args.size), {}
@@ -285,7 +285,7 @@ def main(argv=None) -> int:
         results[name] = {"folder": str(folder), "plgslam": {"rows": rows, "summary": summary(rows)}}
         with tempfile.TemporaryDirectory() as tmp:
             frames_file = str(pathlib.Path(tmp) / "frames.npz")
-            cfg_name = args.config or sensor_preset(format_of(dataset)) or ""
+            cfg_name = args.config or data_preset(format_of(dataset)) or ""
             np.savez(frames_file, rgb=frames["rgb"], depth=frames["depth"], K=frames["K"], config=cfg_name,
                      sets=np.array(["device=cpu", *args.set], dtype=str))
             for peer in args.peers:

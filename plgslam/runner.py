@@ -26,7 +26,7 @@ from . import checkpoint as ckpt
 from . import eval as ev
 from . import run_folder
 from . import scoring
-from .config import SLAMConfig, load_config, sensor_preset, to_dict
+from .config import SLAMConfig, data_preset, load_config, to_dict
 from .datasets import format_of, open_dataset
 from .progress import Phases
 from .slam import SLAM
@@ -165,13 +165,13 @@ def _write_config(cfg: SLAMConfig, path: pathlib.Path) -> None:
 
 def choose_config(dataset, config=None, overrides=None) -> tuple[SLAMConfig, str | None]:
     """The run's config: ``config`` (a SLAMConfig, YAML path or preset name) with ``overrides``;
-    without one, the sensor preset of ``dataset``'s format (TUM, ScanNet, 7-Scenes, Azure: see
-    :data:`plgslam.config.SENSOR_PRESETS`) or the defaults. Also the line that says which preset
+    without one, the preset of ``dataset``'s format (real depth sensors' or rendered depth's: see
+    :data:`plgslam.config.DATA_PRESETS`) or the defaults. Also the line that says which preset
     was chosen from the data (None when none was)."""
     note = None
-    if config is None and sensor_preset(format_of(dataset)) is not None:
-        config = sensor_preset(format_of(dataset))
-        note = f"plgslam: {format_of(dataset)} data from a depth sensor: preset {config} (--config chooses another)"
+    if config is None and data_preset(format_of(dataset)) is not None:
+        config = data_preset(format_of(dataset))
+        note = f"plgslam: {format_of(dataset)} data: preset {config} (--config chooses another)"
     if isinstance(config, SLAMConfig):
         return (load_config(None, overrides, base=config) if overrides else config), note
     return load_config(config, overrides), note

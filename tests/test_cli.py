@@ -46,7 +46,7 @@ def test_run_demo_writes_the_run_folder(demo_run):
 def test_run_writes_the_resolved_config(demo_run):
     _, out = demo_run
     cfg = load_config(out / "config.yaml")
-    assert cfg == load_config(None, FAST)           # the --set overrides, resolved
+    assert cfg == load_config("rendered_depth", FAST)   # the demo's preset and the --set overrides, resolved
     assert yaml.safe_load((out / "config.yaml").read_text())["tracking"]["iters"] == 5
 
 
@@ -120,7 +120,7 @@ def test_run_to_folder_on_a_dataset_object(tmp_path):
     np.testing.assert_allclose(gt, ds.gt_poses()[:4], atol=1e-6)
 
 
-def test_sensor_data_gets_the_real_depth_preset_unless_a_config_is_given(tmp_path):
+def test_data_gets_its_preset_real_or_rendered_depth_unless_a_config_is_given(tmp_path):
     from test_datasets import make_tum
     from plgslam.config import load_config
     from plgslam.datasets import DatasetError, Intrinsics, open_dataset
@@ -133,12 +133,13 @@ def test_sensor_data_gets_the_real_depth_preset_unless_a_config_is_given(tmp_pat
     for given in ("accurate", load_config(None, ["seed=4"])):     # an explicit config wins
         cfg, note = choose_config(tum, given)
         assert note is None and cfg.tracking == load_config(None).tracking
-    cfg, note = choose_config(SyntheticScene(width=40, height=30, n_frames=2), None)
-    assert note is None and cfg == load_config(None)
+    cfg, note = choose_config(SyntheticScene(width=40, height=30, n_frames=2), None)   # rendered depth
+    assert "synthetic data: preset rendered_depth" in note and cfg == load_config("rendered_depth")
+    assert not cfg.mapping.optimize_poses and cfg.tracking.refine_iters == 0
     with pytest.raises(DatasetError, match="intrinsics are for 640x480"):   # its fr1 intrinsics: no frame is read
         run_to_folder(folder, tmp_path / "r", overrides=FAST, quiet=True)
     first = (tmp_path / "r" / "log.txt").read_text().splitlines()[0]
-    assert "tum data from a depth sensor: preset real_depth" in first
+    assert "tum data: preset real_depth" in first
 
 
 @pytest.mark.parametrize("args, message", [

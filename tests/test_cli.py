@@ -121,7 +121,7 @@ def test_run_to_folder_on_a_dataset_object(tmp_path):
 
 
 def test_data_gets_its_preset_real_or_rendered_depth_unless_a_config_is_given(tmp_path):
-    from test_datasets import make_tum
+    from test_datasets import make_folder, make_replica, make_tum
     from plgslam.config import load_config
     from plgslam.datasets import DatasetError, Intrinsics, open_dataset
     from plgslam.runner import choose_config
@@ -135,7 +135,11 @@ def test_data_gets_its_preset_real_or_rendered_depth_unless_a_config_is_given(tm
         assert note is None and cfg.tracking == load_config(None).tracking
     cfg, note = choose_config(SyntheticScene(width=40, height=30, n_frames=2), None)   # rendered depth
     assert "synthetic data: preset rendered_depth" in note and cfg == load_config("rendered_depth")
-    assert not cfg.mapping.optimize_poses and cfg.tracking.refine_iters == 0
+    assert not cfg.mapping.optimize_poses and not cfg.global_ba.optimize_poses and cfg.tracking.refine_iters == 0
+    cfg, note = choose_config(open_dataset(make_replica(tmp_path / "room0")), None)
+    assert "replica data: preset rendered_depth" in note and cfg == load_config("rendered_depth")
+    cfg, note = choose_config(open_dataset(make_folder(tmp_path / "own")), None)    # unknown sensor: the paper's
+    assert note is None and cfg == load_config(None)
     with pytest.raises(DatasetError, match="intrinsics are for 640x480"):   # its fr1 intrinsics: no frame is read
         run_to_folder(folder, tmp_path / "r", overrides=FAST, quiet=True)
     first = (tmp_path / "r" / "log.txt").read_text().splitlines()[0]

@@ -197,8 +197,8 @@ class Mapper:
                   ids: list[int] | None = None) -> list[int]:
         """Global BA: keyframes ``ids`` (default :meth:`global_keyframes`); their poses and the
         submaps they were mapped into (``fields``: submap index -> field) optimised jointly (the
-        submaps alone without ``optimize_poses``); keyframe 0 fixed. Each keyframe's rays render in its own submap; each keyframe warps into
-        the next. Returns the refined keyframe ids."""
+        submaps alone without ``optimize_poses``); keyframe 0 fixed. Each keyframe's rays render
+        in its own submap; each keyframe warps into the next. Returns the refined keyframe ids."""
         if len(self.kfs) < 2:
             return []
         ids = self.global_keyframes() if ids is None else ids

@@ -1,6 +1,6 @@
 # Two commands on a fresh machine: `make demo` (a short run on the built-in synthetic scene, a few
 # minutes on a laptop CPU) and `make test` (the test suite but the slow end-to-end runs; `make test-all` runs them too). Both create .venv and install plgslam
-# into it first. `make demo-full` runs the 100-frame demo at the default settings.
+# into it first. `make demo-full` runs the 100-frame demo at full settings.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin

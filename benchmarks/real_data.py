@@ -78,6 +78,15 @@ def folder_of(name: str, given: dict) -> pathlib.Path | str | None:
     return next((p for p in SEQUENCES.get(name, ()) if p.is_dir()), None)
 
 
+def open_sequence(folder, size: tuple[int, int], frames: int | None):
+    """The dataset in ``folder`` resized to ``size`` (W, H); ``demo``: the synthetic scene rendered
+    at that size (``frames`` of it, 100 by default)."""
+    from plgslam.datasets import open_dataset
+    if folder == "demo":
+        return open_dataset("demo", width=size[0], height=size[1], n_frames=frames or 100)
+    return open_dataset(folder, resize=size)
+
+
 def ate_row(poses: np.ndarray, gt: np.ndarray, seconds: float) -> dict:
     from plgslam import eval as ev
     a = ev.ate(poses, gt)
@@ -264,7 +273,7 @@ def main(argv=None) -> int:
         return peer_main(args)
     from benchmarks.slam_runs import write_json
     from plgslam.config import data_preset
-    from plgslam.datasets import format_of, open_dataset
+    from plgslam.datasets import format_of
     given = dict(item.split("=", 1) for item in args.data)
     size, results = size_of(args.size), {}
     try:
@@ -278,8 +287,7 @@ def main(argv=None) -> int:
             where = ", ".join(map(str, SEQUENCES[name])) if name in SEQUENCES else "name its folder with --data NAME=PATH"
             print(f"{name}: not found ({where}); see benchmarks/data.md", file=sys.stderr)
             continue
-        dataset = open_dataset(folder, **({"width": size[0], "height": size[1], "n_frames": args.frames or 100}
-                                          if folder == "demo" else {"resize": size}))
+        dataset = open_sequence(folder, size, args.frames)
         frames = load_frames(dataset, args.frames)
         rows = [run_plgslam(frames, dataset, args, s) for s in args.seeds]
         results[name] = {"folder": str(folder), "plgslam": {"rows": rows, "summary": summary(rows)}}

@@ -230,6 +230,8 @@ def main(argv=None) -> int:
     iters = {"tracking_per_s": n * cfg.tracking.iters / max(sum(seq["per_frame_s"]["track"]), 1e-9)}
     graphs = {"enabled": cfg.tracking.cuda_graph, "captures_in_run": slam.tracker.captures,
               "capture_s": slam.tracker.capture_s, "error": slam.tracker.graph_error}
+    ba_graphs = {"enabled": cfg.mapping.cuda_graph, "captures_in_run": slam.mapper.captures,
+                 "error": slam.mapper.graph_error}
     phases = {k: {"total_s": t, "calls": c, "mean_ms": 1e3 * t / max(c, 1)} for k, (t, c) in slam.phases.items()}
     steps = step_times(slam, data)
     syncs = count_syncs(slam, data, n) if n < len(data) else None   # needs a frame after the run
@@ -239,7 +241,7 @@ def main(argv=None) -> int:
         "mode": slam.mode, "frames": n, "wall_s": wall, "fpt": summarise(seq, args.skip), "iterations": iters, "steps": steps,
         "memory": seq["memory"], "preloaded_frames_mb": seq["preloaded_mb"], "syncs_per_frame": syncs, "ate_rmse_cm": err,
         "tracking_failures": len(slam.failures), "submaps": len(slam.submaps), "tracking_graphs": graphs,
-        "mapping_phases": phases, "per_frame_s": seq["per_frame_s"],
+        "ba_graphs": ba_graphs, "mapping_phases": phases, "per_frame_s": seq["per_frame_s"],
     }
     if args.out:
         out = pathlib.Path(args.out)
@@ -247,7 +249,7 @@ def main(argv=None) -> int:
         out.write_text(json.dumps(result, indent=2))
     print(table(result))
     print(f"host-device synchronisations in one frame: {syncs if syncs is not None else 'not counted'}; "
-          f"tracking graphs: {graphs}")
+          f"tracking graphs: {graphs}; BA graphs: {ba_graphs}")
     print("mapping phases (total s / calls): " + ", ".join(f"{k} {v['total_s']:.2f}/{v['calls']}" for k, v in phases.items()))
     if args.profile:
         if n + 1 < len(data):

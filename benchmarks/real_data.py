@@ -114,7 +114,9 @@ def run_plgslam(frames: dict, dataset, args, seed: int) -> dict:
     slam.finish()
     row = ate_row(slam.trajectory(), frames["gt"], loop)
     row.update(seed=seed, tracking_failures=len(slam.failures), track_s_per_frame=slam.timings["track"] / n,
-               track_ms_median=float(np.median(per_frame[1:])) * 1e3 if n > 1 else None)
+               track_ms_median=float(np.median(per_frame[1:])) * 1e3 if n > 1 else None,
+               finish_s=time.perf_counter() - t0 - loop, ba_graph_captures=slam.mapper.captures,
+               ba_graph_error=slam.mapper.graph_error)
     slam.close()
     return row
 

@@ -133,15 +133,15 @@ class FrameBatch:
         s = len(self)
         return [-(-j * n // s) for j in range(s + 1)]
 
-    def sample(self, n: int, generator: torch.Generator, border: int = 0):
+    def sample(self, n: int, generator: torch.Generator, border: int = 0, repeats: int = 1):
         """``n`` random pixels, slot j owning rays ``slot_starts(n)[j]`` to ``[j + 1]`` (counts differ
-        by at most one); ``generator`` lives on the batch's device.
-        Returns (which (n,) slot, uv (n, 2), rgb (n, 3), depth (n,))."""
+        by at most one), ``repeats`` times over, one block after the other; ``generator`` lives on
+        the batch's device. Returns (which (m,) slot, uv (m, 2), rgb (m, 3), depth (m,)), m = repeats n."""
         s, h, w = self.depth.shape
         dev = self.depth.device
-        which = torch.arange(n, device=dev) * s // n
-        ys = torch.randint(border, h - border, (n,), generator=generator, device=dev)
-        xs = torch.randint(border, w - border, (n,), generator=generator, device=dev)
+        which = (torch.arange(n, device=dev) * s // n).repeat(repeats)
+        ys = torch.randint(border, h - border, (repeats * n,), generator=generator, device=dev)
+        xs = torch.randint(border, w - border, (repeats * n,), generator=generator, device=dev)
         return which, torch.stack([xs, ys], -1).float(), self.rgb[which, ys, xs], self.depth[which, ys, xs]
 
 

@@ -108,13 +108,15 @@ def pack_matches(matches: dict | None, slot_of: dict, device):
         ops.upload(P, torch.float32, device), ops.upload(uv, torch.float32, device)
 
 
-def packed_reprojection_loss(packed, poses: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Huber(3 px) reprojection error of :func:`pack_matches` output under ``poses`` (S, 4, 4)."""
+def packed_reprojection_loss(packed, poses: torch.Tensor, K: torch.Tensor, weight: torch.Tensor | None = None):
+    """Huber(3 px) reprojection error of :func:`pack_matches` output under ``poses`` (S, 4, 4):
+    the mean over the matches, or their ``weight`` (M,) weighted mean (0 for padding)."""
     sa, sb, P_a, uv_b = packed
     Ta = poses[sa]
     x_w = (Ta[:, :3, :3] @ P_a[..., None])[..., 0] + Ta[:, :3, 3]
     uv, _ = project(K, poses[sb], x_w)
-    return torch.nn.functional.huber_loss(uv, uv_b, delta=3.0, reduction="none").sum(-1).mean()
+    err = torch.nn.functional.huber_loss(uv, uv_b, delta=3.0, reduction="none").sum(-1)
+    return err.mean() if weight is None else (err * weight).sum() / weight.sum().clamp_min(1)
 
 
 def reprojection_loss(matches: dict, slot_of: dict, poses: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

@@ -6,15 +6,21 @@ current frame; the oldest keyframe of the window (and keyframe 0, the world anch
 from __future__ import annotations
 
 import contextlib
+import functools
+import itertools
+import logging
 
 import torch
 
 from . import ops
+from .ba_step import BAInputs, BAStep, draw_rays
 from .config import LossConfig, MappingConfig, RenderConfig
 from .geometry import apply_delta
 from .keyframes import KeyframeDatabase, backproject
 from .losses import pack_matches, packed_reprojection_loss, rendering_loss, smoothness, warping_loss
 from .render import pixel_dirs, query_samples, rays_world, sample_depths
+
+log = logging.getLogger(__name__)
 
 
 #: torch fuses Adam on the CPU from 2.4: one pass over each tensor, on the 19 MB of features
@@ -47,6 +53,9 @@ class Mapper:
         self.optimizers: dict = {}
         self.step = 0
         self.recoveries = 0                  #: optimisation calls undone for a non-finite loss
+        self.ba_steps: dict[str, BAStep] = {}   #: "local" / "global" -> its captured step (CUDA graphs)
+        self.captures = 0                    #: BA steps captured as CUDA graphs so far
+        self.graph_error: str | None = None  #: why BA graphs were turned off (None: not tried or working)
 
     def state_dict(self, field) -> dict:
         """The generators, the step counter and the optimiser state of the active ``field``
@@ -90,8 +99,9 @@ class Mapper:
             self.optimizer_for(field, scale)
 
     def forget(self, field):
-        """Drop the optimiser state of a field that is frozen."""
+        """Drop the optimiser state and the captured BA steps of a field that is frozen."""
         self.optimizers = {k: v for k, v in self.optimizers.items() if k[0] != id(field)}
+        self.ba_steps = {k: v for k, v in self.ba_steps.items() if all(f is not field for f in v.fields)}
 
     def select_window(self, depth: torch.Tensor, T_wc: torch.Tensor, candidates: list[int]) -> list[int]:
         """Keyframes that see the current frame's points: the most recent, then random ones
@@ -114,7 +124,7 @@ class Mapper:
         pts = backproject(depth, self.kfs.K, T_wc, 256, self.gen)
         return None if pts.shape[0] == 0 else self.kfs.overlap(pts, candidates).cpu().tolist()
 
-    def _ba_terms(self, r, o, d, which, poses, batch, packed):
+    def _ba_terms(self, r, o, d, which, poses, inp: BAInputs):
         """Warping (each slot into the next, see :func:`_partners`) + reprojection."""
         n = poses.shape[0]
         loss = r["depth"].sum() * 0
@@ -122,19 +132,63 @@ class Mapper:
             return loss
         if self.ba.warp_color > 0 or self.ba.warp_depth > 0:
             partner = _partners(n, poses.device)
-            lc, ld = warping_loss(r, o, d, which, partner, poses, (batch.rgb, batch.depth), self.kfs.K)
+            lc, ld = warping_loss(r, o, d, which, partner, poses, (inp.rgb, inp.depth), self.kfs.K)
             loss = loss + self.ba.warp_color * lc + self.ba.warp_depth * ld
-        if self.ba.reprojection > 0 and packed is not None:
-            loss = loss + self.ba.reprojection * packed_reprojection_loss(packed, poses, self.kfs.K)
+        if self.ba.reprojection > 0 and inp.matches is not None:
+            loss = loss + self.ba.reprojection * packed_reprojection_loss(inp.matches, poses, self.kfs.K, inp.weight)
         return loss
 
-    def _rendering_loss(self, field, o, d, col, dep, seed: int, max_depth: float):
-        """(loss, render dict) of rays o, d (R, 3) with observed colour (R, 3) and depth (R,)
-        rendered from ``field`` at the ray samples of ``seed``; only rays ending inside it count."""
-        z = sample_depths(dep, self.render_cfg, seed=seed, max_depth=max_depth, backend=field.backend)
-        sdf, rgb = query_samples(field, o, d, z)
-        return rendering_loss(sdf, rgb, z, field.beta, col, dep, _ends_inside(field, o, d, dep), self.loss_cfg,
-                              self.truncation, backend=field.backend)
+    def _ba_loss(self, spans, inp: BAInputs) -> torch.Tensor:
+        """() the loss of one BA iteration: the rendering loss of the rays ``a:b`` in the field of
+        each (field, a, b) of ``spans``, weighted by their share, plus the BA terms when poses move."""
+        poses = apply_delta(inp.base, inp.delta * inp.free)
+        r = inp.rays
+        o, d = rays_world(poses[r.which], pixel_dirs(r.uv, self.kfs.K))
+        n, loss, renders = r.dep.shape[0], 0, []
+        for f, a, b in spans:
+            part, out = rendering_loss(*query_samples(f, o[a:b], d[a:b], r.z[a:b]), r.z[a:b], f.beta, r.col[a:b],
+                                       r.dep[a:b], _ends_inside(f, o[a:b], d[a:b], r.dep[a:b]), self.loss_cfg,
+                                       self.truncation, backend=f.backend)
+            loss = loss + (part if b - a == n else part * ((b - a) / n))
+            renders.append(out)
+        if inp.delta.requires_grad:
+            r_all = renders[0] if len(renders) == 1 else {k: torch.cat([x[k] for x in renders]) for k in ("depth", "color")}
+            loss = loss + self._ba_terms(r_all, o, d, r.which, poses, inp)
+        return loss
+
+    def _rays(self, batch, n: int, iters: int, seed: int, max_depth: float, backend: str):
+        """The rays of ``iters`` iterations (:func:`plgslam.ba_step.draw_rays`), seeds from ``seed + self.step``."""
+        depths = lambda dep, s: sample_depths(dep, self.render_cfg, seed=s, max_depth=max_depth, backend=backend)  # noqa: E731
+        rays = draw_rays(batch, n, iters, self.dgen, depths, seed + self.step)
+        self.step += iters
+        return rays
+
+    def _graphs_on(self, device) -> bool:
+        """Whether BA steps on ``device`` run as captured CUDA graphs."""
+        return self.cfg.cuda_graph and torch.device(device).type == "cuda" and self.graph_error is None
+
+    @staticmethod
+    def _pose_optimizer(delta: torch.Tensor, lr: float) -> torch.optim.Optimizer:
+        return torch.optim.Adam([delta], lr=lr, fused=delta.is_cuda)
+
+    def _ba_step(self, kind: str, spans, inputs: BAInputs) -> BAStep:
+        """The BA step of ``spans`` over ``inputs``: on CUDA (``mapping.cuda_graph``) the captured
+        graph kept for ``kind`` if it fits, else one captured now; eager otherwise, or after a
+        failed capture (graphs then stay off, with a warning)."""
+        if self._graphs_on(inputs.base.device):
+            try:
+                step = self.ba_steps.get(kind)
+                if step is None or not step.fits(spans, inputs):
+                    self.ba_steps.pop(kind, None)                # its memory goes before the next is captured
+                    step = self.ba_steps[kind] = BAStep(functools.partial(self._ba_loss, spans), inputs, spans, True)
+                    self.captures += 1
+                step.inputs.load(inputs)
+                return step
+            except Exception as e:                                # noqa: BLE001 - any failure: run eagerly
+                self.graph_error = f"{type(e).__name__}: {e}"
+                self.ba_steps.clear()
+                log.warning("bundle adjustment runs without CUDA graphs: %s", self.graph_error)
+        return BAStep(functools.partial(self._ba_loss, spans), inputs, spans, False)
 
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
             optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None,
@@ -152,29 +206,29 @@ class Mapper:
         free = ops.upload([[0.0 if f else 1.0] for f in fixed], torch.float32, dev)
         base = torch.cat([self.kfs.poses[window], T_wc.detach()[None]])
         optimize_poses = optimize_poses and not all(fixed)
-        delta = torch.zeros(n_w + 1, 6, device=dev, requires_grad=optimize_poses)
-        pose_opt = torch.optim.Adam([delta], lr=cfg.lr_pose, fused=delta.is_cuda) if optimize_poses else None
         batch = self.kfs.batch(window, extra=[(rgb, depth)])
         slot_of = {k: j for j, k in enumerate(window)}
         if current_kf >= 0:
             slot_of[current_kf] = n_w
         packed = pack_matches(matches, slot_of, dev) if optimize_poses and self.ba.reprojection > 0 else None
-        steps = [opt] + ([pose_opt] if pose_opt is not None else [])
-        with _guarded(self, field, steps) as finite:
-            for _ in range(iters):
-                poses = apply_delta(base, delta * free)
-                which, uv, col, dep = batch.sample(cfg.pixels, self.dgen)
-                o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
-                loss, r = self._rendering_loss(field, o, d, col, dep, 10_000_019 + self.step, max_depth)
-                self.step += 1
-                if self.loss_cfg.smooth > 0:
-                    loss = loss + self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
-                if pose_opt is not None:
-                    loss = loss + self._ba_terms(r, o, d, which, poses, batch, packed)
-                finite.step(loss)
+        rays = self._rays(batch, cfg.pixels, iters, 10_000_019, max_depth, field.backend)
+        first = next(rays, None)
+        if first is None:
+            return T_wc.detach()
+        inputs = BAInputs.make(batch, base, free, packed, first, optimize_poses, self._graphs_on(dev))
+        with _guarded(self, field) as finite:
+            step = self._ba_step("local", [(field, 0, cfg.pixels)], inputs)
+            steps = [opt] + ([self._pose_optimizer(step.delta, cfg.lr_pose)] if optimize_poses else [])
+            for ray in itertools.chain([first], rays):
+                loss = step(ray)
+                if self.loss_cfg.smooth > 0:        # eager: its regions come from the host generator
+                    s = self.loss_cfg.smooth * smoothness(field, self.loss_cfg, self.gen)
+                    s.backward()
+                    loss = loss + s.detach()
+                finite.step(loss, steps)
         with torch.no_grad():
-            final = apply_delta(base, delta * free) if finite.ok else base
-            if n_w and pose_opt is not None:
+            final = apply_delta(base, step.delta * free) if finite.ok else base
+            if n_w and optimize_poses:
                 self.kfs.poses[window] = final[:n_w]
         return final[-1].detach()
 
@@ -207,36 +261,27 @@ class Mapper:
         subs = [self.kfs.frames[i].submap for i in ids]
         free = ops.upload([[0.0 if i == 0 else 1.0] for i in ids], torch.float32, dev)
         base = self.kfs.poses[ids].clone()
-        delta = torch.zeros(len(ids), 6, device=dev, requires_grad=self.ba.optimize_poses)
-        pose_opt = torch.optim.Adam([delta], lr=self.ba.lr_pose, fused=delta.is_cuda) if delta.requires_grad else None
+        poses_move = self.ba.optimize_poses
         batch = self.kfs.batch(ids)
         starts = batch.slot_starts(self.ba.pixels)
-        spans = {s: (starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)}
+        spans = [(fields[s], starts[subs.index(s)], starts[len(subs) - subs[::-1].index(s)]) for s in dict.fromkeys(subs)]
+        spans = [(f, a, b) for f, a, b in spans if b > a]                   # (field, its rays' slice)
         slot_of = {i: j for j, i in enumerate(ids)}
-        packed = pack_matches(matches, slot_of, dev) if pose_opt is not None and self.ba.reprojection > 0 else None
-        trained = list(spans)                                             # the maps the rays see
-        opts = [self.optimizer_for(fields[s], self.ba.lr_map_scale) for s in trained]
-        with _guarded(self, [fields[s] for s in trained], opts + ([pose_opt] if pose_opt else [])) as finite:
-            for _ in range(self.ba.iters):
-                poses = apply_delta(base, delta * free)
-                which, uv, col, dep = batch.sample(self.ba.pixels, self.dgen)
-                o, d = rays_world(poses[which], pixel_dirs(uv, self.kfs.K))
-                loss, renders = 0, []
-                for f, a, b in [(fields[s], a, b) for s, (a, b) in spans.items()]:     # (field, ray slice)
-                    if b == a:
-                        continue
-                    l, r = self._rendering_loss(f, o[a:b], d[a:b], col[a:b], dep[a:b], 20_000_033 + self.step,
-                                                max_depth)
-                    loss = loss + l * ((b - a) / len(dep))
-                    renders.append(r)
-                self.step += 1
-                if pose_opt is not None:
-                    r_all = {key: torch.cat([r[key] for r in renders]) for key in ("depth", "color")}
-                    loss = loss + self._ba_terms(r_all, o, d, which, poses, batch, packed)
-                finite.step(loss)
-        if finite.ok and pose_opt is not None:
+        packed = pack_matches(matches, slot_of, dev) if poses_move and self.ba.reprojection > 0 else None
+        opts = [self.optimizer_for(f, self.ba.lr_map_scale) for f, _, _ in spans]
+        rays = self._rays(batch, self.ba.pixels, self.ba.iters, 20_000_033, max_depth, spans[0][0].backend)
+        first = next(rays, None)
+        if first is None or not spans:
+            return ids
+        inputs = BAInputs.make(batch, base, free, packed, first, poses_move, self._graphs_on(dev))
+        with _guarded(self, [f for f, _, _ in spans]) as finite:
+            step = self._ba_step("global", spans, inputs)
+            steps = opts + ([self._pose_optimizer(step.delta, self.ba.lr_pose)] if poses_move else [])
+            for ray in itertools.chain([first], rays):
+                finite.step(step(ray), steps)
+        if finite.ok and poses_move:
             with torch.no_grad():
-                self.kfs.poses[ids] = apply_delta(base, delta * free)
+                self.kfs.poses[ids] = apply_delta(base, step.delta * free)
         return ids
 
 
@@ -270,27 +315,25 @@ def _ends_inside(field, o, d, depth) -> torch.Tensor:
 
 
 class _Finite:
-    """Steps optimisers on a loss and remembers, on the device, whether every loss was finite."""
+    """Steps optimisers after a backward and remembers, on the device, whether every loss was finite."""
 
-    def __init__(self, optimizers, device):
-        self.optimizers, self.bad, self.ok = optimizers, torch.zeros((), dtype=torch.bool, device=device), True
+    def __init__(self, device):
+        self.bad, self.ok = torch.zeros((), dtype=torch.bool, device=device), True
 
-    def step(self, loss: torch.Tensor) -> None:
-        self.bad |= ~torch.isfinite(loss.detach())
-        for opt in self.optimizers:
-            opt.zero_grad(set_to_none=True)
-        loss.backward()
-        for opt in self.optimizers:
+    def step(self, loss: torch.Tensor, optimizers) -> None:
+        """``loss`` (its gradients already in the parameters) noted; each of ``optimizers`` steps."""
+        self.bad |= ~torch.isfinite(loss)
+        for opt in optimizers:
             opt.step()
 
 
 @contextlib.contextmanager
-def _guarded(mapper: Mapper, fields, optimizers):
+def _guarded(mapper: Mapper, fields):
     """Run an optimisation loop with the ops' value checks off (no host-device syncs); one check
     at the end: a non-finite loss restores the fields' parameters and drops their optimiser state."""
     fields = fields if isinstance(fields, list) else [fields]
     saved = [[p.detach().clone() for p in f.parameters()] for f in fields]
-    finite = _Finite(optimizers, saved[0][0].device)
+    finite = _Finite(saved[0][0].device)
     with ops.trusted_inputs():
         yield finite
     if bool(finite.bad):

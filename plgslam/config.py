@@ -112,7 +112,7 @@ class MappingConfig:
     optimize_poses: bool = True           #: local BA (poses with the map)
     bounds_margin: float = 1.0            #: metres added around observed points
     grow_slack: float = 0.5               #: a growing side of the box goes this much further (m)
-    final_iters: int = 0                  #: after the last frame, train the active map this many more iterations
+    final_iters: int = 300                #: after the last frame, train the youngest submap this many more iterations
     cuda_graph: bool = True               #: on CUDA, replay each BA iteration's loss and backward as a captured CUDA graph
 
     def __post_init__(self):

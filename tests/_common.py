@@ -23,6 +23,6 @@ def seeded(seed: int) -> torch.Generator:
 
 #: a small, fast SLAM configuration: 8-channel planes at 0.24/0.12 m, few pixels and iterations
 FAST_SLAM = ["device=cpu", "backend=torch", "tracking.pixels=200", "tracking.iters=5", "mapping.pixels=400",
-             "mapping.iters=5", "mapping.first_iters=20", "global_ba.iters=3", "global_ba.final_rounds=0", "submaps.init_iters=10",
+             "mapping.iters=5", "mapping.first_iters=20", "global_ba.iters=3", "global_ba.final_rounds=0", "mapping.final_iters=0", "submaps.init_iters=10",
              "field.channels=8", "field.geo_voxels=[0.24,0.12]", "field.app_voxels=[0.24,0.12]",
              "render.n_stratified=16", "mesh.voxel=0.1"]

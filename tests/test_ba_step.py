@@ -12,6 +12,7 @@ from plgslam.ba_step import BAInputs, draw_rays
 from plgslam.config import load_config
 from plgslam.datasets import SyntheticScene
 from plgslam.field import TriplaneField
+from plgslam.graphs import graph_backend
 from plgslam.keyframes import FrameBatch, KeyframeDatabase, backproject
 from plgslam.losses import packed_reprojection_loss
 from plgslam.mapper import Mapper
@@ -108,7 +109,7 @@ def test_captured_ba_step_equals_eager_and_is_reused():
     field, mapper, kfs, max_depth = _cuda_setup(graph=True)
     e_field, e_mapper, e_kfs, _ = _cuda_setup(graph=False)
     e_field.load_state_dict(field.state_dict())
-    field.backend = e_field.backend = "warp"                    # the kernels a graph captures, on both
+    field.backend = e_field.backend = graph_backend("auto")     # the kernels a graph captures, on both
     start = [p.detach().clone() for p in field.parameters()]
     T = _local_ba(field, mapper, kfs, max_depth)
     T_eager = _local_ba(e_field, e_mapper, e_kfs, max_depth)

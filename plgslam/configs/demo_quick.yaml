@@ -1,8 +1,8 @@
-# A first look at the synthetic scene in a few minutes on a laptop CPU (make demo: 40 frames at
-# 160x120): its preset (rendered depth) with fewer rays and samples than the defaults, a coarser
-# mesh, 3 short final global BA rounds, and twice the default mapping iterations: the map is
-# limited by its optimisation, and 30 iterations a mapped frame instead of 10 take a quarter off
-# the mesh accuracy and the ATE (docs/benchmarks.md, "What limits mesh accuracy").
+# A first look at the synthetic scene in about a minute on a laptop CPU (make demo: 40 frames at
+# 160x120): its preset (rendered depth) with fewer rays and samples than the defaults, 3 short
+# final global BA rounds, and twice the default mapping iterations: the map is limited by its
+# optimisation, and 30 iterations a mapped frame instead of 10 take a quarter off the mesh
+# accuracy and the ATE (docs/benchmarks.md, "What limits mesh accuracy").
 inherit_from: rendered_depth.yaml
 render:
   n_stratified: 16
@@ -19,5 +19,3 @@ global_ba:
   iters: 10
   pixels: 600
   final_rounds: 3
-mesh:
-  voxel: 0.05

@@ -61,7 +61,7 @@ class BAInputs:
     free: torch.Tensor                    #: (S, 1) 1 where the pose is optimised
     delta: torch.Tensor                   #: (S, 6) pose update, a leaf (requires grad when poses move)
     matches: tuple | None                 #: (slot_a (M,), slot_b (M,), P_a (M, 3), uv_b (M, 2)) or None
-    weight: torch.Tensor | None           #: (M,) 1 for a match, 0 for padding
+    weight: torch.Tensor | None           #: (M,) 1 for a match, 0 for padding (None: no padding)
     rays: Rays                            #: this iteration's rays
 
     @classmethod
@@ -97,12 +97,12 @@ class BAInputs:
 
 
 def _padded(packed, pad: bool):
-    """(matches, weight) of :func:`plgslam.losses.pack_matches` output, padded with zero-weight
-    copies of slot 0's origin to a power of two (at least 64) if ``pad``."""
-    if packed is None:
-        return None, None
+    """(matches, weight) of :func:`plgslam.losses.pack_matches` output: as they are (no weight)
+    unless ``pad``, else padded with zero-weight copies of slot 0's origin to a power of two (>= 64)."""
+    if packed is None or not pad:
+        return packed, None
     m = packed[0].shape[0]
-    size = max(64, 1 << (m - 1).bit_length()) if pad else m
+    size = max(64, 1 << (m - 1).bit_length())
     weight = torch.zeros(size, device=packed[0].device)
     weight[:m] = 1
     out = []

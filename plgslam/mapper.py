@@ -175,12 +175,13 @@ class Mapper:
         """The BA step of ``spans`` over ``inputs``: on CUDA (``mapping.cuda_graph``) the captured
         graph kept for ``kind`` if it fits, else one captured now; eager otherwise, or after a
         failed capture (graphs then stay off, with a warning)."""
+        loss_fn = functools.partial(self._ba_loss, spans)
         if self._graphs_on(inputs.base.device):
             try:
                 step = self.ba_steps.get(kind)
                 if step is None or not step.fits(spans, inputs):
                     self.ba_steps.pop(kind, None)                # its memory goes before the next is captured
-                    step = self.ba_steps[kind] = BAStep(functools.partial(self._ba_loss, spans), inputs, spans, True)
+                    step = self.ba_steps[kind] = BAStep(loss_fn, inputs, spans, True)
                     self.captures += 1
                 step.inputs.load(inputs)
                 return step
@@ -188,7 +189,7 @@ class Mapper:
                 self.graph_error = f"{type(e).__name__}: {e}"
                 self.ba_steps.clear()
                 log.warning("bundle adjustment runs without CUDA graphs: %s", self.graph_error)
-        return BAStep(functools.partial(self._ba_loss, spans), inputs, spans, False)
+        return BAStep(loss_fn, inputs, spans, False)
 
     def run(self, field, rgb, depth, T_wc, iters: int, window: list[int], max_depth: float,
             optimize_poses: bool | None = None, current_kf: int = -1, matches: dict | None = None,
